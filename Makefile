@@ -1,0 +1,24 @@
+# One-command entry points; each target sets up .venv itself on a fresh machine.
+VENV   ?= .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.installed
+OUT    ?= out
+
+.PHONY: demo test bench setup clean
+
+$(STAMP): requirements.txt pyproject.toml tools/setup_env.sh
+	VENV=$(VENV) bash tools/setup_env.sh
+
+setup: $(STAMP)
+
+demo: $(STAMP)
+	$(VENV)/bin/dinloc demo --out $(OUT)
+
+test: $(STAMP)
+	$(PY) -m pytest -q tests
+
+bench: $(STAMP)
+	@set -e; for b in benchmarks/bench_*.py; do echo "== $$b"; $(PY) $$b; done
+
+clean:
+	rm -rf $(OUT) .pytest_cache

@@ -1,0 +1,285 @@
+"""`dinloc generate`: datasets in the paper's style (section 5) in the library's on-disk format.
+
+Database cutouts: 36 per map sweep (12 yaws x pitch -30/0/+30). Queries: held-out sweeps,
+pitch 0, 12 yaws, rendered twice: `query_static` (scene as mapped) and `query_dynamic` (people,
+moved objects and copies of map objects added). Output is written to a temporary folder next
+to `out` and renamed into place only when complete.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from render import cameras, io, layout, models, placement
+from render import textures as tx
+from render.mitsuba_scene import PointLight, SceneRenderer, Shape, init_mitsuba
+from render.primitives import merge
+
+PRESETS: dict[str, dict] = {
+    "tiny": dict(width=320, height=180, focal=1034 * 320 / 1344, room_height=2.7, rooms=[(5.4, 4.4)],
+                 corridor=None, sweep_spacing=1.5, query_sweeps=1, models_per_class=1, map_copies=1,
+                 supersample=2),
+    "small": dict(width=672, height=378, focal=517.0, room_height=2.7, rooms=[(5.0, 4.6), (5.6, 4.6)],
+                  corridor=(9.6, 2.2), sweep_spacing=1.5, query_sweeps=4, models_per_class=2, map_copies=1,
+                  supersample=2),
+    "paper": dict(width=1344, height=756, focal=1034.0, room_height=2.8,
+                  rooms=[(6.0, 5.0), (5.5, 5.0), (6.5, 5.0), (6.0, 5.0), (5.0, 5.0), (6.5, 5.0), (6.0, 5.0),
+                         (6.0, 5.0)],
+                  corridor=(25.0, 2.4), sweep_spacing=1.5, query_sweeps=15, models_per_class=3, map_copies=2,
+                  supersample=2),
+}
+DEFAULT_OCCUPANCY = 0.20
+CAMERA_HEIGHT = 1.5
+BATCH_PIXELS = 12 * 672 * 378   # pixels rendered per Mitsuba kernel launch
+
+
+class GenerateError(ValueError):
+    """Bad generator input (reported by the CLI without a traceback)."""
+
+
+@dataclass
+class View:
+    split: str
+    name: str
+    R: np.ndarray
+    t: np.ndarray
+
+
+def _library(rng, textures: dict, per_class: int) -> dict:
+    lib = {}
+    for cls in models.MOVABLE_CLASSES:
+        for i in range(per_class):
+            key = f"{cls}{i}"
+            lib[key] = (cls, models.MOVABLE_BUILDERS[cls](rng, textures, key))
+    return lib
+
+
+def _select_query_sweeps(sweeps: list, spaces: list, n: int, rng) -> list[int]:
+    """Held-out sweeps spread over the spaces, each with a map sweep within 2.2 m and no other
+    query sweep within 2.5 m."""
+    pts = np.asarray(sweeps)
+    perm = [int(i) for i in rng.permutation(len(sweeps))]
+    seen: dict = {}
+    rank = {}
+    for i in perm:                      # interleave spaces: 1st of each space, then 2nd, ...
+        rank[i] = seen.get(spaces[i], 0)
+        seen[spaces[i]] = rank[i] + 1
+    order = sorted(perm, key=lambda i: rank[i])
+    chosen: list[int] = []
+    for i in order:
+        if len(chosen) >= n:
+            break
+        others = [j for j in range(len(sweeps)) if j != i and j not in chosen]
+        d_map = np.linalg.norm(pts[others] - pts[i], axis=1) if others else np.array([np.inf])
+        if d_map.min() > 2.2 or sum(d_map < 2.2) < 2:
+            continue
+        if chosen and np.linalg.norm(pts[chosen] - pts[i], axis=1).min() < 2.5:
+            continue
+        chosen.append(i)
+    return sorted(chosen)
+
+
+def _shapes(parts, linear_tex: dict, instance: int = 0) -> list[Shape]:
+    return [Shape(p.vertices, p.faces, p.uv, linear_tex[p.texture], instance, p.emissive) for p in parts]
+
+
+def _check_args(preset: str, occupancy: float, out: Path) -> None:
+    if preset not in PRESETS:
+        raise GenerateError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
+    if not (0.0 < occupancy < 0.9) or not np.isfinite(occupancy):
+        raise GenerateError(f"--occupancy must lie in (0, 0.9), got {occupancy}")
+    parent = out.resolve().parent
+    if not parent.exists():
+        try:
+            parent.mkdir(parents=True)
+        except OSError as e:
+            raise GenerateError(f"cannot create output folder {parent}: {e.strerror}") from None
+    if not os.access(parent, os.W_OK):
+        raise GenerateError(f"output folder {parent} is not writable")
+    if out.exists() and not out.is_dir():
+        raise GenerateError(f"--out {out} exists and is not a folder")
+
+
+def generate(preset: str, seed: int, out: str | Path, occupancy: float = DEFAULT_OCCUPANCY,
+             force: bool = False, progress: bool = True) -> dict:
+    """Generates a dataset into `out`; returns the summary dict (also written to summary.json)."""
+    out = Path(out)
+    _check_args(preset, occupancy, out)
+    if out.exists() and any(out.iterdir()) and not force:
+        raise GenerateError(f"--out {out} already exists and is not empty (pass --force to replace it)")
+    t_start = time.perf_counter()
+    cfg = dict(PRESETS[preset])
+    rng = np.random.default_rng(seed)
+    textures: dict = {}
+    lay = layout.build({"height": cfg["room_height"], "rooms": cfg["rooms"], "corridor": cfg["corridor"],
+                        "sweep_spacing": cfg["sweep_spacing"]}, rng, textures)
+    q_idx = _select_query_sweeps(lay.sweeps, lay.sweep_space, cfg["query_sweeps"], rng)
+    if not q_idx:
+        raise GenerateError(f"preset {preset!r} produced no usable query sweep (seed {seed}); try another seed")
+    map_idx = [i for i in range(len(lay.sweeps)) if i not in q_idx]
+    intr = cameras.intrinsics(cfg["width"], cfg["height"], cfg["focal"])
+    K = cameras.K_matrix(intr)
+    W, H = intr["width"], intr["height"]
+
+    # Views.
+    views: list[View] = []
+    for i in map_idx:
+        c = (*lay.sweeps[i], CAMERA_HEIGHT)
+        for p in cameras.DB_PITCHES:
+            for y in cameras.DB_YAWS:
+                views.append(View("db", cameras.image_name(i, y, p), *cameras.cutout_pose(c, y, p)))
+    query_views = []
+    for i in q_idx:
+        c = (*lay.sweeps[i], CAMERA_HEIGHT)
+        for y in cameras.DB_YAWS:
+            query_views.append((cameras.image_name(i, y, 0), *cameras.cutout_pose(c, y, 0)))
+
+    # Objects: map objects, then the dynamic additions driven by the occupancy target.
+    library = _library(rng, textures, cfg["models_per_class"])
+    floor = placement.Floor(lay.free_area, lay.sweeps)
+    n_tv = len(lay.tvs)
+    map_objs = placement.place_map_objects(floor, rng, library, cfg["map_copies"], first_id=n_tv + 1)
+    linear = {k: tx.srgb_to_linear(v) for k, v in textures.items()}
+    base_shapes = _shapes(lay.parts, linear)
+    for k, tvp in enumerate(lay.tvs):
+        base_shapes += _shapes(tvp, linear, k + 1)
+    spaces = [(s.x0, s.y0, s.x1, s.y1) for s in lay.spaces]
+    lights = [PointLight(*light) for light in lay.lights]
+    init_mitsuba()
+    map_shapes = base_shapes + [s for o in map_objs for s in _shapes(o.parts, linear, o.instance)]
+    map_renderer = SceneRenderer(map_shapes, lights, spaces)
+
+    low = 8
+    K_low = K.copy()
+    K_low[:2] /= low
+    K_low[0, 2], K_low[1, 2] = (W / low - 1) / 2, (H / low - 1) / 2
+    wl, hl = W // low, H // low
+    base_depth = map_renderer.cast_views(K_low, [(R, t) for _, R, t in query_views], wl, hl)[0]
+    est = placement.SilhouetteEstimator(K_low, (wl, hl), [(R, t) for _, R, t in query_views], base_depth)
+    q_floor = placement.Floor(lay.free_area, [lay.sweeps[i] for i in q_idx])
+    q_floor.taken = list(floor.taken)
+    added, moved, _ = placement.place_dynamic_objects(
+        q_floor, rng, library, map_objs, textures, [lay.sweeps[i] for i in q_idx], len(cameras.DB_YAWS), est,
+        occupancy, first_id=n_tv + len(map_objs) + 1)
+    linear = {k: tx.srgb_to_linear(v) for k, v in textures.items()}
+    dyn_objs = [o for o in map_objs if o.instance not in moved] + added
+    dyn_renderer = SceneRenderer(base_shapes + [s for o in dyn_objs for s in _shapes(o.parts, linear, o.instance)],
+                                 lights, spaces)
+    for name, R, t in query_views:
+        views.append(View("query_static", name, R, t))
+    for name, R, t in query_views:
+        views.append(View("query_dynamic", name, R, t))
+
+    # Render and write into a temporary folder.
+    classes = {f"{i + 1}": "tv" for i in range(n_tv)}
+    classes.update({str(o.instance): o.cls for o in map_objs + added})
+    dynamic_ids = np.array(sorted(o.instance for o in added), np.int64)
+    tmp = out.resolve().parent / f".{out.name}.tmp-{os.getpid()}"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    try:
+        for split in ("db", "query_static", "query_dynamic"):
+            for sub in ("rgb", "depth", "instances"):
+                (tmp / split / sub).mkdir(parents=True)
+        pose_lines: dict[str, list[str]] = {"db": [], "query_static": [], "query_dynamic": []}
+        occupancy_lines, occ_values = [], []
+        bar = tqdm(total=len(views), desc=f"render {preset}", unit="img", disable=not progress,
+                   mininterval=0.5 if sys.stderr.isatty() else 10.0)
+        batch = BATCH_PIXELS // (W * H) or 1
+        for b0 in range(0, len(views), batch):
+            chunk = views[b0:b0 + batch]
+            for split in {v.split for v in chunk}:
+                sel = [v for v in chunk if v.split == split]
+                renderer = dyn_renderer if split == "query_dynamic" else map_renderer
+                rgbs, depths, insts = renderer.render_views(K, [(v.R, v.t) for v in sel], W, H, cfg["supersample"])
+                for v, rgb, depth, inst in zip(sel, rgbs, depths, insts):
+                    d = tmp / v.split
+                    io.write_rgb(d / "rgb" / f"{v.name}.png", rgb)
+                    io.write_u16(d / "depth" / f"{v.name}.png", io.depth_to_mm(depth))
+                    io.write_u16(d / "instances" / f"{v.name}.png", inst.astype(np.uint16))
+                    present = [int(i) for i in np.unique(inst) if i != 0]
+                    io.write_json(d / "instances" / f"{v.name}.json", {str(i): classes[str(i)] for i in present})
+                    pose_lines[v.split].append(io.format_pose_line(v.name, v.R, v.t))
+                    if v.split == "query_dynamic":
+                        frac = float(np.isin(inst, dynamic_ids).mean())
+                        occ_values.append(frac)
+                        occupancy_lines.append(f"{v.name} {frac:.6f}")
+            bar.update(len(chunk))
+        bar.close()
+        for split, lines in pose_lines.items():
+            (tmp / split / "poses.txt").write_text("\n".join(lines) + "\n")
+        (tmp / "query_dynamic" / "occupancy.txt").write_text("\n".join(occupancy_lines) + "\n")
+        io.write_json(tmp / "intrinsics.json", intr)
+        io.write_json(tmp / "classes.json", {k: v for k, v in models.CLASSES.items()})
+        _write_scene(tmp / "scene", lay, map_objs, added, moved, q_idx, map_idx, cfg, preset, seed, occupancy)
+        occ = np.asarray(occ_values)
+        summary = {
+            "preset": preset, "seed": seed, "images": {s: len(lines) for s, lines in pose_lines.items()},
+            "sweeps": {"map": len(map_idx), "query": len(q_idx)},
+            "objects": {"map": len(map_objs), "moved": len(moved),
+                        "added": len(added), "people": sum(o.cls == "person" for o in added)},
+            "occupancy_target": occupancy,
+            "occupancy": {"mean": float(occ.mean()), "median": float(np.median(occ)), "min": float(occ.min()),
+                          "max": float(occ.max()),
+                          "histogram_0.1": np.histogram(occ, bins=np.linspace(0, 1, 11))[0].tolist()},
+        }
+        io.write_json(tmp / "summary.json", summary)
+        if out.exists():
+            shutil.rmtree(out)
+        os.replace(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    summary["seconds"] = time.perf_counter() - t_start
+    return summary
+
+
+def _write_scene(d: Path, lay, map_objs, added, moved, q_idx, map_idx, cfg, preset, seed, occupancy):
+    """scene/: static mesh (.ply), per-instance meshes, object placements, sweeps, config."""
+    (d / "objects").mkdir(parents=True)
+    v, f = merge(lay.parts + [p for tvp in lay.tvs for p in tvp])
+    io.write_ply(d / "static_scene.ply", v, f)
+    for o in map_objs + added:
+        ov, of = merge(o.parts)
+        io.write_ply(d / "objects" / f"{o.instance:04d}.ply", ov, of)
+    io.write_json(d / "objects.json", {
+        "objects": [o.record() for o in map_objs + added],
+        "moved_map_instances": sorted(moved),
+        "tv_instances": list(range(1, len(lay.tvs) + 1)),
+        "splits": {"db": "static scene + tv + objects with status map",
+                   "query_static": "same as db",
+                   "query_dynamic": "static scene + tv + map objects not moved + objects moved/added"}})
+    io.write_json(d / "sweeps.json", {
+        "camera_height": CAMERA_HEIGHT,
+        "sweeps": [{"id": i, "x": round(x, 4), "y": round(y, 4), "role": "query" if i in q_idx else "map",
+                    "space": lay.spaces[lay.sweep_space[i]].name} for i, (x, y) in enumerate(lay.sweeps)],
+        "spaces": [{"name": s.name, "kind": s.kind, "x0": s.x0, "y0": s.y0, "x1": s.x1, "y1": s.y1,
+                    "height": s.height} for s in lay.spaces]})
+    io.write_json(d / "config.json", {"preset": preset, "seed": seed, "occupancy": occupancy,
+                                      "settings": json.loads(json.dumps(cfg))})
+
+
+def format_summary(s: dict) -> str:
+    o = s["occupancy"]
+    lines = [
+        f"preset {s['preset']} seed {s['seed']}: "
+        + ", ".join(f"{k} {v}" for k, v in s["images"].items()) + " images",
+        f"sweeps: {s['sweeps']['map']} map, {s['sweeps']['query']} query; objects: {s['objects']['map']} in map "
+        f"({s['objects']['moved']} moved in query_dynamic), {s['objects']['added']} added "
+        f"({s['objects']['people']} people)",
+        f"query_dynamic occupancy (target {s['occupancy_target']:.0%}): mean {o['mean']:.1%}, median "
+        f"{o['median']:.1%}, min {o['min']:.1%}, max {o['max']:.1%}",
+        "  histogram (0-10%, 10-20%, ...): " + " ".join(str(c) for c in o["histogram_0.1"]),
+    ]
+    if "seconds" in s:
+        lines.append(f"time {s['seconds']:.1f} s")
+    return "\n".join(lines)

@@ -1,0 +1,29 @@
+#!/usr/bin/env bash
+# Creates .venv (if missing) and installs the pinned dependencies and this package.
+# Also installs Debian's libllvm19 when missing: Mitsuba's llvm_ad_rgb variant needs LLVM >= 16
+# (with the system's LLVM 15 every LLVM kernel aborts with "Cannot select ... fminimum").
+set -euo pipefail
+cd "$(dirname "$0")/.."
+VENV=${VENV:-.venv}
+PYTHON=${PYTHON:-python3.11}
+command -v "$PYTHON" >/dev/null 2>&1 || PYTHON=python3
+
+if [ ! -e /usr/lib/x86_64-linux-gnu/libLLVM.so.19.1 ] && [ ! -e /usr/lib/aarch64-linux-gnu/libLLVM.so.19.1 ]; then
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
+    echo "[setup] installing libllvm19 (needed by Mitsuba's LLVM backend)"
+    (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libllvm19) >/dev/null \
+      || echo "[setup] WARNING: libllvm19 could not be installed; rendering falls back to scalar_rgb (slow)"
+  else
+    echo "[setup] WARNING: libllvm19 missing and not root; rendering falls back to scalar_rgb (slow)"
+  fi
+fi
+
+if [ ! -x "$VENV/bin/python" ]; then
+  echo "[setup] creating $VENV with $PYTHON"
+  "$PYTHON" -m venv "$VENV"
+fi
+"$VENV/bin/python" -m pip install -q --upgrade pip
+"$VENV/bin/python" -m pip install -q -r requirements.txt
+"$VENV/bin/python" -m pip install -q --no-deps --no-build-isolation -e .
+touch "$VENV/.installed"
+echo "[setup] environment ready in $VENV"
