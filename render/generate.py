@@ -28,13 +28,13 @@ PRESETS: dict[str, dict] = {
     "tiny": dict(width=320, height=180, focal=1034 * 320 / 1344, room_height=2.7, rooms=[(5.4, 4.4)],
                  corridor=None, sweep_spacing=1.5, query_sweeps=1, models_per_class=1, map_copies=1,
                  supersample=2),
-    "small": dict(width=672, height=378, focal=517.0, room_height=2.7, rooms=[(5.0, 4.6), (5.6, 4.6)],
+    "small": dict(width=672, height=378, focal=517.0, room_height=2.7, rooms=[(5.0, 4.6), (5.6, 4.6), (5.0, 4.6)],
                   corridor=(9.6, 2.2), sweep_spacing=1.5, query_sweeps=4, models_per_class=2, map_copies=1,
                   supersample=2),
     "paper": dict(width=1344, height=756, focal=1034.0, room_height=2.8,
                   rooms=[(6.0, 5.0), (5.5, 5.0), (6.5, 5.0), (6.0, 5.0), (5.0, 5.0), (6.5, 5.0), (6.0, 5.0),
-                         (6.0, 5.0)],
-                  corridor=(25.0, 2.4), sweep_spacing=1.5, query_sweeps=15, models_per_class=3, map_copies=2,
+                         (6.0, 5.0), (5.5, 5.0), (6.0, 5.0), (6.5, 5.0)],
+                  corridor=(33.0, 2.4), sweep_spacing=1.5, query_sweeps=15, models_per_class=3, map_copies=2,
                   supersample=2),
 }
 DEFAULT_OCCUPANCY = 0.20

@@ -53,11 +53,11 @@ def plain(rng: np.random.Generator, color, size: int = 64, grain: float = 0.02) 
 
 def tiles(rng: np.random.Generator, color, grout=(0.35, 0.35, 0.33), n: int = 4, size: int = 256) -> np.ndarray:
     """Square tiles with grout lines and slight per-tile colour variation."""
-    img = np.empty((size, size, 3), np.float32)
+    n = int(n)
     step = size // n
-    for i in range(n):
-        for j in range(n):
-            img[i * step:(i + 1) * step, j * step:(j + 1) * step] = np.asarray(color) * (0.9 + 0.2 * rng.random())
+    cell = np.minimum(np.arange(size) // step, n - 1)
+    shade = 0.9 + 0.2 * rng.random((n, n)).astype(np.float32)
+    img = np.asarray(color, np.float32)[None, None, :] * shade[cell[:, None], cell[None, :]][..., None]
     g = max(2, size // 64)
     for k in range(n):
         img[k * step:k * step + g] = grout

@@ -1,0 +1,323 @@
+"""Absolute pose: the Lambda Twist P3P solver and a batched LO-RANSAC PnP, in JAX.
+
+P3P follows Persson & Nordberg, "Lambda Twist" (ECCV 2018): the three distance constraints are
+combined into a degenerate conic (a real root gamma of a cubic), whose factorisation into two
+lines gives up to four depth triplets; each is polished by Gauss-Newton on the constraints and
+turned into a rotation by aligning orthonormal frames. RANSAC solves all minimal samples at
+once (vmap), ranks them preemptively on a random point subset (Nister 2005), scores the best
+few on all points with MSAC, and locally optimises the winner by Gauss-Newton on the inlier
+reprojection error. Fixed shapes throughout; deterministic given the key.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float, Int
+
+from dinloc_jax.camera import so3_exp
+
+_EPS = 1e-12
+REFINE = 4   # Gauss-Newton steps polishing each depth triplet
+
+
+class PnPResult(NamedTuple):
+    """R (3, 3), t (3,) world-to-camera; inliers (N,) bool; num_inliers () int32; success () bool.
+    On failure R = I, t = 0 and inliers are all False (never NaN)."""
+
+    R: Float[Array, "3 3"]
+    t: Float[Array, "3"]
+    inliers: Bool[Array, "N"]
+    num_inliers: Int[Array, ""]
+    success: Bool[Array, ""]
+
+
+# --------------------------------------------------------------------------------------- P3P
+def _cubic_real_roots(c3, c2, c1, c0):
+    """Roots of c3 g^3 + c2 g^2 + c1 g + c0 (3,) and whether each is real (3,)."""
+    c3s = jnp.where(jnp.abs(c3) < _EPS, _EPS, c3)
+    a, b, c = c2 / c3s, c1 / c3s, c0 / c3s
+    p = b - a * a / 3.0
+    q = 2.0 * a ** 3 / 27.0 - a * b / 3.0 + c
+    disc = (q / 2.0) ** 2 + (p / 3.0) ** 3
+    # Three real roots (disc < 0, so p < 0): trigonometric form.
+    p_neg = jnp.minimum(p, -1e-30)
+    r = 2.0 * jnp.sqrt(-p_neg / 3.0)
+    arg = jnp.clip(3.0 * q / (p_neg * r), -1.0, 1.0)
+    phi = jnp.arccos(arg) / 3.0
+    trig = r * jnp.cos(phi - 2.0 * jnp.pi * jnp.arange(3) / 3.0)
+    # One real root: Cardano.
+    sd = jnp.sqrt(jnp.maximum(disc, 0.0))
+    one = jnp.cbrt(-q / 2.0 + sd) + jnp.cbrt(-q / 2.0 - sd)
+    three = disc < 0
+    y = jnp.where(three, trig, jnp.array([1.0, 0.0, 0.0]) * one)
+    real = jnp.where(three, jnp.ones(3, bool), jnp.array([True, False, False]))
+    g = y - a / 3.0
+    for _ in range(2):  # Newton polish on the monic cubic
+        f = ((g + a) * g + b) * g + c
+        df = (3.0 * g + 2.0 * a) * g + b
+        step = jnp.where(jnp.abs(df) > _EPS, f / jnp.where(jnp.abs(df) > _EPS, df, 1.0), 0.0)
+        g = g - step
+    return g, real
+
+
+def _det_coeffs(D1, D2):
+    """Coefficients of det(D1 + g D2) = c3 g^3 + c2 g^2 + c1 g + c0."""
+    def det3(a, b, c):  # columns
+        return jnp.dot(a, jnp.cross(b, c))
+    d1 = [D1[:, i] for i in range(3)]
+    d2 = [D2[:, i] for i in range(3)]
+    c3 = det3(*d2)
+    c2 = det3(d1[0], d2[1], d2[2]) + det3(d2[0], d1[1], d2[2]) + det3(d2[0], d2[1], d1[2])
+    c1 = det3(d2[0], d1[1], d1[2]) + det3(d1[0], d2[1], d1[2]) + det3(d1[0], d1[1], d2[2])
+    c0 = det3(*d1)
+    return c3, c2, c1, c0
+
+
+def _frame(p0, p1, p2):
+    """Orthonormal frame (columns) from three points and whether it is well defined."""
+    a, b = p1 - p0, p2 - p0
+    n = jnp.cross(a, b)
+    na, nn = jnp.linalg.norm(a), jnp.linalg.norm(n)
+    ok = nn > 1e-6 * na * jnp.linalg.norm(b) + 1e-30
+    e1 = a / (na + 1e-30)
+    e3 = n / (nn + 1e-30)
+    return jnp.stack([e1, jnp.cross(e3, e1), e3], axis=1), ok
+
+
+def p3p(bearings: Float[Array, "3 3"], X: Float[Array, "3 3"]
+        ) -> tuple[Float[Array, "4 3 3"], Float[Array, "4 3"], Bool[Array, "4"]]:
+    """Lambda Twist P3P. bearings (3, 3): rows are unit (or any-length) camera rays of the three
+    points; X (3, 3): rows are their world coordinates. Returns up to four world-to-camera
+    poses R (4, 3, 3), t (4, 3) with validity flags (4,); invalid entries are identity/zero."""
+    dt = bearings.dtype
+    y = bearings / (jnp.linalg.norm(bearings, axis=1, keepdims=True) + 1e-30)
+    b12, b13, b23 = y[0] @ y[1], y[0] @ y[2], y[1] @ y[2]
+    a12 = jnp.sum((X[0] - X[1]) ** 2)
+    a13 = jnp.sum((X[0] - X[2]) ** 2)
+    a23 = jnp.sum((X[1] - X[2]) ** 2)
+    scale = a12 + a13 + a23 + 1e-30
+    a12, a13, a23 = a12 / scale, a13 / scale, a23 / scale   # depths come out in units of sqrt(scale)
+    z = jnp.zeros((), dt)
+    M12 = jnp.array([[1.0, -b12, z], [-b12, 1.0, z], [z, z, z]], dtype=dt)
+    M13 = jnp.array([[1.0, z, -b13], [z, z, z], [-b13, z, 1.0]], dtype=dt)
+    M23 = jnp.array([[z, z, z], [z, 1.0, -b23], [z, -b23, 1.0]], dtype=dt)
+    D1 = M12 * a23 - M23 * a12
+    D2 = M13 * a23 - M23 * a13
+    gammas, real = _cubic_real_roots(*_det_coeffs(D1, D2))
+    D0s = D1[None] + gammas[:, None, None] * D2[None]
+    w, V = jnp.linalg.eigh(D0s)                       # ascending eigenvalues: (-, 0, +) wanted
+    indef = jnp.minimum(-w[:, 0], w[:, 2]) / (jnp.abs(w[:, 0]) + jnp.abs(w[:, 2]) + 1e-30)
+    k = jnp.argmax(jnp.where(real, indef, -1.0))
+    gamma, wk, Vk = gammas[k], w[k], V[k]
+    ok_conic = indef[k] > 1e-7
+    s = jnp.sqrt(jnp.maximum(-wk[2] / jnp.minimum(wk[0], -1e-30), 0.0))
+    D = jnp.where(jnp.abs(gamma) <= 1.0, D2, D1)
+
+    # Pick the pair constraint with the largest distance to fix the scale of each solution.
+    Ms = jnp.stack([M12, M13, M23])
+    As = jnp.stack([a12, a13, a23])
+    kbest = jnp.argmax(As)
+    M_scale, a_scale = Ms[kbest], As[kbest]
+
+    lams, oks = [], []
+    for sign in (1.0, -1.0):
+        n = Vk[:, 0] - sign * s * Vk[:, 2]           # the plane n . lambda = 0 (one line of the conic)
+        n = n / (jnp.linalg.norm(n) + 1e-30)
+        # Orthonormal basis (p, q) of the plane; lambda = alpha p + beta q.
+        helper = jnp.where(jnp.abs(n[0]) < 0.6, jnp.array([1.0, 0, 0], dt), jnp.array([0, 1.0, 0], dt))
+        p = jnp.cross(n, helper)
+        p = p / (jnp.linalg.norm(p) + 1e-30)
+        q = jnp.cross(n, p)
+        A, B, C = p @ D @ p, p @ D @ q, q @ D @ q      # A a^2 + 2 B a b + C b^2 = 0
+        disc = B * B - A * C
+        sq = jnp.sqrt(jnp.maximum(disc, 0.0))
+        qq = -(B + jnp.where(B >= 0, sq, -sq))          # stable roots: a/b = qq / A = C / qq
+        use_a = jnp.abs(A) >= jnp.abs(C)
+        for root in range(2):
+            # Direction (alpha, beta) from whichever of A, C is larger (avoids dividing by ~0).
+            r_ab = jnp.where(root == 0, qq, C) / jnp.where(root == 0, jnp.where(A == 0, 1e-30, A),
+                                                          jnp.where(qq == 0, 1e-30, qq))
+            r_ba = jnp.where(root == 0, qq, A) / jnp.where(root == 0, jnp.where(C == 0, 1e-30, C),
+                                                          jnp.where(qq == 0, 1e-30, qq))
+            alpha = jnp.where(use_a, r_ab, 1.0)
+            beta = jnp.where(use_a, 1.0, r_ba)
+            d = alpha * p + beta * q
+            d = d * jnp.where(jnp.sum(d) < 0, -1.0, 1.0)
+            den = d @ M_scale @ d
+            k = jnp.sqrt(jnp.maximum(a_scale / jnp.maximum(den, 1e-30), 0.0))
+            lam_k = k * d
+            lams.append(lam_k)
+            oks.append(ok_conic & (disc >= -1e-6 * (B * B + jnp.abs(A * C))) & (den > 0) & jnp.all(lam_k > 0))
+    lam = jnp.stack(lams)                              # (4, 3)
+    ok = jnp.stack(oks)
+
+    pairs = ((0, 1, a12), (0, 2, a13), (1, 2, a23))
+
+    def residuals(l):
+        """|l_i y_i - l_j y_j|^2 - a_ij, formed from the difference vectors (not from the
+        expanded quadratic, whose terms cancel badly in float32 for distant points) and the
+        Jacobian rows d/dl."""
+        f, J = [], []
+        for i, j, a in pairs:
+            d = l[i] * y[i] - l[j] * y[j]
+            f.append(d @ d - a)
+            row = jnp.zeros(3, dt).at[i].set(2.0 * d @ y[i]).at[j].set(-2.0 * d @ y[j])
+            J.append(row)
+        return jnp.stack(f), jnp.stack(J)
+
+    def refine(l):
+        for _ in range(REFINE):
+            f, J = residuals(l)
+            det = jnp.linalg.det(J)
+            good = jnp.abs(det) > 1e-20
+            cand = l - jnp.linalg.solve(jnp.where(good, J, jnp.eye(3, dtype=dt)), f)
+            f_new, _ = residuals(cand)
+            better = good & jnp.all(jnp.isfinite(cand)) & (jnp.sum(f_new ** 2) < jnp.sum(f ** 2))
+            l = jnp.where(better, cand, l)
+        return l
+
+    lam = jax.vmap(refine)(lam) * jnp.sqrt(scale)
+    Bw, ok_w = _frame(X[0], X[1], X[2])
+
+    def pose(l):
+        Xc = l[:, None] * y
+        Bc, ok_c = _frame(Xc[0], Xc[1], Xc[2])
+        R = Bc @ Bw.T
+        t = jnp.mean(Xc, axis=0) - R @ jnp.mean(X, axis=0)
+        return R, t, ok_c
+
+    R, t, ok_c = jax.vmap(pose)(lam)
+    ok = ok & ok_c & ok_w & jnp.all(jnp.isfinite(R), axis=(1, 2)) & jnp.all(jnp.isfinite(t), axis=1)
+    R = jnp.where(ok[:, None, None], R, jnp.eye(3, dtype=dt)[None])
+    t = jnp.where(ok[:, None], t, 0.0)
+    return R, t, ok
+
+
+# ------------------------------------------------------------------------------------ RANSAC
+def _squared_reprojection(R, t, K, X, uv):
+    """(N,) squared pixel residuals and (N,) in-front flags."""
+    xc = X @ R.T + t
+    z = xc[:, 2]
+    zs = jnp.where(z > 1e-9, z, 1.0)
+    p = xc[:, :2] / zs[:, None]
+    proj = p @ K[:2, :2].T + K[:2, 2]
+    return jnp.sum((proj - uv) ** 2, axis=1), z > 1e-9
+
+
+def _msac_cost(R, t, K, X, uv, valid, thr2):
+    r2, front = _squared_reprojection(R, t, K, X, uv)
+    r2 = jnp.where(front, jnp.minimum(r2, thr2), thr2)
+    return jnp.sum(jnp.where(valid, r2, 0.0))
+
+
+def _gauss_newton(R, t, K, X, uv, w, steps: int):
+    """Weighted Gauss-Newton (lightly damped) on the reprojection error; w (N,) weights."""
+    fx, fy = K[0, 0], K[1, 1]
+
+    def body(_, carry):
+        R, t = carry
+        xc = X @ R.T + t
+        x, y, z = xc[:, 0], xc[:, 1], xc[:, 2]
+        zs = jnp.where(z > 1e-9, z, 1.0)
+        u = fx * x / zs + K[0, 2]
+        v = fy * y / zs + K[1, 2]
+        ww = jnp.where(z > 1e-9, w, 0.0)
+        ru, rv = u - uv[:, 0], v - uv[:, 1]
+        # d(x_cam)/d(omega, delta) for x_cam' = exp([omega]) x_cam + delta: [-[x_cam]_x, I].
+        iz, iz2 = 1.0 / zs, 1.0 / (zs * zs)
+        du = jnp.stack([-fx * x * y * iz2, fx * (1 + x * x * iz2), -fx * y * iz,
+                        fx * iz, jnp.zeros_like(x), -fx * x * iz2], axis=1)
+        dv = jnp.stack([-fy * (1 + y * y * iz2), fy * x * y * iz2, fy * x * iz,
+                        jnp.zeros_like(x), fy * iz, -fy * y * iz2], axis=1)
+        H = (du * ww[:, None]).T @ du + (dv * ww[:, None]).T @ dv
+        g = (du * ww[:, None]).T @ ru + (dv * ww[:, None]).T @ rv
+        mu = 1e-4 * jnp.trace(H) / 6.0 + 1e-12
+        delta = -jnp.linalg.solve(H + mu * jnp.eye(6, dtype=H.dtype), g)
+        delta = jnp.where(jnp.all(jnp.isfinite(delta)), delta, 0.0)
+        dR = so3_exp(delta[:3])
+        return dR @ R, dR @ t + delta[3:]
+
+    return jax.lax.fori_loop(0, steps, body, (R, t))
+
+
+def _distinct_triples(key, n, num):
+    """num (3,) index triples of distinct integers in [0, n), n >= 3 (traced)."""
+    u = jax.random.uniform(key, (num, 3))
+    nf = n.astype(jnp.float32)
+    i0 = jnp.minimum((u[:, 0] * nf).astype(jnp.int32), n - 1)
+    i1 = jnp.minimum((u[:, 1] * (nf - 1)).astype(jnp.int32), n - 2)
+    i2 = jnp.minimum((u[:, 2] * (nf - 2)).astype(jnp.int32), n - 3)
+    i1 = i1 + (i1 >= i0)
+    lo, hi = jnp.minimum(i0, i1), jnp.maximum(i0, i1)
+    i2 = i2 + (i2 >= lo)
+    i2 = i2 + (i2 >= hi)
+    return jnp.stack([i0, i1, i2], axis=1)
+
+
+def ransac_pnp(key: jax.Array, uv: Float[Array, "N 2"], X: Float[Array, "N 3"], valid: Bool[Array, "N"],
+               K: Float[Array, "3 3"], *, threshold_px: float = 8.0, num_hypotheses: int = 1024,
+               preemptive_points: int = 128, preemptive_keep: int = 16, lo_rounds: int = 3,
+               lo_steps: int = 4, min_inliers: int = 6) -> PnPResult:
+    """LO-RANSAC PnP with Lambda Twist P3P minimal solutions.
+
+    uv (N, 2) pixels, X (N, 3) world points (m), valid (N,) bool (points with NaN/inf are
+    treated as invalid), K (3, 3). `num_hypotheses` minimal samples (up to 4 poses each) are
+    solved at once and ranked by MSAC cost on `preemptive_points` random valid points; the best
+    `preemptive_keep` are scored on all points; the winner is refined `lo_rounds` times by
+    `lo_steps` Gauss-Newton iterations on its inliers (residual < `threshold_px`). Success
+    needs >= 4 valid points and >= max(4, `min_inliers`) inliers.
+    """
+    dt = uv.dtype if jnp.issubdtype(uv.dtype, jnp.floating) else jnp.float32
+    uv, X, K = uv.astype(dt), X.astype(dt), K.astype(dt)
+    N = uv.shape[0]
+    valid = valid & jnp.all(jnp.isfinite(uv), axis=1) & jnp.all(jnp.isfinite(X), axis=1)
+    uv = jnp.where(valid[:, None], uv, 0.0)
+    X = jnp.where(valid[:, None], X, 0.0)
+    n_valid = jnp.sum(valid).astype(jnp.int32)
+    thr2 = jnp.asarray(threshold_px, dt) ** 2
+    if N < 3:  # static shape: nothing to sample
+        return PnPResult(jnp.eye(3, dtype=dt), jnp.zeros(3, dt), jnp.zeros(N, bool), jnp.int32(0), jnp.bool_(False))
+
+    order = jnp.argsort(~valid, stable=True)          # valid points first
+    n_s = jnp.maximum(n_valid, 3)
+    k_sample, k_sub = jax.random.split(key)
+    triples = order[_distinct_triples(k_sample, n_s, num_hypotheses)]
+    rays = jnp.concatenate([uv, jnp.ones((N, 1), dt)], axis=1) @ jnp.linalg.inv(K).T
+    Rs, ts, oks = jax.vmap(p3p)(rays[triples], X[triples])
+    Rs, ts, oks = Rs.reshape(-1, 3, 3), ts.reshape(-1, 3), oks.reshape(-1)
+
+    P = min(preemptive_points, N)
+    sub = order[jnp.minimum((jax.random.uniform(k_sub, (P,)) * n_s).astype(jnp.int32), n_s - 1)]
+    sub_valid = valid[sub]
+    cost_sub = jax.vmap(lambda R, t: _msac_cost(R, t, K, X[sub], uv[sub], sub_valid, thr2))(Rs, ts)
+    cost_sub = jnp.where(oks, cost_sub, jnp.inf)
+    keep = min(preemptive_keep, Rs.shape[0])
+    _, top = jax.lax.top_k(-cost_sub, keep)
+    cost_full = jax.vmap(lambda R, t: _msac_cost(R, t, K, X, uv, valid, thr2))(Rs[top], ts[top])
+    cost_full = jnp.where(oks[top], cost_full, jnp.inf)
+    b = top[jnp.argmin(cost_full)]
+    R, t = Rs[b], ts[b]
+    best_cost = jnp.min(cost_full)
+
+    for _ in range(lo_rounds):
+        r2, front = _squared_reprojection(R, t, K, X, uv)
+        inl = valid & front & (r2 < thr2)
+        R_new, t_new = _gauss_newton(R, t, K, X, uv, inl.astype(dt), lo_steps)
+        c_new = _msac_cost(R_new, t_new, K, X, uv, valid, thr2)
+        better = jnp.isfinite(c_new) & (c_new <= best_cost) & jnp.all(jnp.isfinite(R_new))
+        R = jnp.where(better, R_new, R)
+        t = jnp.where(better, t_new, t)
+        best_cost = jnp.where(better, c_new, best_cost)
+
+    r2, front = _squared_reprojection(R, t, K, X, uv)
+    inliers = valid & front & (r2 < thr2)
+    num = jnp.sum(inliers).astype(jnp.int32)
+    success = (n_valid >= 4) & (num >= max(4, min_inliers)) & jnp.isfinite(best_cost) \
+        & jnp.all(jnp.isfinite(R)) & jnp.all(jnp.isfinite(t))
+    R = jnp.where(success, R, jnp.eye(3, dtype=dt))
+    t = jnp.where(success, t, 0.0)
+    inliers = inliers & success
+    return PnPResult(R, t, inliers, jnp.where(success, num, 0), success)
