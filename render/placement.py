@@ -101,6 +101,7 @@ class SilhouetteEstimator:
         self.origins, self.dirs = np.vstack(self.origins), np.vstack(self.dirs)
         self.base = base_depth.reshape(-1)   # (V * h * w,) z-depth, 0 = none
         self.n_views = len(poses)
+        self.headings = np.array([np.arctan2(R[2, 1], R[2, 0]) for R, _ in poses])  # optical-axis yaw
 
     def silhouette(self, parts: list[Part]) -> np.ndarray:
         """(V, h, w) bool: pixels where the object is the nearest surface."""
@@ -152,9 +153,12 @@ def place_dynamic_objects(floor: Floor, rng, library: dict, map_objects: list[Pl
     rng.shuffle(movable_map)
     nid, n_people, fails = first_id, 0, 0
     while occ.mean() < target and len(added) < max_objects and fails < 200:
-        per_sweep = occ.reshape(len(query_sweeps), views_per_sweep, -1).mean(axis=(1, 2))
-        s = int(np.argmin(per_sweep))
-        cx, cy = query_sweeps[s]
+        # Fill the emptiest view: spreads objects over views instead of crowding a few.
+        per_view = occ.reshape(n_views, -1).mean(1)
+        emptiest = np.flatnonzero(per_view == per_view.min())
+        view = int(emptiest[rng.integers(len(emptiest))])
+        cx, cy = query_sweeps[view // views_per_sweep]
+        heading = estimator.headings[view]
         r = rng.random()
         moved_from = None
         if r < 0.45:
@@ -173,7 +177,7 @@ def place_dynamic_objects(floor: Floor, rng, library: dict, map_objects: list[Pl
             parts = models.MOVABLE_BUILDERS[cls](rng, textures, key)
 
         def near():
-            a, d = rng.uniform(0, 2 * np.pi), rng.uniform(0.9, 2.6)
+            a, d = heading + rng.uniform(-0.45, 0.45), rng.uniform(1.0, 3.2)
             return cx + d * np.cos(a), cy + d * np.sin(a)
 
         res = try_place(floor, rng, parts, near, tries=20)

@@ -6,6 +6,9 @@ from pathlib import Path
 
 import pytest
 
+from dinloc_jax.jax_setup import enable_compilation_cache
+
+enable_compilation_cache()
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 
 
