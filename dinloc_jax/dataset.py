@@ -94,11 +94,6 @@ class Dataset:
             raise DatasetError(f"{root / (name + '.png')}: instance ids {sorted(unknown)} missing from its .json")
         return ids, table
 
-    def _check_size(self, path: Path, img: np.ndarray) -> None:
-        w, h = self.intrinsics.width, self.intrinsics.height
-        if img.shape[:2] != (h, w):
-            raise DatasetError(f"{path}: size {img.shape[1]}x{img.shape[0]}, intrinsics.json says {w}x{h}")
-
 
 def _read_json(path: Path):
     try:

@@ -36,10 +36,6 @@ class Placement:
     parts: list[Part] = field(repr=False, default_factory=list)
     moved_from: int | None = None
 
-    @property
-    def in_map(self) -> bool:
-        return self.status == "map"
-
     def footprint(self):
         return MultiPoint(np.vstack([p.vertices[:, :2] for p in self.parts])).convex_hull
 
@@ -149,7 +145,7 @@ def place_dynamic_objects(floor: Floor, rng, library: dict, map_objects: list[Pl
     occ = np.zeros((n_views, estimator.h, estimator.w), bool)
     added: list[Placement] = []
     moved: list[int] = []
-    movable_map = [o for o in map_objects]
+    movable_map = list(map_objects)
     rng.shuffle(movable_map)
     nid, n_people, fails = first_id, 0, 0
     while occ.mean() < target and len(added) < max_objects and fails < 200:
