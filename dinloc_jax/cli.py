@@ -1,5 +1,4 @@
-"""`dinloc` command line: generate datasets (and, as the pipeline lands, build maps, localize,
-evaluate, demo). Errors in the user's input end with a one-line message and exit code 2."""
+"""`dinloc` command line: generate datasets, build maps, localize, evaluate, demo. Errors in the user's input end with a one-line message and exit code 2."""
 
 from __future__ import annotations
 
@@ -16,19 +15,48 @@ def _cmd_generate(args) -> int:
     return 0
 
 
+def _cmd_build_map(args) -> int:
+    from dinloc_jax.jax_setup import enable_compilation_cache
+    from dinloc_jax.mapping import MapConfig, build_map
+
+    enable_compilation_cache()
+    m = build_map(args.dataset, args.out, MapConfig(features=args.features, pairs_per_image=args.pairs),
+                  force=args.force)
+    info = m.info
+    print(f"map {args.out}: {info['num_images']} images, {info['num_keypoints']} keypoints, {info['num_pairs']} pairs, "
+          f"{info['num_verified_matches']} verified matches, {info['num_tracks']} tracks "
+          f"({info['tracks_length_ge3']} of length >= 3), mesh {info['mesh_faces']} faces")
+    print("time " + ", ".join(f"{k} {v:.1f} s" for k, v in info["timings"].items()))
+    return 0
+
+
+def _cmd_localize(args) -> int:
+    from dinloc_jax.jax_setup import enable_compilation_cache
+    from dinloc_jax.pipeline import LocalizeConfig, localize
+
+    enable_compilation_cache()
+    cfg = LocalizeConfig(variant=args.variant, retrieval_k=args.k, candidates=args.candidates, seed=args.seed)
+    summary = localize(args.map, args.dataset, args.split, args.out, cfg, limit=args.limit)
+    print(f"{args.out}: {summary['localized']} of {summary['queries']} queries localized")
+    for name, reason in list(summary["failed"].items())[:10]:
+        print(f"  failed {name}: {reason}")
+    print("time " + ", ".join(f"{k} {v:.1f} s" for k, v in summary["stage_seconds"].items()))
+    return 0
+
+
+def _cmd_evaluate(args) -> int:
+    from dinloc_jax.evaluate import evaluate, format_table
+
+    rows = evaluate(args.results, args.gt, args.split, args.out, labels=args.labels)
+    print(format_table(rows))
+    print(f"wrote {args.out}/table.md, metrics.json, curves.png")
+    return 0
+
+
 def _cmd_demo(args) -> int:
-    from render.generate import format_summary, generate
+    from dinloc_jax.demo import run_demo
 
-    out = Path(args.out)
-    data = out / "small"
-    if (data / "summary.json").exists():
-        import json
-
-        print(f"dataset {data} exists; skipping generation")
-        summary = json.loads((data / "summary.json").read_text())
-    else:
-        summary = generate("small", args.seed, data, force=True)
-    print(format_summary(summary))
+    run_demo(Path(args.out), seed=args.seed, preset=args.preset)
     return 0
 
 
@@ -45,9 +73,40 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--force", action="store_true", help="replace an existing non-empty --out")
     g.set_defaults(func=_cmd_generate)
 
-    d = sub.add_parser("demo", help="run the main job on the `small` dataset")
+    b = sub.add_parser("build-map", help="build the offline map of a dataset's db split")
+    b.add_argument("dataset")
+    b.add_argument("--out", required=True, help="map folder")
+    b.add_argument("--features", default="xfeat+mnn",
+                   help="xfeat+mnn | xfeat+lighterglue | aliked+lightglue | sift+mnn")
+    b.add_argument("--pairs", type=int, default=5, help="retrieved database neighbours matched per image")
+    b.add_argument("--force", action="store_true", help="rebuild an existing map")
+    b.set_defaults(func=_cmd_build_map)
+
+    lo = sub.add_parser("localize", help="localize the queries of a split against a map")
+    lo.add_argument("map")
+    lo.add_argument("dataset")
+    lo.add_argument("--split", required=True)
+    lo.add_argument("--variant", default="inloc", help="inloc | d-inloc")
+    lo.add_argument("--out", required=True, help="results file (name qw qx qy qz tx ty tz)")
+    lo.add_argument("--k", type=int, default=10, help="retrieved database images per query")
+    lo.add_argument("--candidates", type=int, default=10, help="poses verified by rendering")
+    lo.add_argument("--seed", type=int, default=0)
+    lo.add_argument("--limit", type=int, default=None, help="only the first N queries")
+    lo.set_defaults(func=_cmd_localize)
+
+    e = sub.add_parser("evaluate", help="accuracy table and curves of result files")
+    e.add_argument("results", nargs="+")
+    e.add_argument("--gt", required=True, help="dataset with the ground-truth poses")
+    e.add_argument("--split", required=True)
+    e.add_argument("--out", required=True, help="output folder")
+    e.add_argument("--labels", nargs="*", default=None)
+    e.set_defaults(func=_cmd_evaluate)
+
+    d = sub.add_parser("demo", help="generate `small`, build its map, localize both query splits with every "
+                                    "variant, print the table and write the plot")
     d.add_argument("--out", default="out")
     d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--preset", default="small", help=argparse.SUPPRESS)
     d.set_defaults(func=_cmd_demo)
     return p
 
@@ -55,11 +114,15 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     from dinloc_jax.dataset import DatasetError
+    from dinloc_jax.evaluate import EvaluateError
+    from dinloc_jax.features import FeatureError
+    from dinloc_jax.mapping import MapError
+    from dinloc_jax.pipeline import LocalizeError
     from render.generate import GenerateError
 
     try:
         return args.func(args)
-    except (GenerateError, DatasetError) as e:
+    except (GenerateError, DatasetError, MapError, LocalizeError, EvaluateError, FeatureError, ValueError) as e:
         print(f"dinloc {args.command}: error: {e}", file=sys.stderr)
         return 2
 

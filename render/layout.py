@@ -143,7 +143,7 @@ def _wall_texture(rng, textures: dict, kind: str, i: int) -> tuple[str, tuple]:
     r = rng.random()
     if r < 0.4:
         name = f"paint_{i}"
-        textures[name] = tx.plain(rng, rng.uniform(0.7, 0.95, 3))
+        textures[name] = tx.plaster(rng, rng.uniform(0.7, 0.95, 3))
         return name, (2.0, 2.0)
     if r < 0.6:
         name = f"wallpaper_{i}"
@@ -162,7 +162,7 @@ def build(preset: dict, rng: np.random.Generator, textures: dict) -> Layout:
     """Builds the static space: geometry, furniture, lights and sweep positions."""
     spaces, doors = plan(preset, rng)
     lay = Layout(spaces, doors)
-    textures.setdefault("paint_corridor", tx.plain(rng, (0.86, 0.85, 0.8)))
+    textures.setdefault("paint_corridor", tx.plaster(rng, (0.86, 0.85, 0.8)))
     textures.setdefault("ceiling", tx.tiles(rng, (0.93, 0.93, 0.92), grout=(0.7, 0.7, 0.7), n=2, size=128))
     textures.setdefault("lamp", np.ones((4, 4, 3), np.float32))
     textures.setdefault("door_leaf", tx.wood(rng, base=(0.55, 0.4, 0.3), planks=1))

@@ -34,6 +34,34 @@ def init_mitsuba(variant: str | None = None) -> str:
     return variant
 
 
+def camera_rays(K, poses, width: int, height: int, offsets):
+    """World rays for every view in `poses` [(R, t)], sub-pixel offset (S, 2) and pixel
+    (view-major, then offset, then row-major pixel), generated inside the Dr.Jit kernel.
+    Returns the rays and |K^-1 (u, v, 1)| per ray. Camera parameters are gathered from
+    arrays, so one compiled kernel serves every pose and batch of the same size class."""
+    import drjit as dr
+    import mitsuba as mi
+
+    offsets = np.asarray(offsets, np.float32).reshape(-1, 2)
+    n_pix, n_off = width * height, len(offsets)
+    idx = dr.arange(mi.UInt32, n_pix * n_off * len(poses))
+    view, rest = idx // (n_pix * n_off), idx % (n_pix * n_off)
+    sample, pix = rest // n_pix, rest % n_pix
+    u = mi.Float(pix % width) + dr.gather(mi.Float, mi.Float(offsets[:, 0]), sample)
+    v = mi.Float(pix // width) + dr.gather(mi.Float, mi.Float(offsets[:, 1]), sample)
+    Kinv = np.linalg.inv(np.asarray(K, float))
+    # Per view: R^T K^-1 (9 values, row-major) and the camera centre C (3 values).
+    M = np.stack([np.asarray(R, float).T @ Kinv for R, _ in poses]).reshape(-1).astype(np.float32)
+    C = np.stack([-np.asarray(R, float).T @ np.asarray(t, float) for R, t in poses]).reshape(-1).astype(np.float32)
+    M, C = mi.Float(M), mi.Float(C)
+    m = [dr.gather(mi.Float, M, view * 9 + k) for k in range(9)]
+    d = [m[3 * i] * u + m[3 * i + 1] * v + m[3 * i + 2] for i in range(3)]
+    # |K^-1 (u, v, 1)| = |R^T K^-1 (u, v, 1)| since R is a rotation.
+    norm = dr.sqrt(d[0] ** 2 + d[1] ** 2 + d[2] ** 2)
+    o = mi.Point3f(*[dr.gather(mi.Float, C, view * 3 + k) for k in range(3)])
+    return mi.Ray3f(o, mi.Vector3f(d[0] / norm, d[1] / norm, d[2] / norm)), norm
+
+
 @dataclass
 class Shape:
     """One mesh for the renderer. vertices (V, 3) m, faces (F, 3), uv (V, 2), texture: linear RGB
@@ -99,31 +127,8 @@ class SceneRenderer:
         self._light_pos = mi.Float(pos.ravel())
         self._light_int = mi.Float(inten.ravel())
 
-    # -- rays -------------------------------------------------------------------------------
     def _rays(self, K, poses, width: int, height: int, offsets):
-        """World rays for every view in `poses` [(R, t)], sub-pixel offset (S, 2) and pixel
-        (view-major, then offset, then row-major pixel), generated inside the Dr.Jit kernel.
-        Returns the rays and |K^-1 (u, v, 1)| per ray. Camera parameters are gathered from
-        arrays, so one compiled kernel serves every pose and batch of the same size class."""
-        mi, dr = self.mi, self.dr
-        offsets = np.asarray(offsets, np.float32).reshape(-1, 2)
-        n_pix, n_off = width * height, len(offsets)
-        idx = dr.arange(mi.UInt32, n_pix * n_off * len(poses))
-        view, rest = idx // (n_pix * n_off), idx % (n_pix * n_off)
-        sample, pix = rest // n_pix, rest % n_pix
-        u = mi.Float(pix % width) + dr.gather(mi.Float, mi.Float(offsets[:, 0]), sample)
-        v = mi.Float(pix // width) + dr.gather(mi.Float, mi.Float(offsets[:, 1]), sample)
-        Kinv = np.linalg.inv(np.asarray(K, float))
-        # Per view: R^T K^-1 (9 values, row-major) and the camera centre C (3 values).
-        M = np.stack([np.asarray(R, float).T @ Kinv for R, _ in poses]).reshape(-1).astype(np.float32)
-        C = np.stack([-np.asarray(R, float).T @ np.asarray(t, float) for R, t in poses]).reshape(-1).astype(np.float32)
-        M, C = mi.Float(M), mi.Float(C)
-        m = [dr.gather(mi.Float, M, view * 9 + k) for k in range(9)]
-        d = [m[3 * i] * u + m[3 * i + 1] * v + m[3 * i + 2] for i in range(3)]
-        # |K^-1 (u, v, 1)| = |R^T K^-1 (u, v, 1)| since R is a rotation.
-        norm = dr.sqrt(d[0] ** 2 + d[1] ** 2 + d[2] ** 2)
-        o = mi.Point3f(*[dr.gather(mi.Float, C, view * 3 + k) for k in range(3)])
-        return mi.Ray3f(o, mi.Vector3f(d[0] / norm, d[1] / norm, d[2] / norm)), norm
+        return camera_rays(K, poses, width, height, offsets)
 
     def _space_index(self, p):
         mi, dr = self.mi, self.dr

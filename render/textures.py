@@ -46,9 +46,19 @@ def _value_noise(rng: np.random.Generator, shape: tuple[int, int], cells: int) -
 
 
 def plain(rng: np.random.Generator, color, size: int = 64, grain: float = 0.02) -> np.ndarray:
-    """Painted wall: a flat colour with faint grain (deliberately textureless and repetitive)."""
+    """A flat colour with faint grain (textureless)."""
     n = _value_noise(rng, (size, size), 8) - 0.5
     return np.clip(np.asarray(color, np.float32) + grain * n[..., None], 0, 1)
+
+
+def plaster(rng: np.random.Generator, color, size: int = 256, grain: float = 0.10) -> np.ndarray:
+    """Painted plaster wall: a flat colour with a sponge-like stucco pattern (blobs of ~3 cm
+    and ~12 cm on a 2 m tile), weak enough to stay a low-texture surface but, like a real
+    wall seen from 1-3 m, not a perfectly blank one."""
+    fine = _value_noise(rng, (size, size), 64) - 0.5
+    coarse = _value_noise(rng, (size, size), 16) - 0.5
+    n = grain * fine + 0.5 * grain * coarse
+    return np.clip(np.asarray(color, np.float32) + n[..., None], 0, 1)
 
 
 def tiles(rng: np.random.Generator, color, grout=(0.35, 0.35, 0.33), n: int = 4, size: int = 256) -> np.ndarray:

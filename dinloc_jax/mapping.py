@@ -1,0 +1,278 @@
+"""The offline map (Algorithm 1, map building): database features and global descriptors,
+database-pair matching over retrieval, epipolar verification by the known poses (paper Eq. 3),
+tracks (connected components of verified matches) with lengths, a 3D point per keypoint and per
+track from the depth maps, and a coloured TSDF mesh. Saved to a folder and reloaded exactly.
+
+Map folder: `map.json` (config, source dataset, intrinsics, counts), `map.npz` (arrays),
+`mesh.npz` (vertices, faces, colours), `mesh.ply` (for viewers), `cache/` (HDF5 features).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+FORMAT_VERSION = 1
+
+
+class MapError(ValueError):
+    """A map folder is missing, incomplete or does not fit the dataset; the message names it."""
+
+
+@dataclass(frozen=True)
+class MapConfig:
+    features: str = "xfeat+mnn"
+    max_keypoints: int = 2048
+    pairs_per_image: int = 5            # retrieval top-k among database images for pair matching
+    epipolar_threshold_px: float = 4.0  # Sampson distance for verified database matches
+    voxel_size: float = 0.05            # m, TSDF
+    tsdf_stride: int = 2                # integrate every `tsdf_stride`-th pixel of each image
+    retrieval_width: int = 320          # px, global descriptor input width
+
+
+@dataclass
+class Map:
+    """Arrays of the map; P database keypoints in total, T tracks.
+    db_names (N,), R (N, 3, 3), t (N, 3), global_desc (N, D); kp_offsets (N + 1,) into
+    keypoints (P, 2) px, kp_xyz (P, 3) world m (NaN without depth), kp_track (P,) int32 (-1 =
+    none), kp_track_length (P,) int32 (images that see the track; 1 without a track);
+    track_xyz (T, 3); mesh_vertices (V, 3), mesh_faces (F, 3), mesh_colors (V, 3) uint8."""
+    root: Path
+    info: dict
+    arrays: dict[str, np.ndarray] = field(default_factory=dict)
+
+    def __getattr__(self, name):
+        arrays = self.__dict__.get("arrays", {})
+        if name in arrays:
+            return arrays[name]
+        raise AttributeError(name)
+
+    @property
+    def config(self) -> MapConfig:
+        return MapConfig(**self.info["config"])
+
+    def image_slice(self, i: int) -> slice:
+        return slice(int(self.kp_offsets[i]), int(self.kp_offsets[i + 1]))
+
+
+def cache_dir(map_root: Path, dataset_root: Path) -> Path:
+    """Feature caches of one dataset, inside the map folder."""
+    resolved = str(Path(dataset_root).resolve())
+    return Path(map_root) / "cache" / f"{Path(resolved).name}-{hashlib.sha1(resolved.encode()).hexdigest()[:8]}"
+
+
+def _union_tracks(num_points: int, image_of: np.ndarray, edges: np.ndarray):
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    if len(edges) == 0:
+        return np.full(num_points, -1, np.int32), np.ones(num_points, np.int32), 0
+    graph = coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(num_points, num_points))
+    _, labels = connected_components(graph, directed=False)
+    sizes = np.bincount(labels)
+    in_track = sizes[labels] > 1
+    # Renumber components with more than one keypoint 0..T-1 in order of first appearance.
+    uniq, first = np.unique(labels[in_track], return_index=True)
+    order = np.argsort(first, kind="stable")
+    remap = np.full(labels.max() + 1, -1, np.int64)
+    remap[uniq[order]] = np.arange(len(uniq))
+    track = np.where(in_track, remap[labels], -1).astype(np.int32)
+    # Track length: distinct images per track.
+    pairs = np.unique(np.stack([track[in_track], image_of[in_track]], 1), axis=0)
+    per_track = np.bincount(pairs[:, 0], minlength=len(uniq))
+    length = np.where(track >= 0, per_track[np.maximum(track, 0)], 1).astype(np.int32)
+    return track, length, len(uniq)
+
+
+def _verify_pairs(K, R, t, pairs, matches, keypoints_of, threshold_px, pad=None):
+    """Epipolar verification (paper Eq. 3) of every pair's matches, batched in JAX."""
+    import jax
+    import jax.numpy as jnp
+
+    from dinloc_jax.epipolar import verify_matches
+
+    pad = pad or max([len(m) for m in matches] + [1])
+    pad = int(2 ** np.ceil(np.log2(max(pad, 16))))
+    Kj = jnp.asarray(K, jnp.float32)
+    fn = jax.jit(jax.vmap(lambda R1, t1, R2, t2, a, b, v: verify_matches(Kj, R1, t1, Kj, R2, t2, a, b, v,
+                                                                         threshold_px)))
+    out = []
+    chunk = 64
+    for s in range(0, len(pairs), chunk):
+        ps, ms = pairs[s:s + chunk], matches[s:s + chunk]
+        n = len(ps)
+        a = np.zeros((chunk, pad, 2), np.float32)
+        b = np.zeros((chunk, pad, 2), np.float32)
+        v = np.zeros((chunk, pad), bool)
+        for k, ((i, j), m) in enumerate(zip(ps, ms)):
+            a[k, :len(m)] = keypoints_of(i)[m[:, 0]]
+            b[k, :len(m)] = keypoints_of(j)[m[:, 1]]
+            v[k, :len(m)] = True
+        ii = np.array([p[0] for p in ps] + [0] * (chunk - n))
+        jj = np.array([p[1] for p in ps] + [0] * (chunk - n))
+        ok = np.asarray(fn(jnp.asarray(R[ii], jnp.float32), jnp.asarray(t[ii], jnp.float32),
+                           jnp.asarray(R[jj], jnp.float32), jnp.asarray(t[jj], jnp.float32), a, b, v))
+        out.extend(ok[k, :len(m)] for k, m in enumerate(ms))
+    return out
+
+
+def _keypoint_xyz(kp: np.ndarray, depth: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """World points (N, 3) of keypoints from the nearest depth pixel; NaN without depth."""
+    h, w = depth.shape
+    px = np.clip(np.rint(kp).astype(int), 0, [w - 1, h - 1])
+    z = depth[px[:, 1], px[:, 0]].astype(np.float64)
+    x_cam = np.stack([(kp[:, 0] - K[0, 2]) / K[0, 0] * z, (kp[:, 1] - K[1, 2]) / K[1, 1] * z, z], 1)
+    X = (x_cam - t) @ R            # R^T (x_cam - t)
+    X[z <= 0] = np.nan
+    return X.astype(np.float32)
+
+
+def build_map(dataset_root: str | Path, out: str | Path, config: MapConfig = MapConfig(), *,
+              progress: bool = True, force: bool = False) -> Map:
+    """Builds the map of `dataset_root`'s `db` split into the folder `out` (written atomically:
+    a temp folder renamed at the end). Returns the loaded map."""
+    from tqdm import tqdm
+
+    from dinloc_jax.dataset import load
+    from dinloc_jax.features import Extractor, FeatureCache, extract_split
+    from dinloc_jax.retrieval import GlobalDescriptor, describe_split, top_k
+    from dinloc_jax.tsdf import empty_volume, extract_mesh, integrate
+
+    out = Path(out)
+    if out.exists() and any(out.iterdir()) and not force:
+        if (out / "map.json").exists():
+            raise MapError(f"{out} already holds a map; pass force=True (--force) to rebuild it")
+        raise MapError(f"{out} exists and is not empty")
+    ds = load(dataset_root, splits=("db",))
+    db = ds["db"]
+    K = ds.intrinsics.K
+    W, H = ds.intrinsics.width, ds.intrinsics.height
+    timings = {}
+    tmp = out.parent / f".{out.name}.tmp-{os.getpid()}"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    # Caches are kept in the final folder's cache/ when rebuilding (a second run skips extraction).
+    cdir = cache_dir(tmp, ds.root)
+    old_cache = cache_dir(out, ds.root)
+    if old_cache.exists():
+        shutil.copytree(old_cache, cdir)
+    try:
+        t0 = time.perf_counter()
+        extractor = Extractor(config.features, config.max_keypoints)
+        feats = extract_split(extractor, ds, "db", db.names, FeatureCache(cdir, config.features), progress)
+        timings["features"] = time.perf_counter() - t0
+
+        t0 = time.perf_counter()
+        gdesc = describe_split(GlobalDescriptor(config.retrieval_width), ds, "db", db.names,
+                               cdir / "global-efficientnet_lite0.h5", progress)
+        timings["retrieval"] = time.perf_counter() - t0
+
+        t0 = time.perf_counter()
+        near = top_k(gdesc, gdesc, config.pairs_per_image, exclude_self=True)
+        pairs = sorted({(min(i, j), max(i, j)) for i in range(len(db)) for j in near[i]})
+        matches = [extractor.match(feats[db.names[i]], feats[db.names[j]], (W, H))
+                   for i, j in tqdm(pairs, desc="match db pairs", unit="pair", disable=not progress)]
+        timings["pair_matching"] = time.perf_counter() - t0
+
+        t0 = time.perf_counter()
+        counts = np.array([len(feats[n]) for n in db.names])
+        offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+        keypoints = np.concatenate([feats[n].keypoints for n in db.names]).astype(np.float32)
+        verified = _verify_pairs(K, db.R, db.t, pairs, matches,
+                                 lambda i: feats[db.names[i]].keypoints, config.epipolar_threshold_px,
+                                 pad=config.max_keypoints)
+        edges = [np.stack([offsets[i] + m[ok, 0], offsets[j] + m[ok, 1]], 1)
+                 for (i, j), m, ok in zip(pairs, matches, verified)]
+        edges = np.concatenate(edges) if edges else np.zeros((0, 2), np.int64)
+        image_of = np.repeat(np.arange(len(db)), counts)
+        track, length, num_tracks = _union_tracks(len(keypoints), image_of, edges)
+        timings["verification_tracks"] = time.perf_counter() - t0
+
+        t0 = time.perf_counter()
+        s = config.tsdf_stride
+        K_s = np.diag([1.0 / s, 1.0 / s, 1.0]) @ K
+        kp_xyz = np.zeros((len(keypoints), 3), np.float32)
+        depths, rgbs = [], []
+        lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
+        for i, name in enumerate(tqdm(db.names, desc="read depth", unit="img", disable=not progress)):
+            depth = ds.read_depth("db", name)
+            if depth.shape != (H, W):
+                raise MapError(f"{db.root / 'depth' / (name + '.png')}: size {depth.shape[::-1]}, expected {(W, H)}")
+            kp_xyz[offsets[i]:offsets[i + 1]] = _keypoint_xyz(feats[name].keypoints, depth, K, db.R[i], db.t[i])
+            d, c = depth[::s, ::s], ds.read_rgb("db", name)[::s, ::s]
+            depths.append(d)
+            rgbs.append(c)
+            v, u = np.nonzero(d > 0)
+            if len(u):
+                z = d[v, u]
+                xc = np.stack([(u - K_s[0, 2]) / K_s[0, 0] * z, (v - K_s[1, 2]) / K_s[1, 1] * z, z], 1)
+                X = (xc - db.t[i]) @ db.R[i]
+                lo, hi = np.minimum(lo, X.min(0)), np.maximum(hi, X.max(0))
+        track_xyz = np.zeros((num_tracks, 3), np.float32)
+        if num_tracks:
+            members = np.nonzero(track >= 0)[0]
+            order = members[np.argsort(track[members], kind="stable")]
+            splits = np.cumsum(np.bincount(track[members], minlength=num_tracks))[:-1]
+            for k, idx in enumerate(np.split(order, splits)):
+                track_xyz[k] = np.nanmedian(kp_xyz[idx], axis=0) if np.isfinite(kp_xyz[idx, 0]).any() else np.nan
+        margin = 2 * config.voxel_size
+        volume = empty_volume(lo - margin, hi + margin, config.voxel_size)
+        for b in tqdm(range(0, len(db), 36), desc="TSDF fusion", unit="batch", disable=not progress):
+            sl = slice(b, b + 36)
+            volume = integrate(volume, K_s, db.R[sl], db.t[sl], np.stack(depths[sl]), np.stack(rgbs[sl]))
+        vertices, faces, colors = extract_mesh(volume)
+        timings["tsdf_mesh"] = time.perf_counter() - t0
+
+        arrays = dict(db_names=np.array(db.names), R=db.R.astype(np.float64), t=db.t.astype(np.float64),
+                      global_desc=gdesc, kp_offsets=offsets, keypoints=keypoints, kp_xyz=kp_xyz,
+                      kp_track=track, kp_track_length=length, track_xyz=track_xyz)
+        info = dict(format=FORMAT_VERSION, dataset=str(ds.root.resolve()), config=asdict(config),
+                    intrinsics=asdict(ds.intrinsics), num_images=len(db), num_keypoints=int(len(keypoints)),
+                    num_pairs=len(pairs), num_verified_matches=int(len(edges)), num_tracks=int(num_tracks),
+                    tracks_length_ge3=int(len(np.unique(track[(track >= 0) & (length >= 3)]))),
+                    mesh_faces=int(len(faces)), volume_dims=list(volume.weight.shape), timings=timings)
+        np.savez(tmp / "map.npz", **arrays)
+        np.savez(tmp / "mesh.npz", vertices=vertices, faces=faces, colors=colors)
+        if len(faces):
+            import trimesh
+
+            trimesh.Trimesh(vertices, faces, vertex_colors=colors, process=False).export(tmp / "mesh.ply")
+        (tmp / "map.json").write_text(json.dumps(info, indent=1))
+        if out.exists():
+            shutil.rmtree(out)
+        tmp.rename(out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return load_map(out)
+
+
+def load_map(root: str | Path) -> Map:
+    """Reads a map folder written by `build_map`."""
+    root = Path(root)
+    meta = root / "map.json"
+    if not meta.exists():
+        raise MapError(f"{root}: not a map folder (no map.json); build one with `dinloc build-map`")
+    try:
+        info = json.loads(meta.read_text())
+    except json.JSONDecodeError as e:
+        raise MapError(f"{meta}: not valid JSON ({e})") from None
+    if info.get("format") != FORMAT_VERSION:
+        raise MapError(f"{meta}: map format {info.get('format')} (this version reads {FORMAT_VERSION}); rebuild it")
+    arrays = {}
+    for name in ("map.npz", "mesh.npz"):
+        try:
+            with np.load(root / name) as f:
+                prefix = "mesh_" if name == "mesh.npz" else ""
+                arrays.update({prefix + k: f[k] for k in f.files})
+        except (OSError, ValueError) as e:
+            raise MapError(f"{root / name}: cannot be read ({e})") from None
+    return Map(root, info, arrays)

@@ -1,0 +1,50 @@
+"""Segmenters: instance ids and class names per image, and the class -> category tables.
+
+A segmenter is any callable `(dataset, split, name, rgb) -> (instances (H, W) int32, {id: class})`
+with a `name`; 0 is the background. `OracleSegmenter` reads the dataset's instance masks; a
+learned segmenter for real photographs plugs in with the same signature.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol
+
+import numpy as np
+
+from dinloc_jax.masks import DYNAMIC, STATIC, UNKNOWN
+
+CATEGORY_IDS = {"static": STATIC, "dynamic": DYNAMIC, "unknown": UNKNOWN}
+# The paper's table for COCO classes: person dynamic; background, tv, refrigerator static; the rest unknown.
+COCO_CATEGORIES = {"person": "dynamic", "background": "static", "tv": "static", "refrigerator": "static"}
+
+
+class Segmenter(Protocol):
+    name: str
+
+    def __call__(self, dataset, split: str, name: str, rgb: np.ndarray) -> tuple[np.ndarray, dict[int, str]]: ...
+
+
+class OracleSegmenter:
+    """The dataset's own instance masks (ground truth of the generator)."""
+    name = "oracle"
+
+    def __call__(self, dataset, split, name, rgb):
+        return dataset.read_instances(split, name)
+
+
+def compact_categories(instances: np.ndarray, table: dict[int, str], class_to_category: dict[str, str],
+                       num_instances: int, default: str = "unknown") -> tuple[np.ndarray, np.ndarray]:
+    """Relabels instance ids to 0..m-1 (0 = background) and returns (instances (H, W) int32,
+    category (num_instances,) int32). Classes missing from the table get `default`; ids
+    beyond `num_instances` - 1 (more instances than the kernels' static size) become background."""
+    ids = np.unique(instances)
+    ids = ids[ids != 0]
+    lut = np.zeros(int(instances.max(initial=0)) + 1, np.int32)
+    lut[ids] = np.arange(1, len(ids) + 1)
+    compact = lut[instances]
+    compact[compact >= num_instances] = 0
+    category = np.full(num_instances, STATIC, np.int32)
+    for new, old in enumerate(ids, 1):
+        if new < num_instances:
+            category[new] = CATEGORY_IDS[class_to_category.get(table.get(int(old), ""), default)]
+    return compact, category

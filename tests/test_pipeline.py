@@ -1,0 +1,119 @@
+"""The pipeline end to end on `tiny`: map building and exact reload, localization accuracy on
+static queries, reproducibility, resume, bad input per query, evaluation and `dinloc demo`."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dinloc_jax.evaluate import evaluate, read_results
+from dinloc_jax.mapping import MapError, build_map, load_map
+from dinloc_jax.pipeline import LocalizeConfig, localize
+
+
+@pytest.fixture(scope="session")
+def tiny_map(tiny_dataset, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("map") / "tiny_map"
+    build_map(tiny_dataset, out, progress=False)
+    return out
+
+
+def test_map_has_tracks_mesh_and_reloads_exactly(tiny_map, tiny_dataset):
+    m = load_map(tiny_map)
+    assert m.info["num_tracks"] > 100 and m.info["tracks_length_ge3"] > 10
+    assert m.info["mesh_faces"] > 10_000
+    # Track points agree with the keypoints' own depth points.
+    has = (m.kp_track >= 0) & np.isfinite(m.kp_xyz[:, 0])
+    err = np.linalg.norm(m.kp_xyz[has] - m.track_xyz[m.kp_track[has]], axis=1)
+    assert np.median(err) < 0.05
+    again = load_map(tiny_map)
+    for k, v in m.arrays.items():
+        assert v.dtype == again.arrays[k].dtype and np.array_equal(v, again.arrays[k]), k
+    with np.load(tiny_map / "map.npz") as f:
+        assert np.array_equal(f["keypoints"], m.keypoints)
+    with pytest.raises(MapError, match="already holds a map"):
+        build_map(tiny_dataset, tiny_map, progress=False)
+    with pytest.raises(MapError, match="not a map folder"):
+        load_map(tiny_map.parent / "nothing")
+
+
+def test_localizes_most_static_queries_reproducibly(tiny_map, tiny_dataset, tmp_path):
+    a = tmp_path / "a.txt"
+    s = localize(tiny_map, tiny_dataset, "query_static", a, LocalizeConfig(variant="inloc"), progress=False)
+    assert s["localized"] == s["queries"]
+    rows = evaluate([a], tiny_dataset, "query_static", tmp_path / "eval", labels=["inloc"])
+    assert rows["inloc"]["0.25m_10deg"] > 50, rows
+    assert (tmp_path / "eval" / "curves.png").stat().st_size > 1000
+    b = tmp_path / "b.txt"
+    localize(tiny_map, tiny_dataset, "query_static", b, LocalizeConfig(variant="inloc"), progress=False)
+    assert a.read_text() == b.read_text()
+    # Resume: drop the last records and the results; a re-run finishes them and gives the same file.
+    log = Path(str(b) + ".jsonl")
+    lines = log.read_text().splitlines()
+    log.write_text("\n".join(lines[: len(lines) // 2]) + "\n" + lines[len(lines) // 2][:20])
+    b.unlink()
+    localize(tiny_map, tiny_dataset, "query_static", b, LocalizeConfig(variant="inloc"), progress=False)
+    assert a.read_text() == b.read_text()
+
+
+def _copy_dataset(src: Path, dst: Path) -> Path:
+    shutil.copytree(src, dst, ignore=shutil.ignore_patterns("scene"))
+    return dst
+
+
+def test_bad_queries_fail_one_by_one(tiny_map, tiny_dataset, tmp_path):
+    import cv2
+
+    ds = _copy_dataset(tiny_dataset, tmp_path / "bad")
+    names = (ds / "query_dynamic" / "poses.txt").read_text().split("\n")
+    names = [line.split()[0] for line in names if line.strip()]
+    (ds / "query_dynamic" / "rgb" / f"{names[0]}.png").unlink()                       # missing image
+    intr = json.loads((ds / "intrinsics.json").read_text())
+    w, h = intr["width"], intr["height"]
+    cv2.imwrite(str(ds / "query_dynamic" / "rgb" / f"{names[1]}.png"), np.full((h // 2, w // 2, 3), 128,
+                                                                             np.uint8))  # wrong size
+    cv2.imwrite(str(ds / "query_dynamic" / "rgb" / f"{names[2]}.png"), np.full((h, w, 3), 128, np.uint8))  # blank
+    inst = cv2.imread(str(ds / "query_dynamic" / "instances" / f"{names[3]}.png"), cv2.IMREAD_UNCHANGED)
+    inst[:] = 9999                                                                     # all one person
+    cv2.imwrite(str(ds / "query_dynamic" / "instances" / f"{names[3]}.png"), inst)
+    table = json.loads((ds / "query_dynamic" / "instances" / f"{names[3]}.json").read_text())
+    table["9999"] = "person"
+    (ds / "query_dynamic" / "instances" / f"{names[3]}.json").write_text(json.dumps(table))
+    out = tmp_path / "r.txt"
+    s = localize(tiny_map, ds, "query_dynamic", out, LocalizeConfig(variant="d-inloc"), progress=False, limit=6)
+    failed = s["failed"]
+    assert "missing image" in failed[names[0]]
+    assert "size" in failed[names[1]]
+    assert "keypoints" in failed[names[2]] or "consensus" in failed[names[2]]
+    assert "dynamic" in failed[names[3]]
+    assert s["localized"] == 2 and set(read_results(out)) == set(names[4:6])
+    rows = evaluate([out], ds, "query_dynamic", tmp_path / "ev", labels=["x"])
+    assert rows["x"]["localized"] == 2 and rows["x"]["queries"] == len(names)
+
+
+def test_corrupt_feature_cache_is_rebuilt(tiny_map, tiny_dataset, tmp_path):
+    m = tmp_path / "map"
+    shutil.copytree(tiny_map, m)
+    for f in (m / "cache").rglob("features-*.h5"):
+        f.write_bytes(b"not hdf5")
+    out = tmp_path / "r.txt"
+    with pytest.warns(UserWarning, match="corrupt"):
+        s = localize(m, tiny_dataset, "query_static", out, LocalizeConfig(), progress=False, limit=2)
+    assert s["localized"] == 2
+
+
+def test_dinloc_demo_on_tiny(tiny_dataset, tmp_path):
+    from dinloc_jax.cli import main
+
+    shutil.copytree(tiny_dataset, tmp_path / "tiny")
+    assert main(["demo", "--out", str(tmp_path), "--preset", "tiny"]) == 0
+    report = (tmp_path / "report.md").read_text()
+    assert "query_dynamic" in report and "d-inloc" in report
+    for split in ("query_static", "query_dynamic"):
+        assert (tmp_path / "eval" / split / "curves.png").exists()
+    assert main(["localize", str(tmp_path / "nope"), str(tiny_dataset), "--split", "query_static",
+                 "--out", str(tmp_path / "x.txt")]) == 2
