@@ -6,7 +6,7 @@ OUT    ?= out
 
 .PHONY: demo test bench setup clean
 
-$(STAMP): requirements.txt pyproject.toml tools/setup_env.sh
+$(STAMP): requirements.txt requirements-nodeps.txt pyproject.toml tools/setup_env.sh
 	VENV=$(VENV) bash tools/setup_env.sh
 
 setup: $(STAMP)

@@ -24,6 +24,7 @@ if [ ! -x "$VENV/bin/python" ]; then
 fi
 "$VENV/bin/python" -m pip install -q --upgrade pip
 "$VENV/bin/python" -m pip install -q -r requirements.txt
+"$VENV/bin/python" -m pip install -q --no-deps -r requirements-nodeps.txt
 "$VENV/bin/python" -m pip install -q --no-deps --no-build-isolation -e .
 touch "$VENV/.installed"
 echo "[setup] environment ready in $VENV"
