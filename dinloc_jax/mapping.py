@@ -154,6 +154,7 @@ def build_map(dataset_root: str | Path, out: str | Path, config: MapConfig = Map
     db = ds["db"]
     K = ds.intrinsics.K
     W, H = ds.intrinsics.width, ds.intrinsics.height
+    _check_image_sizes(db.root, db.names, (W, H))
     timings = {}
     tmp = out.parent / f".{out.name}.tmp-{os.getpid()}"
     if tmp.exists():
@@ -253,6 +254,23 @@ def build_map(dataset_root: str | Path, out: str | Path, config: MapConfig = Map
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return load_map(out)
+
+
+def _check_image_sizes(split_root: Path, names: list[str], size: tuple[int, int]) -> None:
+    """Fails fast (before any extraction) on an RGB or depth image whose (width, height) is not `size`;
+    reads only the PNG headers."""
+    from PIL import Image
+
+    for sub in ("rgb", "depth"):
+        for name in names:
+            path = split_root / sub / f"{name}.png"
+            try:
+                with Image.open(path) as im:
+                    found = im.size
+            except OSError as e:
+                raise MapError(f"{path}: cannot be read ({e})") from None
+            if found != size:
+                raise MapError(f"{path}: size {found}, expected {size} from intrinsics.json")
 
 
 def load_map(root: str | Path) -> Map:

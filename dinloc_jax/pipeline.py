@@ -201,6 +201,7 @@ class Localizer:
             num_matches.append(int(len(keep)))
             uv_all[r, :len(keep)], X_all[r, :len(keep)], valid_all[r, :len(keep)] = uv_q[keep], xyz[keep], True
         rec["matches"] = num_matches
+        self.last_correspondences = (uv_all, X_all, valid_all)   # for benchmarks and debugging
         t0 = tick("matching", t0)
 
         keys = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(cfg.seed), index), len(retrieved))

@@ -117,3 +117,14 @@ def test_dinloc_demo_on_tiny(tiny_dataset, tmp_path):
         assert (tmp_path / "eval" / split / "curves.png").exists()
     assert main(["localize", str(tmp_path / "nope"), str(tiny_dataset), "--split", "query_static",
                  "--out", str(tmp_path / "x.txt")]) == 2
+
+
+def test_wrong_size_depth_is_a_clear_error_before_any_work(tiny_dataset, tmp_path):
+    import cv2
+
+    ds = _copy_dataset(tiny_dataset, tmp_path / "bad")
+    depth = sorted((ds / "db" / "depth").glob("*.png"))[3]
+    cv2.imwrite(str(depth), np.zeros((10, 20), np.uint16))
+    with pytest.raises(MapError, match=rf"{depth.name}: size \(20, 10\)"):
+        build_map(ds, tmp_path / "map", progress=False)
+    assert not (tmp_path / "map").exists()

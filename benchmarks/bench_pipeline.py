@@ -1,0 +1,103 @@
+"""Time per query by stage of Algorithm 1, and each stage's share, after compilation (the first
+query of the run is a warm-up and is not counted). The PnP stage is compared in the same run
+with OpenCV's P3P-RANSAC on the same 2D-3D correspondences, one call per retrieved image (as a
+NumPy/OpenCV pipeline such as hloc or InLoc would run it).
+
+    python benchmarks/bench_pipeline.py [--map out/small_map --data out/small] [--split query_dynamic]
+                                        [--variant d-inloc] [--queries 12]
+
+Without a map at --map (run `make demo` first for the `small` numbers), it generates `tiny`
+and builds its map in a temporary folder (~2 minutes).
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+from rich.console import Console
+from rich.table import Table
+from tqdm import tqdm
+
+from dinloc_jax.dataset import load
+from dinloc_jax.jax_setup import enable_compilation_cache
+from dinloc_jax.mapping import MapError, build_map, load_map
+from dinloc_jax.pipeline import LocalizeConfig, Localizer
+
+enable_compilation_cache()
+STAGES = ("segmentation", "features", "retrieval", "matching", "pnp", "render", "verification")
+
+
+def opencv_pnp(uv_all, X_all, valid_all, K, threshold_px: float) -> float:
+    """Seconds for cv2.solvePnPRansac (P3P, 1000 iterations) on every retrieved image's problem."""
+    t0 = time.perf_counter()
+    for uv, X, v in zip(uv_all, X_all, valid_all):
+        if v.sum() >= 4:
+            cv2.solvePnPRansac(X[v].astype(np.float64), uv[v].astype(np.float64), K, None,
+                               iterationsCount=1000, reprojectionError=threshold_px, flags=cv2.SOLVEPNP_P3P)
+    return time.perf_counter() - t0
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--map", type=Path, default=Path("out/small_map"))
+    ap.add_argument("--data", type=Path, default=Path("out/small"))
+    ap.add_argument("--split", default="query_dynamic")
+    ap.add_argument("--variant", default="d-inloc")
+    ap.add_argument("--queries", type=int, default=12)
+    args = ap.parse_args()
+    try:
+        map_ = load_map(args.map)
+        data = args.data
+    except MapError:
+        from render.generate import generate
+
+        tmp = Path(tempfile.mkdtemp(prefix="bench_pipeline_"))
+        print(f"no map at {args.map}; generating tiny and building its map in {tmp}")
+        data = tmp / "tiny"
+        generate("tiny", 0, data, progress=True)
+        map_ = build_map(data, tmp / "tiny_map")
+    ds = load(data, splits=(args.split,), check_files=False)
+    cfg = LocalizeConfig(variant=args.variant)
+    loc = Localizer(map_, ds, cfg, progress=False)
+    names = ds[args.split].names[: args.queries + 1]
+    loc.localize_query(args.split, names[0], 0)                     # warm-up: compilation
+    per_stage = {s: [] for s in STAGES}
+    totals, cv_pnp = [], []
+    for k, name in enumerate(tqdm(names[1:], desc="queries", unit="query"), start=1):
+        t0 = time.perf_counter()
+        rec = loc.localize_query(args.split, name, k)
+        totals.append(time.perf_counter() - t0)
+        for s in STAGES:
+            per_stage[s].append(rec["timings"].get(s, 0.0))
+        if "pnp" in rec["timings"]:
+            cv_pnp.append((rec["timings"]["pnp"], opencv_pnp(*loc.last_correspondences, loc.K, cfg.pnp_threshold_px)))
+
+    total_mean = float(np.mean(totals))
+    table = Table(title=f"{args.variant} on {data.name}/{args.split}: {len(totals)} queries, "
+                        f"k={cfg.retrieval_k} retrieved, l={cfg.candidates} candidates")
+    for col in ("stage", "median s/query", "mean s/query", "share of mean"):
+        table.add_column(col, justify="right")
+    for s in STAGES:
+        v = np.asarray(per_stage[s])
+        table.add_row(s, f"{np.median(v):.3f}", f"{v.mean():.3f}", f"{100 * v.mean() / total_mean:.1f}%")
+    table.add_row("total", f"{np.median(totals):.3f}", f"{total_mean:.3f}", "100%")
+    console = Console()
+    console.print(table)
+    if cv_pnp:
+        ours, cv = np.median(np.asarray(cv_pnp), axis=0)
+        peer = Table(title=f"PnP stage per query ({cfg.retrieval_k} problems of up to {cfg.max_correspondences} "
+                           "correspondences), same correspondences")
+        for col in ("method", "median s/query", "ratio vs ours"):
+            peer.add_column(col, justify="right")
+        peer.add_row(f"dinloc_jax ransac_pnp, one vmap call ({cfg.pnp_hypotheses} hypotheses)", f"{ours:.3f}", "1.00")
+        peer.add_row("OpenCV solvePnPRansac P3P, 1000 iterations, loop", f"{cv:.3f}", f"{cv / ours:.2f}")
+        console.print(peer)
+
+
+if __name__ == "__main__":
+    main()
