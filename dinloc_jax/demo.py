@@ -8,7 +8,7 @@ import json
 import time
 from pathlib import Path
 
-DEMO_VARIANTS = ("inloc", "d-inloc")
+DEMO_VARIANTS = ("inloc", "d-inloc-alg1", "d-inloc")
 DEMO_SPLITS = ("query_static", "query_dynamic")
 
 

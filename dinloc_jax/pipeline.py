@@ -31,12 +31,18 @@ class Variant:
     name: str
     masks_in_matching: bool
     masks_in_verification: bool
+    masks_in_retrieval: bool = False
     scorer: str = "dsift"
 
 
 VARIANTS = {
     "inloc": Variant("inloc", masks_in_matching=False, masks_in_verification=False),
-    "d-inloc": Variant("d-inloc", masks_in_matching=True, masks_in_verification=True),
+    # D-InLoc as this library runs it: the paper's masks in matching and verification, and also in
+    # retrieval (dynamic pixels left out of the global descriptor), where the generated data shows
+    # the largest loss (people in front of the camera push the right database images out of the top k).
+    "d-inloc": Variant("d-inloc", masks_in_matching=True, masks_in_verification=True, masks_in_retrieval=True),
+    # Exactly the paper's Algorithm 1 (retrieval without masks), for the ablation.
+    "d-inloc-alg1": Variant("d-inloc-alg1", masks_in_matching=True, masks_in_verification=True),
     # "inloc++" and "d-inloc++" (learned scorer) come with the scorer issue: same switches, scorer="learned".
 }
 
@@ -143,7 +149,7 @@ class Localizer:
         if rgb.shape[:2] != (self.H, self.W):
             rec["reason"] = f"query image size {rgb.shape[1::-1]} differs from intrinsics {(self.W, self.H)}"
             return rec
-        use_masks = var.masks_in_matching or var.masks_in_verification
+        use_masks = var.masks_in_matching or var.masks_in_verification or var.masks_in_retrieval
         if use_masks:
             try:
                 q_inst, q_cat = self._masks(self.ds, split, name, rgb, self.ds.classes)
@@ -168,16 +174,13 @@ class Localizer:
             rec["reason"] = "fewer than 4 query keypoints" + (" off dynamic masks" if var.masks_in_matching else "")
             return rec
 
-        g = self.describer(rgb)
+        g = self.describer(rgb, (q_cat[q_inst] != DYNAMIC) if var.masks_in_retrieval else None)
         retrieved = top_k(g[None], self.map.global_desc, cfg.retrieval_k)[0]
         rec["retrieved"] = [self.db_names[i] for i in retrieved]
         t0 = tick("retrieval", t0)
 
         N = cfg.max_correspondences
-        uv_all = np.zeros((len(retrieved), N, 2), np.float32)
-        X_all = np.zeros((len(retrieved), N, 3), np.float32)
-        valid_all = np.zeros((len(retrieved), N), bool)
-        num_matches = []
+        per_image = []
         for r, i in enumerate(retrieved):
             dbf = self._db_features_of(int(i))
             m = self.extractor.match(feat, dbf, (self.W, self.H))
@@ -198,8 +201,15 @@ class Localizer:
                     db_inst, db_cat = np.zeros((self.H, self.W), np.int32), np.zeros(self.num_instances, np.int32)
                 ok &= ker.filter_pair(q_inst, q_cat, db_inst, db_cat, uv_q, uv_db, length, N)
             keep = np.nonzero(ok)[0][:N]
-            num_matches.append(int(len(keep)))
-            uv_all[r, :len(keep)], X_all[r, :len(keep)], valid_all[r, :len(keep)] = uv_q[keep], xyz[keep], True
+            per_image.append((uv_q[keep], xyz[keep]))
+        num_matches = [len(uv) for uv, _ in per_image]
+        # Pad to a power-of-two bucket (>= 256) so a run compiles the PnP kernel a few times only.
+        n_pad = min(N, max(256, 1 << (max(num_matches) - 1).bit_length()))
+        uv_all = np.zeros((len(retrieved), n_pad, 2), np.float32)
+        X_all = np.zeros((len(retrieved), n_pad, 3), np.float32)
+        valid_all = np.zeros((len(retrieved), n_pad), bool)
+        for r, (uv, xyz) in enumerate(per_image):
+            uv_all[r, :len(uv)], X_all[r, :len(uv)], valid_all[r, :len(uv)] = uv, xyz, True
         rec["matches"] = num_matches
         self.last_correspondences = (uv_all, X_all, valid_all)   # for benchmarks and debugging
         t0 = tick("matching", t0)
@@ -238,7 +248,8 @@ class Localizer:
                                       jnp.asarray(greys), jnp.asarray(valids)))[:len(order)]
         t0 = tick("verification", t0)
         rec["candidates"] = [{"db": self.db_names[int(retrieved[j])], "inliers": int(inl[j]),
-                              "error": float(e) if np.isfinite(e) else None} for j, e in zip(order, errors)]
+                              "error": float(e) if np.isfinite(e) else None,
+                              "R": R[j].tolist(), "t": t[j].tolist()} for j, e in zip(order, errors)]
         best = order[int(np.argmin(errors))] if np.isfinite(errors).any() else order[0]
         rec["R"], rec["t"] = R[best].tolist(), t[best].tolist()
         rec["num_inliers"] = int(inl[best])
@@ -321,7 +332,7 @@ def localize(map_root: str | Path, dataset_root: str | Path, split: str, out: st
     names = ds[split].names[:limit] if limit else ds[split].names
     log = out.with_name(out.name + ".jsonl")
     cfg_path = out.with_name(out.name + ".config.json")
-    meta = {"config": asdict(config), "map": str(Path(map_root).resolve()), "dataset": str(ds.root.resolve()),
+    meta = {"config": asdict(config), "variant": asdict(VARIANTS[config.variant]), "map": str(Path(map_root).resolve()), "dataset": str(ds.root.resolve()),
             "split": split}
     done = {}
     if log.exists() and cfg_path.exists() and json.loads(cfg_path.read_text()) == meta:

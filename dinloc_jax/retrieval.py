@@ -36,18 +36,40 @@ class GlobalDescriptor:
             self.net = EfficientNet.from_pretrained("efficientnet-lite0", weights_path=path).eval()
         self.resize_width, self.p = resize_width, gem_p
 
-    def __call__(self, rgb: np.ndarray) -> np.ndarray:
+    def __call__(self, rgb: np.ndarray, keep: np.ndarray | None = None) -> np.ndarray:
+        """rgb (H, W, 3) uint8 -> (1280,) unit vector. `keep` (H, W) bool, optional: pixels to describe
+        (False on dynamic objects). Left-out pixels are filled with the mean colour of the kept ones
+        before the network, and GeM pools the feature map weighted by each cell's kept fraction, so
+        a person in front of the camera neither adds its own appearance nor its outline."""
         import torch
         import torch.nn.functional as F
 
         h, w = rgb.shape[:2]
         size = (max(32, round(h * self.resize_width / w)), self.resize_width)
-        x = torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1)[None].float()
+        img = np.asarray(rgb, np.float32)
+        if keep is not None:
+            keep = np.asarray(keep, bool)
+            if keep.shape != (h, w):
+                raise ValueError(f"keep mask shape {keep.shape} differs from the image's {(h, w)}")
+            if keep.all() or not keep.any():
+                keep = None                                  # nothing (or nothing left) to leave out
+            else:
+                img = img.copy()
+                img[~keep] = img[keep].mean(0)
+        x = torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1)[None]
         x = F.interpolate(x, size=size, mode="bilinear", antialias=True, align_corners=False)
         x = (x - 127.0) / 128.0
         with torch.inference_mode():
-            fmap = self.net.extract_features(x)
-            g = fmap.clamp(min=1e-6).pow(self.p).mean((2, 3)).pow(1.0 / self.p)[0]
+            fmap = self.net.extract_features(x).clamp(min=1e-6).pow(self.p)[0]
+            if keep is None:
+                g = fmap.mean((1, 2))
+            else:
+                import cv2
+
+                wts = cv2.resize(keep.astype(np.float32), (fmap.shape[2], fmap.shape[1]), interpolation=cv2.INTER_AREA)
+                wts = torch.from_numpy(wts)
+                g = (fmap * wts).sum((1, 2)) / wts.sum().clamp(min=1e-6)
+            g = g.pow(1.0 / self.p)
         g = g / g.norm().clamp(min=1e-12)
         return g.numpy().astype(np.float32)
 
