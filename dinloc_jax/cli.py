@@ -86,7 +86,7 @@ def build_parser() -> argparse.ArgumentParser:
     lo.add_argument("map")
     lo.add_argument("dataset")
     lo.add_argument("--split", required=True)
-    lo.add_argument("--variant", default="inloc", help="inloc | d-inloc")
+    lo.add_argument("--variant", default="inloc", help="inloc | d-inloc | d-inloc-alg1")
     lo.add_argument("--out", required=True, help="results file (name qw qx qy qz tx ty tz)")
     lo.add_argument("--k", type=int, default=10, help="retrieved database images per query")
     lo.add_argument("--candidates", type=int, default=10, help="poses verified by rendering")

@@ -1,0 +1,51 @@
+"""Evaluation on hand-made results with known errors: thresholds, medians, failed queries
+counted as not localized, malformed files named with their line."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from dinloc_jax.evaluate import EvaluateError, pose_errors, read_results, summarize
+
+
+def _line(name, R, t):
+    x, y, z, w = Rotation.from_matrix(R).as_quat()
+    return f"{name} {w} {x} {y} {z} {t[0]} {t[1]} {t[2]}"
+
+
+def test_known_errors_and_missing_queries(tmp_path):
+    rng = np.random.default_rng()
+    n = 6
+    R_gt = Rotation.random(n, random_state=int(rng.integers(1 << 30))).as_matrix()
+    t_gt = rng.normal(size=(n, 3))
+    shifts = [0.1, 0.3, 0.7, 2.0, 0.1]                   # camera-centre offsets (m); query 5 missing
+    turns = [1.0, 2.0, 3.0, 1.0, 20.0]                   # extra rotation (deg)
+    lines = []
+    for i, (d, a) in enumerate(zip(shifts, turns)):
+        C = -R_gt[i].T @ t_gt[i] + d * np.array([0.6, 0.0, 0.8])
+        R = Rotation.from_rotvec(np.radians(a) * np.array([0, 0, 1.0])).as_matrix() @ R_gt[i]
+        lines.append(_line(f"q{i}", R, -R @ C))
+    path = tmp_path / "r.txt"
+    path.write_text("\n".join(lines) + "\n")
+    pos, rot = pose_errors(read_results(path), [f"q{i}" for i in range(n)], R_gt, t_gt)
+    assert np.allclose(pos[:5], shifts, atol=1e-6) and np.allclose(rot[:5], turns, atol=1e-4)
+    assert np.isinf(pos[5]) and np.isinf(rot[5])
+    row = summarize(pos, rot)
+    assert row["0.25m_10deg"] == pytest.approx(100 / 6)          # q4 is within 0.25 m but turned 20 deg
+    assert row["0.5m_10deg"] == pytest.approx(200 / 6) and row["1m_10deg"] == pytest.approx(300 / 6)
+    assert row["localized"] == 5 and row["queries"] == 6
+    assert row["median_position_m"] == pytest.approx(0.5)        # median of 0.1 0.1 0.3 0.7 2 inf
+
+
+def test_malformed_results_name_the_line(tmp_path):
+    p = tmp_path / "bad.txt"
+    p.write_text("q0 1 0 0 0 0 0 0\nq1 1 0 0\n")
+    with pytest.raises(EvaluateError, match=r"bad.txt:2"):
+        read_results(p)
+    p.write_text("q0 1 0 0 0 0 nan 0\n")
+    with pytest.raises(EvaluateError, match=r"bad.txt:1"):
+        read_results(p)
+    with pytest.raises(EvaluateError, match="does not exist"):
+        read_results(tmp_path / "nope.txt")

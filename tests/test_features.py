@@ -1,0 +1,80 @@
+"""Local feature backends with their real shipped weights, on real TUM frames: the matches of
+every backend agree with the ground-truth geometry (depth + poses); MNN against a brute-force
+reference; the HDF5 cache round-trips and survives a corrupt file."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from dinloc_jax.features import BACKENDS, Extractor, FeatureCache, Features, mutual_nearest_neighbours
+from tum import K_FR1, read_depth, read_rgb, tum_frames
+
+
+def _transfer_error(kp_a, kp_b, depth_a, Ra, ta, Rb, tb) -> np.ndarray:
+    """Pixel distance between kp_b and kp_a moved into image b through a's depth and the GT poses
+    (NaN where a has no depth)."""
+    px = np.clip(np.round(kp_a).astype(int), 0, [depth_a.shape[1] - 1, depth_a.shape[0] - 1])
+    z = depth_a[px[:, 1], px[:, 0]]
+    xa = np.stack([(kp_a[:, 0] - K_FR1[0, 2]) / K_FR1[0, 0] * z, (kp_a[:, 1] - K_FR1[1, 2]) / K_FR1[1, 1] * z, z], 1)
+    X = (xa - ta) @ Ra
+    xb = X @ Rb.T + tb
+    uv = xb[:, :2] / xb[:, 2:] * [K_FR1[0, 0], K_FR1[1, 1]] + K_FR1[:2, 2]
+    err = np.linalg.norm(uv - kp_b, axis=1)
+    return np.where(z > 0, err, np.nan)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_backend_matches_agree_with_ground_truth_geometry(backend):
+    frames = tum_frames()
+    rng = np.random.default_rng()
+    i = int(rng.integers(0, len(frames) - 2))
+    (ra, da, Ra, ta), (rb, _, Rb, tb) = frames[i], frames[i + 1]
+    ex = Extractor(backend, max_keypoints=1024)
+    fa, fb = ex.extract(read_rgb(ra)), ex.extract(read_rgb(rb))
+    assert 100 < len(fa) <= 1024 and fa.descriptors.shape[0] == len(fa) and fa.keypoints.dtype == np.float32
+    m = ex.match(fa, fb, (640, 480))
+    assert m.shape[1] == 2 and len(m) > 50, (backend, i, len(m))
+    assert len(np.unique(m[:, 0])) == len(m) and len(np.unique(m[:, 1])) == len(m)   # one-to-one
+    err = _transfer_error(fa.keypoints[m[:, 0]], fb.keypoints[m[:, 1]], read_depth(da), Ra, ta, Rb, tb)
+    err = err[np.isfinite(err)]
+    # Lens distortion is not corrected and depth is noisy: a few pixels for a right match.
+    assert np.mean(err < 8) > 0.5 and np.median(err) < 6, (backend, i, np.median(err), np.mean(err < 8))
+
+
+def test_no_features_and_blank_images():
+    ex = Extractor("xfeat+mnn", 512)
+    blank = ex.extract(np.full((96, 128, 3), 128, np.uint8))
+    assert blank.keypoints.shape[1] == 2 and len(blank.descriptors) == len(blank)
+    empty = Features(np.zeros((0, 2), np.float32), np.zeros((0, 64), np.float32), np.zeros(0, np.float32))
+    assert ex.match(empty, blank, (128, 96)).shape == (0, 2)
+    with pytest.raises(ValueError, match="unknown features"):
+        Extractor("superpoint+nn")
+
+
+def test_mutual_nearest_neighbours_against_brute_force():
+    rng = np.random.default_rng()
+    a = rng.normal(size=(300, 32)).astype(np.float32)
+    b = np.concatenate([a[:150] + 0.1 * rng.normal(size=(150, 32)), rng.normal(size=(200, 32))]).astype(np.float32)
+    a /= np.linalg.norm(a, axis=1, keepdims=True)
+    b /= np.linalg.norm(b, axis=1, keepdims=True)
+    sim = a.astype(np.float64) @ b.T.astype(np.float64)
+    ref = {(i, int(np.argmax(sim[i]))) for i in range(len(a))
+           if int(np.argmax(sim[:, np.argmax(sim[i])])) == i and sim[i].max() >= 0.5}
+    got = {tuple(p) for p in mutual_nearest_neighbours(a, b, min_similarity=0.5).tolist()}
+    assert got == ref and len(ref) > 100
+    assert mutual_nearest_neighbours(a[:0], b).shape == (0, 2)
+
+
+def test_feature_cache_round_trip_and_corrupt_file(tmp_path):
+    rng = np.random.default_rng()
+    f = Features(rng.random((5, 2), np.float32), rng.random((5, 64), np.float32), rng.random(5, np.float32))
+    cache = FeatureCache(tmp_path, "xfeat+mnn")
+    assert cache.get("db/x") is None
+    cache.put_many({"db/x": f})
+    g = FeatureCache(tmp_path, "xfeat+mnn").get("db/x")
+    assert all(np.array_equal(u, v) for u, v in zip((f.keypoints, f.descriptors, f.scores),
+                                                       (g.keypoints, g.descriptors, g.scores)))
+    next(tmp_path.glob("features-*.h5")).write_bytes(b"garbage")
+    with pytest.warns(UserWarning, match="corrupt"):
+        assert FeatureCache(tmp_path, "xfeat+mnn").get("db/x") is None
