@@ -59,7 +59,7 @@ def main():
                           f"{t['features'] / m.info['num_images']:.3f}",
                           f"{t['pair_matching'] / max(1, m.info['num_pairs']):.3f}",
                           f"{(st.get('features', 0) + st.get('matching', 0)) / s['queries']:.3f}", f"{wall:.2f}")
-    Console().print(table)
+    Console(width=200).print(table)
     print("(with --limit, accuracy is over the first N queries; the evaluation counts the others as not localized)"
           if args.limit else "")
 

@@ -86,7 +86,7 @@ def main():
         v = np.asarray(per_stage[s])
         table.add_row(s, f"{np.median(v):.3f}", f"{v.mean():.3f}", f"{100 * v.mean() / total_mean:.1f}%")
     table.add_row("total", f"{np.median(totals):.3f}", f"{total_mean:.3f}", "100%")
-    console = Console()
+    console = Console(width=160)
     console.print(table)
     if cv_pnp:
         ours, cv = np.median(np.asarray(cv_pnp), axis=0)
