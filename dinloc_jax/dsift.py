@@ -164,14 +164,32 @@ def _resize(image: Array, scale: float, method: str = "linear") -> Array:
     return jax.image.resize(image, shape, method=method, antialias=True)
 
 
+def _kth_smallest(dist: Float[Array, "P"], mask: Bool[Array, "P"], k: Array, upper: float) -> Array:
+    """The k-th smallest (0-based) masked value of `dist` in [0, upper], without a sort: bisection
+    on the value (32 counting passes, to below float32 resolution), then the largest masked value
+    at or below the bound, so the result is an element of `dist` and its gradient flows to it."""
+    d = jax.lax.stop_gradient(dist)
+
+    def body(_, bounds):
+        lo, hi = bounds
+        mid = 0.5 * (lo + hi)
+        enough = jnp.sum(mask & (d <= mid)) >= k + 1
+        return jnp.where(enough, lo, mid), jnp.where(enough, mid, hi)
+
+    _, hi = jax.lax.fori_loop(0, 32, body, (jnp.zeros((), d.dtype), jnp.asarray(upper, d.dtype)))
+    return jnp.max(jnp.where(mask & (d <= hi), dist, -jnp.inf))
+
+
 def _reduce(dist: Float[Array, "P"], mask: Bool[Array, "P"], reduction: str, trim: float) -> Array:
     n = jnp.sum(mask)
-    s = jnp.sort(jnp.where(mask, dist, jnp.inf))
     if reduction == "median":
-        lo = s[jnp.maximum((n - 1) // 2, 0)]
-        hi = s[jnp.maximum(n // 2, 0)]
+        # RootSIFT descriptors have unit L2 norm, so distances lie in [0, 2].
+        lo = _kth_smallest(dist, mask, jnp.maximum((n - 1) // 2, 0), 2.0)
+        hi = _kth_smallest(dist, mask, jnp.maximum(n // 2, 0), 2.0)
         value = 0.5 * (lo + hi)
-    elif reduction == "trimmed_mean":
+        return jnp.where(n > 0, value, jnp.inf)
+    s = jnp.sort(jnp.where(mask, dist, jnp.inf))
+    if reduction == "trimmed_mean":
         idx = jnp.arange(s.shape[0])
         start = jnp.floor(trim * n).astype(jnp.int32)
         stop = jnp.maximum(jnp.ceil((1.0 - trim) * n).astype(jnp.int32), start + 1)

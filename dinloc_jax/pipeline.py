@@ -80,7 +80,7 @@ class Localizer:
         from dinloc_jax.features import Extractor, FeatureCache
         from dinloc_jax.mapping import cache_dir
         from dinloc_jax.retrieval import GlobalDescriptor
-        from dinloc_jax.segmentation import OracleSegmenter
+        from dinloc_jax.segmentation import make_segmenter
         from render.mesh_renderer import ColoredMeshRenderer
 
         self.map, self.ds, self.config, self.progress = map_, dataset, config, progress
@@ -97,7 +97,7 @@ class Localizer:
         self.db_cache = FeatureCache(cache_dir(map_.root, Path(map_.info["dataset"])), mcfg.features)
         self.map_ds = load(map_.info["dataset"], splits=("db",), check_files=False)
         self.describer = GlobalDescriptor(mcfg.retrieval_width)
-        self.segmenter = OracleSegmenter()
+        self.segmenter = make_segmenter(config.segmenter)
         self.renderer = ColoredMeshRenderer(map_.mesh_vertices, map_.mesh_faces, map_.mesh_colors)
         self.db_names = [str(n) for n in map_.db_names]
         self.num_instances = 64

@@ -32,6 +32,16 @@ class OracleSegmenter:
         return dataset.read_instances(split, name)
 
 
+# Segmenters by name (`LocalizeConfig.segmenter`); a real segmenter registers a factory here.
+SEGMENTERS = {"oracle": OracleSegmenter}
+
+
+def make_segmenter(name: str) -> Segmenter:
+    if name not in SEGMENTERS:
+        raise ValueError(f"unknown segmenter {name!r}; choose one of {', '.join(SEGMENTERS)}")
+    return SEGMENTERS[name]()
+
+
 def compact_categories(instances: np.ndarray, table: dict[int, str], class_to_category: dict[str, str],
                        num_instances: int, default: str = "unknown") -> tuple[np.ndarray, np.ndarray]:
     """Relabels instance ids to 0..m-1 (0 = background) and returns (instances (H, W) int32,

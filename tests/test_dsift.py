@@ -207,3 +207,19 @@ def test_gradient_is_finite_and_matches_finite_differences():
             h = 1e-5
             fd = (float(f(jnp.asarray(synth + h * direction))) - float(f(jnp.asarray(synth - h * direction)))) / (2 * h)
             assert np.sum(g * direction) == pytest.approx(fd, rel=1e-3, abs=1e-7)
+
+
+def test_median_without_sort_matches_numpy_and_has_a_subgradient():
+    rng = np.random.default_rng()
+    for n in (1, 2, 7, 1000, 14001):
+        d = (rng.random(n) * 1.4).astype(np.float32)
+        if n > 10:
+            d[: n // 3] = np.round(d[: n // 3] * 4) / 4            # ties
+        m = rng.random(n) < 0.6
+        m[0] = True
+        got = float(dsift._reduce(jnp.asarray(d), jnp.asarray(m), "median", 0.25))
+        assert got == pytest.approx(float(np.median(d[m])), abs=1e-6), n
+    assert np.isinf(float(dsift._reduce(jnp.asarray(d), jnp.zeros(len(d), bool), "median", 0.25)))
+    x = jnp.asarray([0.1, 0.5, 0.3, 0.9, 0.7])
+    g = jax.grad(lambda v: dsift._reduce(v, jnp.ones(5, bool), "median", 0.25))(x)
+    assert np.array_equal(np.asarray(g), [0, 1, 0, 0, 0])
