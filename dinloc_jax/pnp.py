@@ -213,6 +213,22 @@ def _msac_cost(R, t, K, X, uv, valid, thr2):
     return jnp.sum(jnp.where(valid, r2, 0.0))
 
 
+def _msac_costs(Rs, ts, K, X, uv, valid, thr2):
+    """(H,) MSAC costs of H poses Rs (H, 3, 3), ts (H, 3) on the same N points, as one
+    (3H, 4) x (4, N) product and (H, N) element-wise work; a vmap over poses of `_msac_cost`
+    builds (H, N, 3) intermediates and runs several times slower on the CPU."""
+    H, N = Rs.shape[0], X.shape[0]
+    M = jnp.einsum("ij,hjk->hik", K, jnp.concatenate([Rs, ts[:, :, None]], axis=2))    # (H, 3, 4)
+    X4 = jnp.concatenate([X, jnp.ones((N, 1), X.dtype)], axis=1)
+    p = (M.reshape(3 * H, 4) @ X4.T).reshape(H, 3, N)
+    z = p[:, 2]
+    front = z > 1e-9
+    zs = jnp.where(front, z, 1.0)
+    r2 = (p[:, 0] / zs - uv[:, 0]) ** 2 + (p[:, 1] / zs - uv[:, 1]) ** 2
+    r2 = jnp.where(front, jnp.minimum(r2, thr2), thr2)
+    return jnp.sum(jnp.where(valid[None, :], r2, 0.0), axis=1)
+
+
 def _gauss_newton(R, t, K, X, uv, w, steps: int):
     """Weighted Gauss-Newton (lightly damped) on the reprojection error; w (N,) weights."""
     fx, fy = K[0, 0], K[1, 1]
@@ -292,11 +308,11 @@ def ransac_pnp(key: jax.Array, uv: Float[Array, "N 2"], X: Float[Array, "N 3"], 
     P = min(preemptive_points, N)
     sub = order[jnp.minimum((jax.random.uniform(k_sub, (P,)) * n_s).astype(jnp.int32), n_s - 1)]
     sub_valid = valid[sub]
-    cost_sub = jax.vmap(lambda R, t: _msac_cost(R, t, K, X[sub], uv[sub], sub_valid, thr2))(Rs, ts)
+    cost_sub = _msac_costs(Rs, ts, K, X[sub], uv[sub], sub_valid, thr2)
     cost_sub = jnp.where(oks, cost_sub, jnp.inf)
     keep = min(preemptive_keep, Rs.shape[0])
     _, top = jax.lax.top_k(-cost_sub, keep)
-    cost_full = jax.vmap(lambda R, t: _msac_cost(R, t, K, X, uv, valid, thr2))(Rs[top], ts[top])
+    cost_full = _msac_costs(Rs[top], ts[top], K, X, uv, valid, thr2)
     cost_full = jnp.where(oks[top], cost_full, jnp.inf)
     b = top[jnp.argmin(cost_full)]
     R, t = Rs[b], ts[b]
