@@ -171,9 +171,12 @@ def p3p(bearings: Float[Array, "3 3"], X: Float[Array, "3 3"]
     def refine(l):
         for _ in range(REFINE):
             f, J = residuals(l)
-            det = jnp.linalg.det(J)
+            # 3x3 solve by the adjugate (closed form: batched LAPACK calls are slow on the CPU).
+            c0, c1, c2 = jnp.cross(J[1], J[2]), jnp.cross(J[2], J[0]), jnp.cross(J[0], J[1])
+            det = J[0] @ c0
             good = jnp.abs(det) > 1e-20
-            cand = l - jnp.linalg.solve(jnp.where(good, J, jnp.eye(3, dtype=dt)), f)
+            step = (c0 * f[0] + c1 * f[1] + c2 * f[2]) / jnp.where(good, det, 1.0)
+            cand = l - jnp.where(good, step, 0.0)
             f_new, _ = residuals(cand)
             better = good & jnp.all(jnp.isfinite(cand)) & (jnp.sum(f_new ** 2) < jnp.sum(f ** 2))
             l = jnp.where(better, cand, l)
@@ -229,6 +232,25 @@ def _msac_costs(Rs, ts, K, X, uv, valid, thr2):
     return jnp.sum(jnp.where(valid[None, :], r2, 0.0), axis=1)
 
 
+def _solve_spd(A, b):
+    """x = A^-1 b for a small symmetric positive definite A (n, n), by an unrolled Cholesky
+    factorisation: element-wise work that vectorises under vmap (batched LAPACK calls do not)."""
+    n = A.shape[0]
+    L = [[None] * n for _ in range(n)]
+    for j in range(n):
+        d = A[j, j] - sum(L[j][k] * L[j][k] for k in range(j))
+        L[j][j] = jnp.sqrt(jnp.maximum(d, 1e-30))
+        for i in range(j + 1, n):
+            L[i][j] = (A[i, j] - sum(L[i][k] * L[j][k] for k in range(j))) / L[j][j]
+    y = []
+    for i in range(n):
+        y.append((b[i] - sum(L[i][k] * y[k] for k in range(i))) / L[i][i])
+    x = [None] * n
+    for i in reversed(range(n)):
+        x[i] = (y[i] - sum(L[k][i] * x[k] for k in range(i + 1, n))) / L[i][i]
+    return jnp.stack(x)
+
+
 def _gauss_newton(R, t, K, X, uv, w, steps: int):
     """Weighted Gauss-Newton (lightly damped) on the reprojection error; w (N,) weights."""
     fx, fy = K[0, 0], K[1, 1]
@@ -251,7 +273,7 @@ def _gauss_newton(R, t, K, X, uv, w, steps: int):
         H = (du * ww[:, None]).T @ du + (dv * ww[:, None]).T @ dv
         g = (du * ww[:, None]).T @ ru + (dv * ww[:, None]).T @ rv
         mu = 1e-4 * jnp.trace(H) / 6.0 + 1e-12
-        delta = -jnp.linalg.solve(H + mu * jnp.eye(6, dtype=H.dtype), g)
+        delta = -_solve_spd(H + mu * jnp.eye(6, dtype=H.dtype), g)
         delta = jnp.where(jnp.all(jnp.isfinite(delta)), delta, 0.0)
         dR = so3_exp(delta[:3])
         return dR @ R, dR @ t + delta[3:]
