@@ -32,7 +32,8 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--problems", type=int, default=64)
     ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--hypotheses", type=int, default=1024)
+    ap.add_argument("--hypotheses", type=int, default=128,
+                    help="P3P samples per problem (128: an all-inlier sample with p = 0.99997 at 50 %% outliers)")
     args = ap.parse_args()
     rng = np.random.default_rng(0)
     probs = [make_problem(rng) for _ in range(args.problems)]

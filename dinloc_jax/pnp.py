@@ -296,8 +296,8 @@ def _distinct_triples(key, n, num):
 
 
 def ransac_pnp(key: jax.Array, uv: Float[Array, "N 2"], X: Float[Array, "N 3"], valid: Bool[Array, "N"],
-               K: Float[Array, "3 3"], *, threshold_px: float = 8.0, num_hypotheses: int = 1024,
-               preemptive_points: int = 128, preemptive_keep: int = 16, lo_rounds: int = 3,
+               K: Float[Array, "3 3"], *, threshold_px: float = 8.0, num_hypotheses: int = 256,
+               preemptive_points: int = 128, preemptive_keep: int = 16, lo_rounds: int = 2,
                lo_steps: int = 4, min_inliers: int = 6) -> PnPResult:
     """LO-RANSAC PnP with Lambda Twist P3P minimal solutions.
 
