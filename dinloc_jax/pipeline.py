@@ -17,6 +17,7 @@ from __future__ import annotations
 import json
 import os
 import time
+from collections import OrderedDict
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
@@ -102,6 +103,7 @@ class Localizer:
         self.db_names = [str(n) for n in map_.db_names]
         self.num_instances = 64
         self._db_features = {}
+        self._db_masks: OrderedDict[int, tuple[np.ndarray, np.ndarray]] = OrderedDict()
         self._kernels = _Kernels(config, self.K, (self.W, self.H))
 
     # -- helpers ---------------------------------------------------------------------------
@@ -114,6 +116,25 @@ class Localizer:
                 self.db_cache.put_many({f"db/{name}": feat})
             self._db_features[name] = feat
         return self._db_features[name]
+
+    def _db_masks_of(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """Compact instances (H, W) uint8 and categories (M,) of database image i, segmented from
+        its RGB and kept in a bounded LRU (nearby queries retrieve the same images). A database
+        image without masks counts as all static."""
+        from dinloc_jax.dataset import DatasetError
+
+        if i in self._db_masks:
+            self._db_masks.move_to_end(i)
+            return self._db_masks[i]
+        name = self.db_names[i]
+        try:
+            inst, cat = self._masks(self.map_ds, "db", name, self.map_ds.read_rgb("db", name), self.map_ds.classes)
+        except (DatasetError, LocalizeError):
+            inst, cat = np.zeros((self.H, self.W), np.int32), np.zeros(self.num_instances, np.int32)
+        self._db_masks[i] = (inst.astype(np.uint8), cat)
+        if len(self._db_masks) > 256:
+            self._db_masks.popitem(last=False)
+        return self._db_masks[i]
 
     def _masks(self, ds, split, name, rgb, class_table):
         from dinloc_jax.segmentation import compact_categories
@@ -165,8 +186,14 @@ class Localizer:
             self.query_cache.put_many({f"{split}/{name}": feat})
         q_kp = feat.keypoints
         if var.masks_in_matching and len(q_kp):
-            on_dynamic = ~np.asarray(ker.keep(jnp.asarray(q_inst), jnp.asarray(q_cat), jnp.asarray(q_kp),
-                                              jnp.ones(len(q_kp), bool)))
+            # Padded to a static size, so the kernel compiles once whatever the keypoint count.
+            n_kp = len(q_kp)
+            size = max(self.map.config.max_keypoints, n_kp)
+            kp_pad = np.zeros((size, 2), np.float32)
+            kp_pad[:n_kp] = q_kp
+            keep_kp = np.asarray(ker.keep(jnp.asarray(q_inst), jnp.asarray(q_cat), jnp.asarray(kp_pad),
+                                          jnp.asarray(np.arange(size) < n_kp)))[:n_kp]
+            on_dynamic = ~keep_kp
             feat = type(feat)(q_kp[~on_dynamic], feat.descriptors[~on_dynamic], feat.scores[~on_dynamic])
             q_kp = feat.keypoints
         t0 = tick("features", t0)
@@ -193,12 +220,7 @@ class Localizer:
             ok = np.all(np.isfinite(xyz), 1)
             if var.masks_in_matching and len(m):
                 length = self.map.kp_track_length[sl][m[:, 1]]
-                try:
-                    db_rgb_shape = (self.H, self.W, 3)
-                    db_inst, db_cat = self._masks(self.map_ds, "db", self.db_names[int(i)],
-                                                  np.zeros(db_rgb_shape, np.uint8), self.map_ds.classes)
-                except (DatasetError, LocalizeError):
-                    db_inst, db_cat = np.zeros((self.H, self.W), np.int32), np.zeros(self.num_instances, np.int32)
+                db_inst, db_cat = self._db_masks_of(int(i))
                 ok &= ker.filter_pair(q_inst, q_cat, db_inst, db_cat, uv_q, uv_db, length, N)
             keep = np.nonzero(ok)[0][:N]
             per_image.append((uv_q[keep], xyz[keep]))
