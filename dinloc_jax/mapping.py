@@ -123,13 +123,19 @@ def _verify_pairs(K, R, t, pairs, matches, keypoints_of, threshold_px, pad=None)
     return out
 
 
+def _world_points(K: np.ndarray, R: np.ndarray, t: np.ndarray, u: np.ndarray, v: np.ndarray,
+                  z: np.ndarray) -> np.ndarray:
+    """World points (N, 3) of pixels (u, v) at z-depth z (m) seen by the camera (K, R, t)."""
+    x_cam = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], 1)
+    return (x_cam - t) @ R            # R^T (x_cam - t)
+
+
 def _keypoint_xyz(kp: np.ndarray, depth: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
     """World points (N, 3) of keypoints from the nearest depth pixel; NaN without depth."""
     h, w = depth.shape
     px = np.clip(np.rint(kp).astype(int), 0, [w - 1, h - 1])
     z = depth[px[:, 1], px[:, 0]].astype(np.float64)
-    x_cam = np.stack([(kp[:, 0] - K[0, 2]) / K[0, 0] * z, (kp[:, 1] - K[1, 2]) / K[1, 1] * z, z], 1)
-    X = (x_cam - t) @ R            # R^T (x_cam - t)
+    X = _world_points(K, R, t, kp[:, 0], kp[:, 1], z)
     X[z <= 0] = np.nan
     return X.astype(np.float32)
 
@@ -204,18 +210,14 @@ def build_map(dataset_root: str | Path, out: str | Path, config: MapConfig = Map
         depths, rgbs = [], []
         lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
         for i, name in enumerate(tqdm(db.names, desc="read depth", unit="img", disable=not progress)):
-            depth = ds.read_depth("db", name)
-            if depth.shape != (H, W):
-                raise MapError(f"{db.root / 'depth' / (name + '.png')}: size {depth.shape[::-1]}, expected {(W, H)}")
+            depth = ds.read_depth("db", name)        # sizes checked up front (_check_image_sizes)
             kp_xyz[offsets[i]:offsets[i + 1]] = _keypoint_xyz(feats[name].keypoints, depth, K, db.R[i], db.t[i])
             d, c = depth[::s, ::s], ds.read_rgb("db", name)[::s, ::s]
             depths.append(d)
             rgbs.append(c)
             v, u = np.nonzero(d > 0)
             if len(u):
-                z = d[v, u]
-                xc = np.stack([(u - K_s[0, 2]) / K_s[0, 0] * z, (v - K_s[1, 2]) / K_s[1, 1] * z, z], 1)
-                X = (xc - db.t[i]) @ db.R[i]
+                X = _world_points(K_s, db.R[i], db.t[i], u, v, d[v, u])
                 lo, hi = np.minimum(lo, X.min(0)), np.maximum(hi, X.max(0))
         track_xyz = np.zeros((num_tracks, 3), np.float32)
         if num_tracks:

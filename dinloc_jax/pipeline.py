@@ -18,7 +18,7 @@ import json
 import os
 import time
 from collections import OrderedDict
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -68,6 +68,9 @@ class LocalizeConfig:
             raise ValueError(f"unknown variant {self.variant!r}; choose one of {', '.join(VARIANTS)}")
 
 
+NUM_INSTANCES = 64   # instance slots per image in the mask kernels (static size; extra instances -> background)
+
+
 class LocalizeError(ValueError):
     """The query dataset does not fit the map (message names the file)."""
 
@@ -101,10 +104,9 @@ class Localizer:
         self.segmenter = make_segmenter(config.segmenter)
         self.renderer = ColoredMeshRenderer(map_.mesh_vertices, map_.mesh_faces, map_.mesh_colors)
         self.db_names = [str(n) for n in map_.db_names]
-        self.num_instances = 64
         self._db_features = {}
         self._db_masks: OrderedDict[int, tuple[np.ndarray, np.ndarray]] = OrderedDict()
-        self._kernels = _Kernels(config, self.K, (self.W, self.H))
+        self._kernels = _Kernels(config, self.K)
 
     # -- helpers ---------------------------------------------------------------------------
     def _db_features_of(self, i: int):
@@ -130,7 +132,7 @@ class Localizer:
         try:
             inst, cat = self._masks(self.map_ds, "db", name, self.map_ds.read_rgb("db", name), self.map_ds.classes)
         except (DatasetError, LocalizeError):
-            inst, cat = np.zeros((self.H, self.W), np.int32), np.zeros(self.num_instances, np.int32)
+            inst, cat = np.zeros((self.H, self.W), np.int32), np.zeros(NUM_INSTANCES, np.int32)
         self._db_masks[i] = (inst.astype(np.uint8), cat)
         if len(self._db_masks) > 256:
             self._db_masks.popitem(last=False)
@@ -142,7 +144,7 @@ class Localizer:
         inst, table = self.segmenter(ds, split, name, rgb)
         if inst.shape != rgb.shape[:2]:
             raise LocalizeError(f"{split}/{name}: instance mask size {inst.shape} differs from the image")
-        return compact_categories(inst, table, class_table, self.num_instances)
+        return compact_categories(inst, table, class_table, NUM_INSTANCES)
 
     # -- one query ---------------------------------------------------------------------------
     def localize_query(self, split: str, name: str, index: int) -> dict:
@@ -178,6 +180,7 @@ class Localizer:
                 rec["reason"] = f"no masks: {e}"
                 return rec
             q_cat = np.asarray(ker.small(jnp.asarray(q_inst), jnp.asarray(q_cat), cfg.gamma))
+            dynamic_px = q_cat[q_inst] == DYNAMIC                       # (H, W) after small-mask reassignment
         t0 = tick("segmentation", t0)
 
         feat = self.query_cache.get(f"{split}/{name}")
@@ -193,22 +196,21 @@ class Localizer:
             kp_pad[:n_kp] = q_kp
             keep_kp = np.asarray(ker.keep(jnp.asarray(q_inst), jnp.asarray(q_cat), jnp.asarray(kp_pad),
                                           jnp.asarray(np.arange(size) < n_kp)))[:n_kp]
-            on_dynamic = ~keep_kp
-            feat = type(feat)(q_kp[~on_dynamic], feat.descriptors[~on_dynamic], feat.scores[~on_dynamic])
+            feat = type(feat)(q_kp[keep_kp], feat.descriptors[keep_kp], feat.scores[keep_kp])
             q_kp = feat.keypoints
         t0 = tick("features", t0)
         if len(q_kp) < 4:
             rec["reason"] = "fewer than 4 query keypoints" + (" off dynamic masks" if var.masks_in_matching else "")
             return rec
 
-        g = self.describer(rgb, (q_cat[q_inst] != DYNAMIC) if var.masks_in_retrieval else None)
+        g = self.describer(rgb, ~dynamic_px if var.masks_in_retrieval else None)
         retrieved = top_k(g[None], self.map.global_desc, cfg.retrieval_k)[0]
         rec["retrieved"] = [self.db_names[i] for i in retrieved]
         t0 = tick("retrieval", t0)
 
         N = cfg.max_correspondences
         per_image = []
-        for r, i in enumerate(retrieved):
+        for i in retrieved:
             dbf = self._db_features_of(int(i))
             m = self.extractor.match(feat, dbf, (self.W, self.H))
             sl = self.map.image_slice(int(i))
@@ -260,8 +262,7 @@ class Localizer:
         q_grey = cv2.resize(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY), (w_s, h_s), interpolation=cv2.INTER_AREA)
         keep_px = np.ones((h_s, w_s), bool)
         if var.masks_in_verification:
-            dyn = (q_cat[q_inst] == DYNAMIC).astype(np.float32)
-            keep_px = cv2.resize(dyn, (w_s, h_s), interpolation=cv2.INTER_AREA) == 0
+            keep_px = cv2.resize(dynamic_px.astype(np.float32), (w_s, h_s), interpolation=cv2.INTER_AREA) == 0
         greys = np.stack([cv2.cvtColor(c, cv2.COLOR_RGB2GRAY) for c in synth_rgb]).astype(np.float32) / 255.0
         pad = cfg.candidates - len(order)
         greys = np.concatenate([greys, np.zeros((pad, h_s, w_s), np.float32)])
@@ -281,20 +282,19 @@ class Localizer:
 class _Kernels:
     """The jit-compiled kernels one localization run calls, with static shapes."""
 
-    def __init__(self, cfg: LocalizeConfig, K: np.ndarray, size: tuple[int, int]):
+    def __init__(self, cfg: LocalizeConfig, K: np.ndarray):
         import jax
         import jax.numpy as jnp
 
         from dinloc_jax import masks, pnp
         from dinloc_jax.scoring import make_scorer
 
-        self.cfg = cfg
         Kj = jnp.asarray(K, jnp.float32)
         self.small = jax.jit(masks.reassign_small_masks)
         self.keep = jax.jit(masks.keep_matches)
         self.pnp = jax.jit(jax.vmap(lambda k, uv, X, v: pnp.ransac_pnp(
             k, uv, X, v, Kj, threshold_px=cfg.pnp_threshold_px, num_hypotheses=cfg.pnp_hypotheses)))
-        M = 64
+        M = NUM_INSTANCES
 
         @jax.jit
         def filter_pair(q_inst, q_cat, db_inst, db_cat, uv_q, uv_db, valid, length):
@@ -354,8 +354,8 @@ def localize(map_root: str | Path, dataset_root: str | Path, split: str, out: st
     names = ds[split].names[:limit] if limit else ds[split].names
     log = out.with_name(out.name + ".jsonl")
     cfg_path = out.with_name(out.name + ".config.json")
-    meta = {"config": asdict(config), "variant": asdict(VARIANTS[config.variant]), "map": str(Path(map_root).resolve()), "dataset": str(ds.root.resolve()),
-            "split": split}
+    meta = {"config": asdict(config), "variant": asdict(VARIANTS[config.variant]),
+            "map": str(Path(map_root).resolve()), "dataset": str(ds.root.resolve()), "split": split}
     done = {}
     if log.exists() and cfg_path.exists() and json.loads(cfg_path.read_text()) == meta:
         for line in log.read_text().splitlines():
@@ -395,6 +395,3 @@ def localize(map_root: str | Path, dataset_root: str | Path, split: str, out: st
     failed = {n: done[n]["reason"] for n in names if done[n]["R"] is None}
     return {"queries": len(names), "localized": len(names) - len(failed), "failed": failed, "stage_seconds": stages}
 
-
-def config_for(variant: str, **overrides) -> LocalizeConfig:
-    return replace(LocalizeConfig(variant=variant), **overrides)
