@@ -15,6 +15,7 @@ demo: $(STAMP)
 	$(VENV)/bin/dinloc demo --out $(OUT)
 
 test: $(STAMP)
+	$(VENV)/bin/ruff check .
 	$(PY) -m pytest -q tests
 
 bench: $(STAMP)

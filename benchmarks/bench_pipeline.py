@@ -73,9 +73,10 @@ def main():
         rec = loc.localize_query(args.split, name, k)
         totals.append(time.perf_counter() - t0)
         for s in STAGES:
-            per_stage[s].append(rec["timings"].get(s, 0.0))
-        if "pnp" in rec["timings"]:
-            cv_pnp.append((rec["timings"]["pnp"], opencv_pnp(*loc.last_correspondences, loc.K, cfg.pnp_threshold_px)))
+            per_stage[s].append(rec.timings.get(s, 0.0))
+        if "pnp" in rec.timings:
+            c = loc.last_correspondences
+            cv_pnp.append((rec.timings["pnp"], opencv_pnp(c.uv, c.X, c.valid, loc.K, cfg.pnp_threshold_px)))
 
     total_mean = float(np.mean(totals))
     table = Table(title=f"{args.variant} on {data.name}/{args.split}: {len(totals)} queries, "

@@ -1,4 +1,5 @@
-"""`dinloc` command line: generate datasets, build maps, localize, evaluate, demo. Errors in the user's input end with a one-line message and exit code 2."""
+"""`dinloc` command line: generate datasets, build maps, localize, evaluate, demo.
+Errors in the user's input end with a one-line message and exit code 2."""
 
 from __future__ import annotations
 
@@ -20,8 +21,8 @@ def _cmd_build_map(args) -> int:
     from dinloc_jax.mapping import MapConfig, build_map
 
     enable_compilation_cache()
-    m = build_map(args.dataset, args.out, MapConfig(features=args.features, pairs_per_image=args.pairs),
-                  force=args.force)
+    m = build_map(args.dataset, args.out, MapConfig(features=args.features, pairs_per_image=args.pairs,
+                                                    segmenter=args.segmenter), force=args.force)
     info = m.info
     print(f"map {args.out}: {info['num_images']} images, {info['num_keypoints']} keypoints, {info['num_pairs']} pairs, "
           f"{info['num_verified_matches']} verified matches, {info['num_tracks']} tracks "
@@ -35,11 +36,12 @@ def _cmd_localize(args) -> int:
     from dinloc_jax.pipeline import LocalizeConfig, localize
 
     enable_compilation_cache()
-    cfg = LocalizeConfig(variant=args.variant, retrieval_k=args.k, candidates=args.candidates, seed=args.seed)
+    cfg = LocalizeConfig(variant=args.variant, retrieval_k=args.k, candidates=args.candidates, seed=args.seed,
+                         segmenter=args.segmenter)
     summary = localize(args.map, args.dataset, args.split, args.out, cfg, limit=args.limit)
     print(f"{args.out}: {summary['localized']} of {summary['queries']} queries localized")
     for name, reason in list(summary["failed"].items())[:10]:
-        print(f"  failed {name}: {reason}")
+        print(f"  failed {name} [{summary['failure_codes'][name]}]: {reason}")
     print("time " + ", ".join(f"{k} {v:.1f} s" for k, v in summary["stage_seconds"].items()))
     return 0
 
@@ -61,6 +63,9 @@ def _cmd_demo(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from dinloc_jax.segmentation import SEGMENTERS
+    from dinloc_jax.variants import VARIANTS
+
     p = argparse.ArgumentParser(prog="dinloc", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
 
@@ -79,6 +84,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--features", default="xfeat+mnn",
                    help="xfeat+mnn | xfeat+lighterglue | aliked+lightglue | sift+mnn")
     b.add_argument("--pairs", type=int, default=5, help="retrieved database neighbours matched per image")
+    b.add_argument("--segmenter", default="oracle", help="instance segmenter of the database images: "
+                   + " | ".join(SEGMENTERS))
     b.add_argument("--force", action="store_true", help="rebuild an existing map")
     b.set_defaults(func=_cmd_build_map)
 
@@ -86,7 +93,8 @@ def build_parser() -> argparse.ArgumentParser:
     lo.add_argument("map")
     lo.add_argument("dataset")
     lo.add_argument("--split", required=True)
-    lo.add_argument("--variant", default="inloc", help="inloc | d-inloc | d-inloc-alg1")
+    lo.add_argument("--variant", default="inloc", help=" | ".join(VARIANTS))
+    lo.add_argument("--segmenter", default="oracle", help="query segmenter (the map's own): " + " | ".join(SEGMENTERS))
     lo.add_argument("--out", required=True, help="results file (name qw qx qy qz tx ty tz)")
     lo.add_argument("--k", type=int, default=10, help="retrieved database images per query")
     lo.add_argument("--candidates", type=int, default=10, help="poses verified by rendering")

@@ -121,33 +121,15 @@ def _imread(path: Path, channels: int, dtype=np.uint8) -> np.ndarray:
 
 def read_poses(path: Path) -> tuple[list[str], np.ndarray, np.ndarray]:
     """Reads `name qw qx qy qz tx ty tz` lines -> names, R (N, 3, 3), t (N, 3)."""
-    from scipy.spatial.transform import Rotation
+    from dinloc_jax.geometry import PoseFileError, read_pose_file
 
-    if not path.exists():
-        raise DatasetError(f"missing file {path}")
-    names, q, t = [], [], []
-    for k, line in enumerate(path.read_text().splitlines(), 1):
-        if not line.strip() or line.startswith("#"):
-            continue
-        parts = line.split()
-        if len(parts) != 8:
-            raise DatasetError(f"{path}:{k}: expected 'name qw qx qy qz tx ty tz', got {len(parts)} fields")
-        try:
-            vals = np.array([float(v) for v in parts[1:]])
-        except ValueError:
-            raise DatasetError(f"{path}:{k}: non-numeric pose values") from None
-        if not np.all(np.isfinite(vals)) or abs(np.linalg.norm(vals[:4]) - 1) > 1e-3:
-            raise DatasetError(f"{path}:{k}: pose must be finite with a unit quaternion")
-        names.append(parts[0])
-        q.append(vals[:4])
-        t.append(vals[4:])
-    if not names:
+    try:
+        poses = read_pose_file(path)
+    except PoseFileError as e:
+        raise DatasetError(str(e)) from None
+    if not poses:
         raise DatasetError(f"{path}: no poses")
-    if len(set(names)) != len(names):
-        raise DatasetError(f"{path}: duplicate image names")
-    qa = np.asarray(q)
-    R = Rotation.from_quat(qa[:, [1, 2, 3, 0]]).as_matrix()
-    return names, R, np.asarray(t)
+    return list(poses), np.stack([p.R for p in poses.values()]), np.stack([p.t for p in poses.values()])
 
 
 def load(root: str | Path, splits: tuple[str, ...] | None = None, check_files: bool = True) -> Dataset:

@@ -21,25 +21,15 @@ class EvaluateError(ValueError):
 
 def read_results(path: str | Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """`name qw qx qy qz tx ty tz` lines -> {name: (R (3, 3), t (3,))}."""
-    from scipy.spatial.transform import Rotation
+    from dinloc_jax.geometry import PoseFileError, read_pose_file
 
     path = Path(path)
     if not path.exists():
         raise EvaluateError(f"results file {path} does not exist")
-    out = {}
-    for k, line in enumerate(path.read_text().splitlines(), 1):
-        if not line.strip() or line.startswith("#"):
-            continue
-        parts = line.split()
-        try:
-            vals = np.array([float(v) for v in parts[1:]])
-        except ValueError:
-            raise EvaluateError(f"{path}:{k}: non-numeric values") from None
-        if len(parts) != 8 or not np.all(np.isfinite(vals)) or np.linalg.norm(vals[:4]) < 1e-6:
-            raise EvaluateError(f"{path}:{k}: expected 'name qw qx qy qz tx ty tz' with finite values")
-        q = vals[:4] / np.linalg.norm(vals[:4])
-        out[parts[0]] = (Rotation.from_quat(q[[1, 2, 3, 0]]).as_matrix(), vals[4:])
-    return out
+    try:
+        return {n: (p.R, p.t) for n, p in read_pose_file(path).items()}
+    except PoseFileError as e:
+        raise EvaluateError(str(e)) from None
 
 
 def pose_errors(results: dict, names: list[str], R_gt: np.ndarray, t_gt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

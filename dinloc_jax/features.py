@@ -121,9 +121,13 @@ class Extractor:
             kps, desc = self.model.detectAndCompute(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY), None)
             if desc is None:
                 return Features(np.zeros((0, 2), np.float32), np.zeros((0, 128), np.float32), np.zeros(0, np.float32))
-            desc = desc / np.maximum(desc.sum(1, keepdims=True), 1e-12)
-            return Features(np.array([k.pt for k in kps], np.float32).reshape(-1, 2),
-                            np.sqrt(desc).astype(np.float32), np.array([k.response for k in kps], np.float32))
+            response = np.array([k.response for k in kps], np.float32)
+            # OpenCV can return more than `nfeatures` (ties at the cut-off, several orientations per
+            # point): keep the strongest max_keypoints so the extractor honours its own cap.
+            keep = np.sort(np.argsort(-response, kind="stable")[:self.max_keypoints])
+            desc = desc[keep] / np.maximum(desc[keep].sum(1, keepdims=True), 1e-12)
+            return Features(np.array([kps[i].pt for i in keep], np.float32).reshape(-1, 2),
+                            np.sqrt(desc).astype(np.float32), response[keep])
         x = torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1)[None].float() / 255.0
         with torch.inference_mode():
             if self.detector_name == "xfeat":
@@ -152,6 +156,81 @@ class Extractor:
         with torch.inference_mode():
             out = self.matcher(data)
         return out["matches"][0].numpy().astype(np.int32).reshape(-1, 2)
+
+
+def match_many(extractor: "Extractor", query: Features, others: list[Features], image_size: tuple[int, int]
+               ) -> list[np.ndarray]:
+    """Matches of `query` against each of `others` (the k retrieved database images): (M_i, 2)
+    int32 index pairs per image. Mutual-nearest-neighbour backends run as one batched product;
+    LightGlue backends one call per image."""
+    if extractor.matcher is not None:
+        return [extractor.match(query, b, image_size) for b in others]
+    if extractor.detector_name == "xfeat":
+        return batched_mutual_nearest_neighbours(query.descriptors, [b.descriptors for b in others],
+                                                 min_similarity=0.8)
+    return batched_mutual_nearest_neighbours(query.descriptors, [b.descriptors for b in others], max_ratio=0.8)
+
+
+_SCRATCH: dict[str, np.ndarray] = {}
+
+
+def _scratch(size: int) -> np.ndarray:
+    """A reused float32 buffer of at least `size` elements: the (Na, k * Nmax) similarity matrix
+    is ~170 MB at k = 10, and allocating it afresh (page faults) costs as much as the product."""
+    buf = _SCRATCH.get("sim")
+    if buf is None or buf.size < size:
+        buf = _SCRATCH["sim"] = np.empty(size, np.float32)
+    return buf[:size]
+
+
+def batched_mutual_nearest_neighbours(da: np.ndarray, dbs: list[np.ndarray], min_similarity: float = 0.0,
+                                      max_ratio: float = 1.0) -> list[np.ndarray]:
+    """`mutual_nearest_neighbours(da, db)` for every db in `dbs` at once; returns k arrays (M_i, 2)
+    int32 equal to the one-image function's. One (Na, D) x (D, k Nmax) product (torch, into a
+    reused buffer), the best database keypoint of every query keypoint and image by NumPy's
+    SIMD argmax on it, and the reverse check only for the candidates that pass the similarity
+    (and ratio) test: their database rows against all query keypoints. Not thread-safe (one
+    shared buffer)."""
+    import torch
+
+    k = len(dbs)
+    sizes = [len(d) for d in dbs]
+    if k == 0:
+        return []
+    if len(da) == 0 or max(sizes) == 0:
+        return [np.zeros((0, 2), np.int32) for _ in dbs]
+    na, n_max, dim = len(da), max(sizes), da.shape[1]
+    pad = np.zeros((k, n_max, dim), np.float32)
+    for i, d in enumerate(dbs):
+        pad[i, :len(d)] = d
+    ta, tb = torch.from_numpy(np.ascontiguousarray(da, np.float32)), torch.from_numpy(pad)
+    sim = _scratch(na * k * n_max).reshape(na, k * n_max)
+    torch.matmul(ta, tb.reshape(k * n_max, dim).T, out=torch.from_numpy(sim))
+    sim = sim.reshape(na, k, n_max)
+    for i, n in enumerate(sizes):
+        sim[:, i, n:] = -np.inf                                   # padding never wins
+    best_b = sim.argmax(2)                                        # (Na, k)
+    rows = np.arange(na)[:, None]
+    best = sim[rows, np.arange(k)[None], best_b]                  # (Na, k) similarity of the best
+    passes = best >= min_similarity
+    if max_ratio < 1.0:
+        sim[rows, np.arange(k)[None], best_b] = -np.inf
+        second = sim.max(2)
+        d1 = np.sqrt(np.maximum(2.0 - 2.0 * best, 0.0)).astype(np.float32)
+        d2 = np.sqrt(np.maximum(2.0 - 2.0 * second, 0.0)).astype(np.float32)
+        passes &= (d1 < np.float32(max_ratio) * d2) | ~(np.asarray(sizes) >= 2)[None]
+    out = []
+    for i in range(k):
+        qi = np.nonzero(passes[:, i])[0]
+        if sizes[i] == 0 or len(qi) == 0:
+            out.append(np.zeros((0, 2), np.int32))
+            continue
+        bj = best_b[qi, i]
+        cols, inv = np.unique(bj, return_inverse=True)
+        best_a = (tb[i, torch.from_numpy(cols)] @ ta.T).max(1).indices.numpy()   # rows, as the one-image MNN
+        ok = best_a[inv] == qi
+        out.append(np.stack([qi[ok], bj[ok]], 1).astype(np.int32))
+    return out
 
 
 def mutual_nearest_neighbours(da: np.ndarray, db: np.ndarray, min_similarity: float = 0.0,

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2   # 2: database masks (per-keypoint instance ids, mask sizes and categories)
 
 
 class MapError(ValueError):
@@ -35,6 +35,8 @@ class MapConfig:
     voxel_size: float = 0.05            # m, TSDF
     tsdf_stride: int = 2                # integrate every `tsdf_stride`-th pixel of each image
     retrieval_width: int = 320          # px, global descriptor input width
+    segmenter: str = "oracle"           # instance segmenter of the database images (segmentation.SEGMENTERS)
+    gamma: int = 400                    # px, unknown database masks smaller than this become static
 
 
 @dataclass
@@ -43,7 +45,12 @@ class Map:
     db_names (N,), R (N, 3, 3), t (N, 3), global_desc (N, D); kp_offsets (N + 1,) into
     keypoints (P, 2) px, kp_xyz (P, 3) world m (NaN without depth), kp_track (P,) int32 (-1 =
     none), kp_track_length (P,) int32 (images that see the track; 1 without a track);
-    track_xyz (T, 3); mesh_vertices (V, 3), mesh_faces (F, 3), mesh_colors (V, 3) uint8."""
+    track_xyz (T, 3); mesh_vertices (V, 3), mesh_faces (F, 3), mesh_colors (V, 3) uint8.
+    Database masks (Algorithm 1, lines 7-8, made once at map time): kp_instance (P,) uint8, the
+    compact instance id under each keypoint (0 = background or outside the image);
+    mask_pixels (N, M) int32 pixel count of each instance; mask_category_raw (N, M) int8 the
+    segmenter's category (masks.STATIC / DYNAMIC / UNKNOWN) and mask_category (N, M) int8 the
+    same after the small-mask reassignment with the map's gamma."""
     root: Path
     info: dict
     arrays: dict[str, np.ndarray] = field(default_factory=dict)
@@ -123,6 +130,41 @@ def _verify_pairs(K, R, t, pairs, matches, keypoints_of, threshold_px, pad=None)
     return out
 
 
+def _segment_database(ds, names: list[str], keypoints_of, config: MapConfig, progress: bool) -> dict:
+    """Database masks once per image (Algorithm 1, lines 7-8): segment, relabel compactly, apply
+    the small-mask reassignment (gamma), and keep what the online stage needs: the instance id
+    under every keypoint, the mask sizes and the categories. A database image whose masks
+    cannot be made is an error naming the file (never a silent all-static image)."""
+    import jax
+    import jax.numpy as jnp
+    from tqdm import tqdm
+
+    from dinloc_jax.masks import NUM_INSTANCES, keypoint_instances, mask_sizes, reassign_small_by_size
+    from dinloc_jax.segmentation import SegmentationError, make_segmenter, segment_compact
+
+    segmenter = make_segmenter(config.segmenter)
+    sizes_fn = jax.jit(mask_sizes, static_argnums=1)
+    ids_fn = jax.jit(keypoint_instances)
+    small_fn = jax.jit(reassign_small_by_size)
+    kp_ids, pixels, raw, cats = [], [], [], []
+    for name in tqdm(names, desc=f"masks db ({config.segmenter})", unit="img", disable=not progress):
+        try:
+            inst, cat = segment_compact(segmenter, ds, "db", name, ds.read_rgb("db", name), NUM_INSTANCES)
+        except SegmentationError as e:
+            raise MapError(f"database masks of {name}: {e}") from None
+        kp = keypoints_of(name)
+        pad = np.zeros((max(config.max_keypoints, len(kp)), 2), np.float32)   # static size: one compilation
+        pad[:len(kp)] = kp
+        px = sizes_fn(jnp.asarray(inst, jnp.int32), NUM_INSTANCES)
+        ids, _ = ids_fn(jnp.asarray(inst, jnp.int32), jnp.asarray(pad), jnp.asarray(np.arange(len(pad)) < len(kp)))
+        kp_ids.append(np.asarray(ids)[:len(kp)].astype(np.uint8))
+        pixels.append(np.asarray(px, np.int32))
+        raw.append(cat.astype(np.int8))
+        cats.append(np.asarray(small_fn(px, jnp.asarray(cat), config.gamma)).astype(np.int8))
+    return dict(kp_instance=np.concatenate(kp_ids) if kp_ids else np.zeros(0, np.uint8),
+                mask_pixels=np.stack(pixels), mask_category_raw=np.stack(raw), mask_category=np.stack(cats))
+
+
 def _world_points(K: np.ndarray, R: np.ndarray, t: np.ndarray, u: np.ndarray, v: np.ndarray,
                   z: np.ndarray) -> np.ndarray:
     """World points (N, 3) of pixels (u, v) at z-depth z (m) seen by the camera (K, R, t)."""
@@ -183,6 +225,10 @@ def build_map(dataset_root: str | Path, out: str | Path, config: MapConfig = Map
         timings["retrieval"] = time.perf_counter() - t0
 
         t0 = time.perf_counter()
+        db_masks = _segment_database(ds, db.names, lambda n: feats[n].keypoints, config, progress)
+        timings["segmentation"] = time.perf_counter() - t0
+
+        t0 = time.perf_counter()
         near = top_k(gdesc, gdesc, config.pairs_per_image, exclude_self=True)
         pairs = sorted({(min(i, j), max(i, j)) for i in range(len(db)) for j in near[i]})
         matches = [extractor.match(feats[db.names[i]], feats[db.names[j]], (W, H))
@@ -236,7 +282,7 @@ def build_map(dataset_root: str | Path, out: str | Path, config: MapConfig = Map
 
         arrays = dict(db_names=np.array(db.names), R=db.R.astype(np.float64), t=db.t.astype(np.float64),
                       global_desc=gdesc, kp_offsets=offsets, keypoints=keypoints, kp_xyz=kp_xyz,
-                      kp_track=track, kp_track_length=length, track_xyz=track_xyz)
+                      kp_track=track, kp_track_length=length, track_xyz=track_xyz, **db_masks)
         info = dict(format=FORMAT_VERSION, dataset=str(ds.root.resolve()), config=asdict(config),
                     intrinsics=asdict(ds.intrinsics), num_images=len(db), num_keypoints=int(len(keypoints)),
                     num_pairs=len(pairs), num_verified_matches=int(len(edges)), num_tracks=int(num_tracks),

@@ -12,6 +12,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
 STATIC, DYNAMIC, UNKNOWN = 0, 1, 2
+NUM_INSTANCES = 64   # instance slots per image in the pipeline's mask kernels (static size)
 
 
 def mask_sizes(instances: Int[Array, "H W"], num_instances: int) -> Int[Array, "M"]:
@@ -25,7 +26,14 @@ def reassign_small_masks(instances: Int[Array, "H W"], category: Int[Array, "M"]
                          *, include_dynamic: bool = False) -> Int[Array, "M"]:
     """Unknown masks smaller than `min_pixels` (gamma) become STATIC (Algorithm 1,
     reassign_small_masks(gamma, S, U)). With `include_dynamic`, small dynamic masks too."""
-    small = mask_sizes(instances, category.shape[0]) < min_pixels
+    return reassign_small_by_size(mask_sizes(instances, category.shape[0]), category, min_pixels,
+                                  include_dynamic=include_dynamic)
+
+
+def reassign_small_by_size(sizes: Int[Array, "M"], category: Int[Array, "M"], min_pixels, *,
+                           include_dynamic: bool = False) -> Int[Array, "M"]:
+    """`reassign_small_masks` from the masks' pixel counts (M,) (as the map stores them)."""
+    small = sizes < min_pixels
     eligible = (category == UNKNOWN) | (include_dynamic & (category == DYNAMIC))
     return jnp.where(small & eligible, STATIC, category).astype(category.dtype)
 
@@ -53,9 +61,19 @@ def moving_object_criterion(instances: Int[Array, "H W"], uv: Float[Array, "N 2"
     1e-9 to 3e-5, and so does this function. beta = 0 for empty masks and for id 0.
     """
     ids, inside = keypoint_instances(instances, uv, valid)
+    return criterion_from_ids(ids, inside, track_length, has_query_match, mask_sizes(instances, num_instances),
+                              min_track_length=min_track_length)
+
+
+def criterion_from_ids(ids: Int[Array, "N"], inside: Bool[Array, "N"], track_length: Int[Array, "N"],
+                       has_query_match: Bool[Array, "N"], sizes: Int[Array, "M"], *,
+                       min_track_length: int = 3) -> Float[Array, "M"]:
+    """`moving_object_criterion` from the instance id under each keypoint (N,) (0 outside the
+    image or off every mask) and the masks' pixel counts (M,), as the map stores them."""
+    num_instances = sizes.shape[0]
     good = inside & (track_length >= min_track_length) & has_query_match & (ids < num_instances)
     g = jnp.zeros(num_instances, jnp.float32).at[jnp.where(good, ids, 0)].add(good.astype(jnp.float32))
-    px = mask_sizes(instances, num_instances).astype(jnp.float32)
+    px = sizes.astype(jnp.float32)
     beta = jnp.where(px > 0, g / jnp.maximum(px, 1.0), 0.0)
     return beta.at[0].set(0.0)
 
@@ -70,6 +88,11 @@ def keep_matches(instances: Int[Array, "H W"], category: Int[Array, "M"], uv: Fl
                  valid: Bool[Array, "N"]) -> Bool[Array, "N"]:
     """valid and not on a DYNAMIC mask (ids >= M count as background)."""
     ids, _ = keypoint_instances(instances, uv, valid)
+    return keep_by_ids(ids, category, valid & jnp.all(jnp.isfinite(uv), axis=1))
+
+
+def keep_by_ids(ids: Int[Array, "N"], category: Int[Array, "M"], valid: Bool[Array, "N"]) -> Bool[Array, "N"]:
+    """valid and the keypoint's instance id (N,) not on a DYNAMIC mask (ids >= M: background)."""
     M = category.shape[0]
     cat = jnp.where(ids < M, category[jnp.clip(ids, 0, M - 1)], STATIC)
-    return valid & jnp.all(jnp.isfinite(uv), axis=1) & (cat != DYNAMIC)
+    return valid & (cat != DYNAMIC)

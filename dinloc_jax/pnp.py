@@ -24,14 +24,16 @@ REFINE = 4   # Gauss-Newton steps polishing each depth triplet
 
 
 class PnPResult(NamedTuple):
-    """R (3, 3), t (3,) world-to-camera; inliers (N,) bool; num_inliers () int32; success () bool.
-    On failure R = I, t = 0 and inliers are all False (never NaN)."""
+    """R (3, 3), t (3,) world-to-camera; inliers (N,) bool; num_inliers () int32; success () bool;
+    num_samples () int32, the minimal samples drawn. On failure R = I, t = 0 and inliers are
+    all False (never NaN)."""
 
     R: Float[Array, "3 3"]
     t: Float[Array, "3"]
     inliers: Bool[Array, "N"]
     num_inliers: Int[Array, ""]
     success: Bool[Array, ""]
+    num_samples: Int[Array, ""] = 0
 
 
 # --------------------------------------------------------------------------------------- P3P
@@ -297,27 +299,42 @@ def _distinct_triples(key, n, num):
 
 def ransac_pnp(key: jax.Array, uv: Float[Array, "N 2"], X: Float[Array, "N 3"], valid: Bool[Array, "N"],
                K: Float[Array, "3 3"], *, threshold_px: float = 8.0, num_hypotheses: int = 256,
+               adaptive: bool = True, confidence: float = 0.999, round_size: int = 64,
                preemptive_points: int = 128, preemptive_keep: int = 16, lo_rounds: int = 2,
                lo_steps: int = 4, min_inliers: int = 6) -> PnPResult:
     """LO-RANSAC PnP with Lambda Twist P3P minimal solutions.
 
     uv (N, 2) pixels, X (N, 3) world points (m), valid (N,) bool (points with NaN/inf are
-    treated as invalid), K (3, 3). `num_hypotheses` minimal samples (up to 4 poses each) are
-    solved at once and ranked by MSAC cost on `preemptive_points` random valid points; the best
-    `preemptive_keep` are scored on all points; the winner is refined `lo_rounds` times by
-    `lo_steps` Gauss-Newton iterations on its inliers (residual < `threshold_px`). Success
-    needs >= 4 valid points and >= max(4, `min_inliers`) inliers.
+    treated as invalid), K (3, 3). Minimal samples (up to 4 poses each) are solved at once and
+    ranked by MSAC cost on `preemptive_points` random valid points; the best `preemptive_keep`
+    are scored on all points; the winner is refined `lo_rounds` times by `lo_steps`
+    Gauss-Newton iterations on its inliers (residual < `threshold_px`). Success needs >= 4
+    valid points and >= max(4, `min_inliers`) inliers.
+
+    Two paths:
+    - `adaptive=True` (default): samples are drawn in rounds of `round_size` inside a
+      `lax.while_loop`, each round ranked as above against the best so far, until the best
+      inlier ratio w gives the usual bound 1 - (1 - w^3)^n >= `confidence` or `num_hypotheses`
+      samples (the maximum) are spent. Use it for one problem at a time, or for a batch whose
+      problems have similar inlier ratios: under `vmap` the loop runs until the batch's slowest
+      problem stops (a batch with one hopeless problem costs the maximum).
+    - `adaptive=False`: exactly `num_hypotheses` samples in one pass (no loop). Use it under
+      `vmap` over problems of very different difficulty (the pipeline's k retrieved images,
+      most of them wrong), where the adaptive loop would run to the maximum anyway, and when a
+      fixed cost per call matters.
     """
-    dt = uv.dtype if jnp.issubdtype(uv.dtype, jnp.floating) else jnp.float32
-    uv, X, K = uv.astype(dt), X.astype(dt), K.astype(dt)
+    if adaptive:
+        return _ransac_pnp_adaptive(key, uv, X, valid, K, threshold_px=threshold_px, max_hypotheses=num_hypotheses,
+                                    confidence=confidence, round_size=round_size,
+                                    preemptive_points=preemptive_points, preemptive_keep=preemptive_keep,
+                                    lo_rounds=lo_rounds, lo_steps=lo_steps, min_inliers=min_inliers)
+    dt, uv, X, K, valid = _prepare(uv, X, valid, K)
     N = uv.shape[0]
-    valid = valid & jnp.all(jnp.isfinite(uv), axis=1) & jnp.all(jnp.isfinite(X), axis=1)
-    uv = jnp.where(valid[:, None], uv, 0.0)
-    X = jnp.where(valid[:, None], X, 0.0)
     n_valid = jnp.sum(valid).astype(jnp.int32)
     thr2 = jnp.asarray(threshold_px, dt) ** 2
     if N < 3:  # static shape: nothing to sample
-        return PnPResult(jnp.eye(3, dtype=dt), jnp.zeros(3, dt), jnp.zeros(N, bool), jnp.int32(0), jnp.bool_(False))
+        return PnPResult(jnp.eye(3, dtype=dt), jnp.zeros(3, dt), jnp.zeros(N, bool), jnp.int32(0), jnp.bool_(False),
+                         jnp.int32(0))
 
     order = jnp.argsort(~valid, stable=True)          # valid points first
     n_s = jnp.maximum(n_valid, 3)
@@ -339,7 +356,15 @@ def ransac_pnp(key: jax.Array, uv: Float[Array, "N 2"], X: Float[Array, "N 3"], 
     b = top[jnp.argmin(cost_full)]
     R, t = Rs[b], ts[b]
     best_cost = jnp.min(cost_full)
+    return _local_optimisation(R, t, best_cost, K, X, uv, valid, n_valid, thr2, lo_rounds, lo_steps, min_inliers,
+                               jnp.int32(num_hypotheses))
 
+
+def _local_optimisation(R, t, best_cost, K, X, uv, valid, n_valid, thr2, lo_rounds, lo_steps, min_inliers,
+                        num_samples):
+    """LO on the RANSAC winner (Gauss-Newton on its inliers, kept when the MSAC cost does not
+    grow) and the final inliers / success flags."""
+    dt = uv.dtype
     for _ in range(lo_rounds):
         r2, front = _squared_reprojection(R, t, K, X, uv)
         inl = valid & front & (r2 < thr2)
@@ -358,4 +383,70 @@ def ransac_pnp(key: jax.Array, uv: Float[Array, "N 2"], X: Float[Array, "N 3"], 
     R = jnp.where(success, R, jnp.eye(3, dtype=dt))
     t = jnp.where(success, t, 0.0)
     inliers = inliers & success
-    return PnPResult(R, t, inliers, jnp.where(success, num, 0), success)
+    return PnPResult(R, t, inliers, jnp.where(success, num, 0), success, num_samples)
+
+
+def _prepare(uv, X, valid, K):
+    dt = uv.dtype if jnp.issubdtype(uv.dtype, jnp.floating) else jnp.float32
+    uv, X, K = uv.astype(dt), X.astype(dt), K.astype(dt)
+    valid = valid & jnp.all(jnp.isfinite(uv), axis=1) & jnp.all(jnp.isfinite(X), axis=1)
+    uv = jnp.where(valid[:, None], uv, 0.0)
+    X = jnp.where(valid[:, None], X, 0.0)
+    return dt, uv, X, K, valid
+
+
+def _ransac_pnp_adaptive(key, uv, X, valid, K, *, threshold_px, max_hypotheses, confidence, round_size,
+                         preemptive_points, preemptive_keep, lo_rounds, lo_steps, min_inliers) -> PnPResult:
+    """The adaptive path of `ransac_pnp` (rounds in a `lax.while_loop`)."""
+    dt, uv, X, K, valid = _prepare(uv, X, valid, K)
+    N = uv.shape[0]
+    n_valid = jnp.sum(valid).astype(jnp.int32)
+    thr2 = jnp.asarray(threshold_px, dt) ** 2
+    if N < 3:
+        return PnPResult(jnp.eye(3, dtype=dt), jnp.zeros(3, dt), jnp.zeros(N, bool), jnp.int32(0), jnp.bool_(False),
+                         jnp.int32(0))
+    round_size = max(1, min(round_size, max_hypotheses))
+    max_rounds = -(-max_hypotheses // round_size)
+    order = jnp.argsort(~valid, stable=True)
+    n_s = jnp.maximum(n_valid, 3)
+    rays = jnp.concatenate([uv, jnp.ones((N, 1), dt)], axis=1) @ jnp.linalg.inv(K).T
+    P = min(preemptive_points, N)
+    log_fail = jnp.log(jnp.asarray(1.0 - confidence, jnp.float32))
+
+    def one_round(k):
+        k_sample, k_sub = jax.random.split(k)
+        triples = order[_distinct_triples(k_sample, n_s, round_size)]
+        Rs, ts, oks = jax.vmap(p3p)(rays[triples], X[triples])
+        Rs, ts, oks = Rs.reshape(-1, 3, 3), ts.reshape(-1, 3), oks.reshape(-1)
+        sub = order[jnp.minimum((jax.random.uniform(k_sub, (P,)) * n_s).astype(jnp.int32), n_s - 1)]
+        cost_sub = jnp.where(oks, _msac_costs(Rs, ts, K, X[sub], uv[sub], valid[sub], thr2), jnp.inf)
+        _, top = jax.lax.top_k(-cost_sub, min(preemptive_keep, Rs.shape[0]))
+        cost_full = jnp.where(oks[top], _msac_costs(Rs[top], ts[top], K, X, uv, valid, thr2), jnp.inf)
+        b = top[jnp.argmin(cost_full)]
+        return Rs[b], ts[b], jnp.min(cost_full)
+
+    def needed_rounds(R, t):
+        r2, front = _squared_reprojection(R, t, K, X, uv)
+        w = jnp.sum(valid & front & (r2 < thr2)) / jnp.maximum(n_valid, 1).astype(jnp.float32)
+        p_good = jnp.clip(w.astype(jnp.float32) ** 3, 1e-12, 1.0 - 1e-7)
+        samples = log_fail / jnp.log1p(-p_good)
+        return jnp.ceil(samples / round_size).astype(jnp.int32)
+
+    def cond(state):
+        r, _, _, _, need, _ = state
+        return (r < max_rounds) & (r < need)
+
+    def body(state):
+        r, R, t, cost, _, k = state
+        k, k_round = jax.random.split(k)
+        R_r, t_r, c_r = one_round(k_round)
+        better = c_r < cost
+        R = jnp.where(better, R_r, R)
+        t = jnp.where(better, t_r, t)
+        cost = jnp.where(better, c_r, cost)
+        return r + 1, R, t, cost, needed_rounds(R, t), k
+
+    init = (jnp.int32(0), jnp.eye(3, dtype=dt), jnp.zeros(3, dt), jnp.asarray(jnp.inf, dt), jnp.int32(max_rounds), key)
+    rounds, R, t, best_cost, _, _ = jax.lax.while_loop(cond, body, init)
+    return _local_optimisation(R, t, best_cost, K, X, uv, valid, n_valid, thr2, lo_rounds, lo_steps, min_inliers,
+                               rounds * round_size)

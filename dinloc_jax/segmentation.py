@@ -18,6 +18,10 @@ CATEGORY_IDS = {"static": STATIC, "dynamic": DYNAMIC, "unknown": UNKNOWN}
 COCO_CATEGORIES = {"person": "dynamic", "background": "static", "tv": "static", "refrigerator": "static"}
 
 
+class SegmentationError(ValueError):
+    """An image's masks cannot be made (missing or malformed mask files, wrong size); names the file."""
+
+
 class Segmenter(Protocol):
     name: str
 
@@ -58,3 +62,21 @@ def compact_categories(instances: np.ndarray, table: dict[int, str], class_to_ca
         if new < num_instances:
             category[new] = CATEGORY_IDS[class_to_category.get(table.get(int(old), ""), default)]
     return compact, category
+
+
+def segment_compact(segmenter: Segmenter, dataset, split: str, name: str, rgb: np.ndarray,
+                    num_instances: int) -> tuple[np.ndarray, np.ndarray]:
+    """Segments one image and relabels it: (instances (H, W) uint8 compact ids, 0 = background,
+    category (num_instances,) int32 before any reassignment). Raises SegmentationError naming
+    the image when its masks cannot be made or do not have the image's size."""
+    from dinloc_jax.dataset import DatasetError
+
+    try:
+        inst, table = segmenter(dataset, split, name, rgb)
+    except DatasetError as e:
+        raise SegmentationError(str(e)) from None
+    if inst.shape != rgb.shape[:2]:
+        raise SegmentationError(f"{split}/{name}: instance mask size {inst.shape} differs from the image "
+                                f"{rgb.shape[:2]} (segmenter {segmenter.name!r})")
+    compact, category = compact_categories(inst, table, dataset.classes, num_instances)
+    return compact.astype(np.uint8), category

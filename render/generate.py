@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from dinloc_jax.geometry import scale_intrinsics
 from render import cameras, io, layout, models, placement
 from render import textures as tx
 from render.mitsuba_scene import PointLight, SceneRenderer, Shape, init_mitsuba
@@ -159,9 +160,7 @@ def generate(preset: str, seed: int, out: str | Path, occupancy: float = DEFAULT
     map_renderer = SceneRenderer(map_shapes, lights, spaces)
 
     low = 8
-    K_low = K.copy()
-    K_low[:2] /= low
-    K_low[0, 2], K_low[1, 2] = (W / low - 1) / 2, (H / low - 1) / 2
+    K_low = scale_intrinsics(K, (W, H), (W / low, H / low))
     wl, hl = W // low, H // low
     base_depth = map_renderer.cast_views(K_low, [(R, t) for _, R, t in query_views], wl, hl)[0]
     est = placement.SilhouetteEstimator(K_low, (wl, hl), [(R, t) for _, R, t in query_views], base_depth)

@@ -8,6 +8,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from dinloc_jax.geometry import format_pose_line  # noqa: F401  (one writer for pose lines)
+
 
 def write_rgb(path: Path, rgb: np.ndarray) -> None:
     """(H, W, 3) uint8 RGB -> 8-bit PNG."""
@@ -54,15 +56,3 @@ def write_ply(path: Path, vertices: np.ndarray, faces: np.ndarray, colors: np.nd
         fh.write(("\n".join(header) + "\n").encode("ascii"))
         fh.write(vert.tobytes())
         fh.write(face.tobytes())
-
-
-def format_pose_line(name: str, R: np.ndarray, t: np.ndarray) -> str:
-    """`name qw qx qy qz tx ty tz` for a world-to-camera pose (qw >= 0)."""
-    from scipy.spatial.transform import Rotation
-
-    x, y, z, w = Rotation.from_matrix(np.asarray(R, float)).as_quat()
-    q = np.array([w, x, y, z])
-    if q[0] < 0:
-        q = -q
-    vals = list(q) + list(np.asarray(t, float))
-    return name + " " + " ".join(f"{v:.9f}" for v in vals)

@@ -12,7 +12,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from shapely.geometry import Point, box as sbox
+from shapely.geometry import Point
+from shapely.geometry import box as sbox
 from shapely.ops import unary_union
 
 from render import models
@@ -200,7 +201,8 @@ def build(preset: dict, rng: np.random.Generator, textures: dict) -> Layout:
                     p = np.r_[start + c * direc, 0]
                     lay.parts.append(quad(p, np.r_[-normal * WALL, 0], (0, 0, DOOR_H), "door_leaf", (None, None)))
                 p = np.r_[start + a * direc, DOOR_H]
-                lay.parts.append(quad(p, np.r_[(b - a) * direc, 0], np.r_[-normal * WALL, 0], "door_leaf", (None, None)))
+                lay.parts.append(quad(p, np.r_[(b - a) * direc, 0], np.r_[-normal * WALL, 0], "door_leaf",
+                                      (None, None)))
             if s.kind == "corridor":
                 _fake_doors(lay, s, side, start, direc, length, wall_busy[side])
         if s.kind == "room":

@@ -10,56 +10,11 @@ a fixed `supersample` x `supersample` grid of sub-pixel rays.
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
 
 import numpy as np
 
-_LLVM_CANDIDATES = ("/usr/lib/x86_64-linux-gnu/libLLVM.so.19.1", "/usr/lib/aarch64-linux-gnu/libLLVM.so.19.1")
-
-
-def init_mitsuba(variant: str | None = None) -> str:
-    """Selects the Mitsuba variant: `llvm_ad_rgb` when LLVM 19 is found, else `scalar_rgb`."""
-    if "DRJIT_LIBLLVM_PATH" not in os.environ:
-        for path in _LLVM_CANDIDATES:
-            if os.path.exists(path):
-                os.environ["DRJIT_LIBLLVM_PATH"] = path
-                break
-    import mitsuba as mi
-
-    if variant is None:
-        variant = "llvm_ad_rgb" if "DRJIT_LIBLLVM_PATH" in os.environ else "scalar_rgb"
-    if mi.variant() != variant:
-        mi.set_variant(variant)
-    return variant
-
-
-def camera_rays(K, poses, width: int, height: int, offsets):
-    """World rays for every view in `poses` [(R, t)], sub-pixel offset (S, 2) and pixel
-    (view-major, then offset, then row-major pixel), generated inside the Dr.Jit kernel.
-    Returns the rays and |K^-1 (u, v, 1)| per ray. Camera parameters are gathered from
-    arrays, so one compiled kernel serves every pose and batch of the same size class."""
-    import drjit as dr
-    import mitsuba as mi
-
-    offsets = np.asarray(offsets, np.float32).reshape(-1, 2)
-    n_pix, n_off = width * height, len(offsets)
-    idx = dr.arange(mi.UInt32, n_pix * n_off * len(poses))
-    view, rest = idx // (n_pix * n_off), idx % (n_pix * n_off)
-    sample, pix = rest // n_pix, rest % n_pix
-    u = mi.Float(pix % width) + dr.gather(mi.Float, mi.Float(offsets[:, 0]), sample)
-    v = mi.Float(pix // width) + dr.gather(mi.Float, mi.Float(offsets[:, 1]), sample)
-    Kinv = np.linalg.inv(np.asarray(K, float))
-    # Per view: R^T K^-1 (9 values, row-major) and the camera centre C (3 values).
-    M = np.stack([np.asarray(R, float).T @ Kinv for R, _ in poses]).reshape(-1).astype(np.float32)
-    C = np.stack([-np.asarray(R, float).T @ np.asarray(t, float) for R, t in poses]).reshape(-1).astype(np.float32)
-    M, C = mi.Float(M), mi.Float(C)
-    m = [dr.gather(mi.Float, M, view * 9 + k) for k in range(9)]
-    d = [m[3 * i] * u + m[3 * i + 1] * v + m[3 * i + 2] for i in range(3)]
-    # |K^-1 (u, v, 1)| = |R^T K^-1 (u, v, 1)| since R is a rotation.
-    norm = dr.sqrt(d[0] ** 2 + d[1] ** 2 + d[2] ** 2)
-    o = mi.Point3f(*[dr.gather(mi.Float, C, view * 3 + k) for k in range(3)])
-    return mi.Ray3f(o, mi.Vector3f(d[0] / norm, d[1] / norm, d[2] / norm)), norm
+from dinloc_jax.rendering import camera_rays, init_mitsuba  # noqa: F401  (shared with the library)
 
 
 @dataclass

@@ -3,16 +3,17 @@ analytic properties of the score, masks, edge cases and gradients (float64 finit
 
 from __future__ import annotations
 
-import numpy as np
 import jax
 import jax.numpy as jnp
+import numpy as np
 import pytest
 import torch
 from kornia.feature import DenseSIFTDescriptor
 from PIL import Image
 
-from conftest import SHARED
 from dinloc_jax import dsift
+
+from conftest import SHARED
 
 jax.config.update("jax_default_matmul_precision", "highest")
 TUM = SHARED / "data" / "tum_fr1_desk" / "rgb"
@@ -44,8 +45,8 @@ def _kornia_grid(image: np.ndarray, bin_size: int = 8) -> np.ndarray:
     return d.reshape(8, 4, 4, len(gy), len(gx)).transpose(3, 4, 1, 2, 0).reshape(len(gy), len(gx), 128)
 
 
-def test_descriptors_agree_with_kornia_dense_sift():
-    rng = np.random.default_rng()
+def test_descriptors_agree_with_kornia_dense_sift(seed):
+    rng = np.random.default_rng(seed)
     image = _tum(rng)
     desc, valid = jax.jit(dsift.dense_rootsift)(jnp.asarray(image))
     desc, valid = np.asarray(desc), np.asarray(valid)
@@ -92,8 +93,8 @@ def _numpy_descriptor(image: np.ndarray, cy: int, cx: int, bin_size: int = 8) ->
     return np.sqrt(d / d.sum())
 
 
-def test_descriptors_match_a_float64_per_pixel_reference():
-    rng = np.random.default_rng()
+def test_descriptors_match_a_float64_per_pixel_reference(seed):
+    rng = np.random.default_rng(seed)
     image = _tum(rng, (200, 150))
     desc, _ = dsift.dense_rootsift(jnp.asarray(image))
     ys, xs = np.asarray(dsift.grid_centres(150)), np.asarray(dsift.grid_centres(200))
@@ -120,8 +121,8 @@ def _error(q, s, v, k, **kw):
     return float(_verification_error(jnp.asarray(q), jnp.asarray(s), jnp.asarray(v), jnp.asarray(k), **kw))
 
 
-def test_error_of_identical_images_is_zero_and_grows_with_shift(tiny_dataset):
-    rng = np.random.default_rng()
+def test_error_of_identical_images_is_zero_and_grows_with_shift(tiny_dataset, seed):
+    rng = np.random.default_rng(seed)
     rendered = sorted((tiny_dataset / "db" / "rgb").glob("*.png"))
     shifts = [0, 1, 2, 4, 8, 16]
     errors = []
@@ -140,8 +141,8 @@ def test_error_of_identical_images_is_zero_and_grows_with_shift(tiny_dataset):
     assert np.all(np.diff(errors) > 0), errors
 
 
-def test_unkept_query_pixels_do_not_matter():
-    rng = np.random.default_rng()
+def test_unkept_query_pixels_do_not_matter(seed):
+    rng = np.random.default_rng(seed)
     query = _tum(rng, (336, 189))
     synth = np.clip(query + 0.05 * rng.normal(size=query.shape), 0, 1).astype(np.float32)
     valid = np.ones_like(query, bool)
@@ -158,8 +159,8 @@ def test_unkept_query_pixels_do_not_matter():
     assert _error(query, synth, valid, keep) == pytest.approx(_error(changed, synth, valid, keep), abs=1e-6)
 
 
-def test_no_valid_grid_point_gives_inf_without_nan():
-    rng = np.random.default_rng()
+def test_no_valid_grid_point_gives_inf_without_nan(seed):
+    rng = np.random.default_rng(seed)
     query = _tum(rng, (160, 120))
     synth = rng.random(query.shape).astype(np.float32)
     none = np.zeros_like(query, bool)
@@ -174,8 +175,8 @@ def test_no_valid_grid_point_gives_inf_without_nan():
         _error(query, synth, every, every, reduction="mean")
 
 
-def test_batched_error_equals_single_calls():
-    rng = np.random.default_rng()
+def test_batched_error_equals_single_calls(seed):
+    rng = np.random.default_rng(seed)
     query = _tum(rng, (224, 126))
     synths = np.stack([np.roll(query, i, axis=0) for i in range(5)])
     valids = rng.random(synths.shape) > 0.05
@@ -186,8 +187,8 @@ def test_batched_error_equals_single_calls():
     np.testing.assert_allclose(np.asarray(batched), single, rtol=1e-5, atol=1e-6)
 
 
-def test_gradient_is_finite_and_matches_finite_differences():
-    rng = np.random.default_rng()
+def test_gradient_is_finite_and_matches_finite_differences(seed):
+    rng = np.random.default_rng(seed)
     query = _tum(rng, (96, 72)).astype(np.float64)
     synth = np.clip(np.roll(query, 2, axis=1) + 0.02 * rng.normal(size=query.shape), 0, 1)
     valid = np.ones(query.shape, bool)
@@ -209,8 +210,8 @@ def test_gradient_is_finite_and_matches_finite_differences():
             assert np.sum(g * direction) == pytest.approx(fd, rel=1e-3, abs=1e-7)
 
 
-def test_median_without_sort_matches_numpy_and_has_a_subgradient():
-    rng = np.random.default_rng()
+def test_median_without_sort_matches_numpy_and_has_a_subgradient(seed):
+    rng = np.random.default_rng(seed)
     for n in (1, 2, 7, 1000, 14001):
         d = (rng.random(n) * 1.4).astype(np.float32)
         if n > 10:

@@ -15,8 +15,8 @@ def _line(name, R, t):
     return f"{name} {w} {x} {y} {z} {t[0]} {t[1]} {t[2]}"
 
 
-def test_known_errors_and_missing_queries(tmp_path):
-    rng = np.random.default_rng()
+def test_known_errors_and_missing_queries(tmp_path, seed):
+    rng = np.random.default_rng(seed)
     n = 6
     R_gt = Rotation.random(n, random_state=int(rng.integers(1 << 30))).as_matrix()
     t_gt = rng.normal(size=(n, 3))

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from dinloc_jax.features import BACKENDS, Extractor, FeatureCache, Features, mutual_nearest_neighbours
+
 from tum import K_FR1, read_depth, read_rgb, tum_frames
 
 
@@ -25,9 +26,9 @@ def _transfer_error(kp_a, kp_b, depth_a, Ra, ta, Rb, tb) -> np.ndarray:
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
-def test_backend_matches_agree_with_ground_truth_geometry(backend):
+def test_backend_matches_agree_with_ground_truth_geometry(backend, seed):
     frames = tum_frames()
-    rng = np.random.default_rng()
+    rng = np.random.default_rng(seed)
     # Fast camera motion blurs the frames and stretches the motion-capture time offset: draw a pair
     # among the slower half of the sequence (by rotation between consecutive frames).
     turn = [np.arccos(np.clip((np.trace(a[2] @ b[2].T) - 1) / 2, -1, 1)) for a, b in zip(frames, frames[1:])]
@@ -57,8 +58,8 @@ def test_no_features_and_blank_images():
         Extractor("superpoint+nn")
 
 
-def test_mutual_nearest_neighbours_against_brute_force():
-    rng = np.random.default_rng()
+def test_mutual_nearest_neighbours_against_brute_force(seed):
+    rng = np.random.default_rng(seed)
     a = rng.normal(size=(300, 32)).astype(np.float32)
     b = np.concatenate([a[:150] + 0.1 * rng.normal(size=(150, 32)), rng.normal(size=(200, 32))]).astype(np.float32)
     a /= np.linalg.norm(a, axis=1, keepdims=True)
@@ -71,8 +72,8 @@ def test_mutual_nearest_neighbours_against_brute_force():
     assert mutual_nearest_neighbours(a[:0], b).shape == (0, 2)
 
 
-def test_feature_cache_round_trip_and_corrupt_file(tmp_path):
-    rng = np.random.default_rng()
+def test_feature_cache_round_trip_and_corrupt_file(tmp_path, seed):
+    rng = np.random.default_rng(seed)
     f = Features(rng.random((5, 2), np.float32), rng.random((5, 64), np.float32), rng.random(5, np.float32))
     cache = FeatureCache(tmp_path, "xfeat+mnn")
     assert cache.get("db/x") is None
@@ -83,3 +84,32 @@ def test_feature_cache_round_trip_and_corrupt_file(tmp_path):
     next(tmp_path.glob("features-*.h5")).write_bytes(b"garbage")
     with pytest.warns(UserWarning, match="corrupt"):
         assert FeatureCache(tmp_path, "xfeat+mnn").get("db/x") is None
+
+
+@pytest.mark.parametrize("mode", ["similarity", "ratio"])
+def test_batched_mnn_equals_one_image_calls(mode, seed):
+    from dinloc_jax.features import batched_mutual_nearest_neighbours
+
+    rng = np.random.default_rng(seed)
+    a = np.abs(rng.normal(size=(400, 32))).astype(np.float32)
+    a /= np.linalg.norm(a, axis=1, keepdims=True)
+    dbs = []
+    for n in (350, 0, 120, 512, 3):            # different sizes, one empty image
+        b = np.abs(np.concatenate([a[:n // 2] + 0.05 * rng.normal(size=(n // 2, 32)),
+                                   rng.normal(size=(n - n // 2, 32))])).astype(np.float32)
+        dbs.append(b / np.maximum(np.linalg.norm(b, axis=1, keepdims=True), 1e-12))
+    kw = {"min_similarity": 0.8} if mode == "similarity" else {"max_ratio": 0.8}
+    batched = batched_mutual_nearest_neighbours(a, dbs, **kw)
+    assert len(batched) == len(dbs)
+    for b, got in zip(dbs, batched):
+        assert np.array_equal(got, mutual_nearest_neighbours(a, b, **kw)), len(b)
+    assert sum(len(m) for m in batched) > 50
+    assert [m.shape for m in batched_mutual_nearest_neighbours(a[:0], dbs)] == [(0, 2)] * len(dbs)
+    assert batched_mutual_nearest_neighbours(a, []) == []
+
+
+def test_sift_honours_max_keypoints():
+    ex = Extractor("sift+mnn", max_keypoints=300)
+    for rgb_path, *_ in tum_frames()[:3]:
+        f = ex.extract(read_rgb(rgb_path))
+        assert 250 <= len(f) <= 300 and len(f.descriptors) == len(f.scores) == len(f)

@@ -23,8 +23,8 @@ def _K(rng):
     return np.array([[f, 0, rng.uniform(200, 700)], [0, f * rng.uniform(0.95, 1.05), rng.uniform(150, 400)], [0, 0, 1]])
 
 
-def test_project_matches_opencv_and_backproject_inverts():
-    rng = np.random.default_rng()
+def test_project_matches_opencv_and_backproject_inverts(seed):
+    rng = np.random.default_rng(seed)
     K, (R, t) = _K(rng), _random_pose(rng)
     xc = np.column_stack([rng.uniform(-2, 2, (500, 2)), rng.uniform(0.5, 10, 500)])
     X = (R.T @ (xc - t).T).T
@@ -37,8 +37,8 @@ def test_project_matches_opencv_and_backproject_inverts():
     np.testing.assert_allclose(np.asarray(back), xc, rtol=1e-4, atol=1e-4)
 
 
-def test_camera_center_and_pose_error():
-    rng = np.random.default_rng()
+def test_camera_center_and_pose_error(seed):
+    rng = np.random.default_rng(seed)
     R, t = _random_pose(rng)
     C = np.asarray(camera.camera_center(jnp.asarray(R), jnp.asarray(t)))
     np.testing.assert_allclose(C, -R.T @ t, atol=1e-5)
@@ -60,12 +60,13 @@ def _fundamental_np(K1, R1, t1, K2, R2, t2):
     return F / np.linalg.norm(F)
 
 
-def test_fundamental_matches_float64_and_exact_correspondences():
-    rng = np.random.default_rng()
+def test_fundamental_matches_float64_and_exact_correspondences(seed):
+    rng = np.random.default_rng(seed)
     for _ in range(20):
         K1, K2 = _K(rng), _K(rng)
         (R1, t1), (R2, t2) = _random_pose(rng), _random_pose(rng)
-        F = np.asarray(epipolar.fundamental_from_poses(*(jnp.asarray(a, jnp.float32) for a in (K1, R1, t1, K2, R2, t2))))
+        F = np.asarray(epipolar.fundamental_from_poses(*(jnp.asarray(a, jnp.float32)
+                                                         for a in (K1, R1, t1, K2, R2, t2))))
         ref = _fundamental_np(K1, R1, t1, K2, R2, t2)
         sign = np.sign(np.sum(F * ref))
         np.testing.assert_allclose(sign * F, ref, atol=2e-5)
@@ -80,8 +81,8 @@ def test_fundamental_matches_float64_and_exact_correspondences():
         assert np.median(err[front]) < 1e-2
 
 
-def test_sampson_error_matches_float64_formula_and_verify_thresholds():
-    rng = np.random.default_rng()
+def test_sampson_error_matches_float64_formula_and_verify_thresholds(seed):
+    rng = np.random.default_rng(seed)
     K1, K2 = _K(rng), _K(rng)
     (R1, t1), (R2, t2) = _random_pose(rng), _random_pose(rng)
     F = _fundamental_np(K1, R1, t1, K2, R2, t2)
@@ -103,13 +104,13 @@ def test_sampson_error_matches_float64_formula_and_verify_thresholds():
     assert (ok == expect).mean() > 0.995 and not ok[5]
 
 
-def test_verify_matches_vmaps():
-    rng = np.random.default_rng()
+def test_verify_matches_vmaps(seed):
+    rng = np.random.default_rng(seed)
     B = 8
     K = np.stack([_K(rng) for _ in range(B)])
     poses = [(_random_pose(rng), _random_pose(rng)) for _ in range(B)]
-    R1 = np.stack([p[0][0] for p in poses]); t1 = np.stack([p[0][1] for p in poses])
-    R2 = np.stack([p[1][0] for p in poses]); t2 = np.stack([p[1][1] for p in poses])
+    R1, t1 = np.stack([p[0][0] for p in poses]), np.stack([p[0][1] for p in poses])
+    R2, t2 = np.stack([p[1][0] for p in poses]), np.stack([p[1][1] for p in poses])
     uv1, uv2 = rng.uniform(0, 640, (B, 50, 2)), rng.uniform(0, 480, (B, 50, 2))
     valid = np.ones((B, 50), bool)
     f = jax.vmap(epipolar.verify_matches, in_axes=(0,) * 9 + (None,))

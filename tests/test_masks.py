@@ -6,8 +6,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dinloc_jax.masks import (DYNAMIC, STATIC, UNKNOWN, keep_matches, moving_object_criterion,
-                              reassign_small_masks, reassign_unknown_masks)
+from dinloc_jax.masks import (
+    DYNAMIC,
+    STATIC,
+    UNKNOWN,
+    keep_matches,
+    moving_object_criterion,
+    reassign_small_masks,
+    reassign_unknown_masks,
+)
 
 
 def _labels():
@@ -60,7 +67,8 @@ def test_empty_masks_and_vmap():
     cat = np.zeros((2, 4), np.int32)
     uv = np.zeros((2, 0, 2), np.float32)
     beta = jax.vmap(lambda i, u: moving_object_criterion(i, u, jnp.zeros(0, bool), jnp.zeros(0, jnp.int32),
-                                                         jnp.zeros(0, bool), num_instances=4))(jnp.asarray(img), jnp.asarray(uv))
+                                                         jnp.zeros(0, bool), num_instances=4))(
+        jnp.asarray(img), jnp.asarray(uv))
     assert np.asarray(beta).shape == (2, 4) and not np.asarray(beta).any()
     out = jax.vmap(lambda i, c: reassign_small_masks(i, c, 10))(jnp.asarray(img), jnp.asarray(cat))
     assert np.asarray(out).tolist() == [[0] * 4] * 2

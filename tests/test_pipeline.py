@@ -15,13 +15,6 @@ from dinloc_jax.mapping import MapError, build_map, load_map
 from dinloc_jax.pipeline import LocalizeConfig, localize
 
 
-@pytest.fixture(scope="session")
-def tiny_map(tiny_dataset, tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("map") / "tiny_map"
-    build_map(tiny_dataset, out, progress=False)
-    return out
-
-
 def test_map_has_tracks_mesh_and_reloads_exactly(tiny_map, tiny_dataset):
     m = load_map(tiny_map)
     assert m.info["num_tracks"] > 100 and m.info["tracks_length_ge3"] > 10
@@ -85,11 +78,12 @@ def test_bad_queries_fail_one_by_one(tiny_map, tiny_dataset, tmp_path):
     (ds / "query_dynamic" / "instances" / f"{names[3]}.json").write_text(json.dumps(table))
     out = tmp_path / "r.txt"
     s = localize(tiny_map, ds, "query_dynamic", out, LocalizeConfig(variant="d-inloc"), progress=False, limit=6)
-    failed = s["failed"]
-    assert "missing image" in failed[names[0]]
-    assert "size" in failed[names[1]]
-    assert "keypoints" in failed[names[2]] or "consensus" in failed[names[2]]
-    assert "dynamic" in failed[names[3]]
+    codes = s["failure_codes"]
+    assert codes[names[0]] == "unreadable_image" and "missing image" in s["failed"][names[0]]
+    assert codes[names[1]] == "wrong_size"
+    assert codes[names[2]] in ("too_few_keypoints", "no_consensus")
+    assert codes[names[3]] == "too_few_keypoints"          # every keypoint on the person
+    assert set(codes) == set(names[:4])
     assert s["localized"] == 2 and set(read_results(out)) == set(names[4:6])
     rows = evaluate([out], ds, "query_dynamic", tmp_path / "ev", labels=["x"])
     assert rows["x"]["localized"] == 2 and rows["x"]["queries"] == len(names)
@@ -126,5 +120,40 @@ def test_wrong_size_depth_is_a_clear_error_before_any_work(tiny_dataset, tmp_pat
     depth = sorted((ds / "db" / "depth").glob("*.png"))[3]
     cv2.imwrite(str(depth), np.zeros((10, 20), np.uint16))
     with pytest.raises(MapError, match=rf"{depth.name}: size \(20, 10\)"):
+        build_map(ds, tmp_path / "map", progress=False)
+    assert not (tmp_path / "map").exists()
+
+
+def test_map_holds_database_masks_with_gamma(tiny_map, tiny_dataset):
+    """The map's per-keypoint instance ids, mask sizes and categories equal what segmenting the
+    database image gives, and the small-mask reassignment (gamma) is applied to them."""
+    from dinloc_jax.dataset import load
+    from dinloc_jax.masks import NUM_INSTANCES, STATIC, UNKNOWN
+    from dinloc_jax.segmentation import OracleSegmenter, segment_compact
+
+    m = load_map(tiny_map)
+    ds = load(tiny_dataset, splits=("db",))
+    cfg = m.config
+    for i, name in enumerate(ds["db"].names[:40]):
+        inst, cat = segment_compact(OracleSegmenter(), ds, "db", name, ds.read_rgb("db", name), NUM_INSTANCES)
+        kp = m.keypoints[m.image_slice(i)]
+        px = np.rint(kp).astype(int)
+        inside = (px[:, 0] >= 0) & (px[:, 0] < inst.shape[1]) & (px[:, 1] >= 0) & (px[:, 1] < inst.shape[0])
+        rows, cols = np.clip(px[:, 1], 0, inst.shape[0] - 1), np.clip(px[:, 0], 0, inst.shape[1] - 1)
+        expect = np.where(inside, inst[rows, cols], 0)
+        assert np.array_equal(m.kp_instance[m.image_slice(i)], expect), name
+        sizes = np.bincount(inst.ravel(), minlength=NUM_INSTANCES)[:NUM_INSTANCES]
+        assert np.array_equal(m.mask_pixels[i], sizes)
+        assert np.array_equal(m.mask_category_raw[i], cat)
+        small = (cat == UNKNOWN) & (sizes < cfg.gamma)
+        assert np.array_equal(m.mask_category[i], np.where(small, STATIC, cat))
+    assert m.mask_category.dtype == np.int8 and m.kp_instance.dtype == np.uint8
+
+
+def test_missing_database_masks_fail_at_map_time(tiny_dataset, tmp_path):
+    ds = _copy_dataset(tiny_dataset, tmp_path / "bad")
+    victim = sorted((ds / "db" / "instances").glob("*.json"))[5]
+    victim.unlink()
+    with pytest.raises(MapError, match=victim.stem):
         build_map(ds, tmp_path / "map", progress=False)
     assert not (tmp_path / "map").exists()

@@ -39,8 +39,8 @@ def _constraint_condition(xc):
     return np.linalg.cond(J)
 
 
-def test_p3p_recovers_true_pose_in_float32():
-    rng = np.random.default_rng()
+def test_p3p_recovers_true_pose_in_float32(seed):
+    rng = np.random.default_rng(seed)
     n = 10_000
     R, t, C, xc, X = _p3p_problems(rng, n)
     bear = xc / np.linalg.norm(xc, axis=2, keepdims=True)
@@ -63,7 +63,8 @@ def test_p3p_degenerate_inputs_are_flagged():
     R, t, ok = p3p(jnp.asarray(y, jnp.float32), jnp.asarray(X, jnp.float32))
     assert not np.asarray(ok).any() and np.isfinite(np.asarray(R)).all()
     X2 = np.array([[0, 0, 5.0], [0, 0, 5.0], [1, 1, 5.0]])          # repeated point
-    R, t, ok = p3p(jnp.asarray(X2 / np.linalg.norm(X2, axis=1, keepdims=True), jnp.float32), jnp.asarray(X2, jnp.float32))
+    R, t, ok = p3p(jnp.asarray(X2 / np.linalg.norm(X2, axis=1, keepdims=True), jnp.float32),
+                   jnp.asarray(X2, jnp.float32))
     assert not np.asarray(ok).any() and np.isfinite(np.asarray(t)).all()
 
 
@@ -90,8 +91,8 @@ def _ours(key, obs, X, valid=None):
                        jnp.asarray(K_SMALL, jnp.float32))
 
 
-def test_ransac_matches_poselib_and_opencv():
-    rng = np.random.default_rng()
+def test_ransac_matches_poselib_and_opencv(seed):
+    rng = np.random.default_rng(seed)
     cam = {"model": "PINHOLE", "width": 672, "height": 378, "params": [517.0, 517.0, 335.5, 188.5]}
     ours, pl, cv = [], [], []
     for i in range(24):
@@ -112,18 +113,19 @@ def test_ransac_matches_poselib_and_opencv():
     assert np.median(ours) <= 1.1 * np.median(cv) + 1e-4
 
 
-def test_ransac_inliers_and_determinism():
-    rng = np.random.default_rng()
+def test_ransac_inliers_and_determinism(seed):
+    rng = np.random.default_rng(seed)
     obs, X, R, t, C = make_problem(rng, outliers=0.3)
     a = _ours(jax.random.PRNGKey(3), obs, X)
     b = _ours(jax.random.PRNGKey(3), obs, X)
-    assert np.array_equal(np.asarray(a.R), np.asarray(b.R)) and np.array_equal(np.asarray(a.inliers), np.asarray(b.inliers))
+    assert np.array_equal(np.asarray(a.R), np.asarray(b.R))
+    assert np.array_equal(np.asarray(a.inliers), np.asarray(b.inliers))
     assert bool(a.success) and abs(int(a.num_inliers) - 700) < 60
     assert int(a.num_inliers) == int(np.asarray(a.inliers).sum())
 
 
-def test_ransac_vmap_equals_single_calls():
-    rng = np.random.default_rng()
+def test_ransac_vmap_equals_single_calls(seed):
+    rng = np.random.default_rng(seed)
     probs = [make_problem(rng, N=300) for _ in range(64)]
     obs = jnp.asarray(np.stack([p[0] for p in probs]), jnp.float32)
     X = jnp.asarray(np.stack([p[1] for p in probs]), jnp.float32)
@@ -139,8 +141,8 @@ def test_ransac_vmap_equals_single_calls():
 
 
 @pytest.mark.parametrize("case", ["too_few", "all_outliers", "collinear", "behind", "nan"])
-def test_ransac_edge_cases(case):
-    rng = np.random.default_rng()
+def test_ransac_edge_cases(case, seed):
+    rng = np.random.default_rng(seed)
     obs, X, R, t, C = make_problem(rng, N=200, outliers=0.0)
     valid = np.ones(200, bool)
     if case == "too_few":
@@ -167,3 +169,38 @@ def test_ransac_edge_cases(case):
         assert np.linalg.norm(-np.asarray(r.R).T @ np.asarray(r.t) - C) < 0.05
     else:
         assert not bool(r.success) and int(r.num_inliers) == 0 and not np.asarray(r.inliers).any()
+
+
+def test_adaptive_ransac_stops_early_and_matches_the_fixed_path(seed):
+    """At 50 % outliers the 0.999 bound needs ~52 samples: one round of 64 of the adaptive path;
+    at 75 % outliers it runs to the maximum. Both paths find the true pose."""
+    rng = np.random.default_rng(seed)
+    K = jnp.asarray(K_SMALL, jnp.float32)
+    for outliers in (0.5, 0.75):
+        obs, X, R, t, C = make_problem(rng, outliers=outliers)
+        args = (jax.random.PRNGKey(1), jnp.asarray(obs, jnp.float32), jnp.asarray(X, jnp.float32),
+                jnp.ones(len(obs), bool), K)
+        for adaptive in (True, False):
+            r = jax.jit(lambda *a, ad=adaptive: ransac_pnp(*a, num_hypotheses=512, adaptive=ad))(*args)
+            assert bool(r.success), (outliers, adaptive)
+            assert np.linalg.norm(-np.asarray(r.R).T @ np.asarray(r.t) - C) < 0.05, (outliers, adaptive)
+            if not adaptive:
+                assert int(r.num_samples) == 512
+            elif outliers == 0.5:
+                assert int(r.num_samples) == 64          # ceil(52 / 64) rounds
+            else:
+                assert int(r.num_samples) >= 384          # ~440 samples needed at 25 % inliers
+
+
+def test_adaptive_ransac_edge_cases(seed):
+    rng = np.random.default_rng(seed)
+    obs, X, R, t, C = make_problem(rng, N=200, outliers=0.0)
+    K = jnp.asarray(K_SMALL, jnp.float32)
+    run = jax.jit(lambda k, a, b, v: ransac_pnp(k, a, b, v, K, adaptive=True))
+    valid = np.zeros(200, bool)
+    valid[:3] = True
+    r = run(jax.random.PRNGKey(0), jnp.asarray(obs, jnp.float32), jnp.asarray(X, jnp.float32), jnp.asarray(valid))
+    assert not bool(r.success) and np.isfinite(np.asarray(r.R)).all()
+    r = run(jax.random.PRNGKey(0), jnp.asarray(obs, jnp.float32), jnp.asarray(rng.uniform(-5, 5, X.shape), jnp.float32),
+            jnp.ones(200, bool))
+    assert not bool(r.success) and int(r.num_inliers) == 0

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from dinloc_jax.retrieval import GlobalDescriptor, recall_at_k, top_k
+
 from tum import read_rgb, tum_frames
 
 
@@ -24,8 +25,8 @@ def test_nearby_frames_are_retrieved_first(describer):
     assert np.mean(np.abs(near - np.arange(len(frames))) <= 2) > 0.7
 
 
-def test_mask_leaves_out_the_masked_pixels_exactly(describer):
-    rng = np.random.default_rng()
+def test_mask_leaves_out_the_masked_pixels_exactly(describer, seed):
+    rng = np.random.default_rng(seed)
     rgb = read_rgb(tum_frames()[int(rng.integers(0, 100))][0])
     keep = np.ones(rgb.shape[:2], bool)
     assert np.array_equal(describer(rgb, keep), describer(rgb))
@@ -41,8 +42,8 @@ def test_mask_leaves_out_the_masked_pixels_exactly(describer):
         describer(rgb, keep[:10])
 
 
-def test_top_k_against_brute_force():
-    rng = np.random.default_rng()
+def test_top_k_against_brute_force(seed):
+    rng = np.random.default_rng(seed)
     q, d = rng.normal(size=(7, 16)), rng.normal(size=(30, 16))
     got = top_k(q, d, 5)
     ref = np.stack([sorted(range(30), key=lambda j: -float(q[i] @ d[j]))[:5] for i in range(7)])

@@ -1,0 +1,303 @@
+"""The online steps of Algorithm 1 (paper, lines 12-37), one function each, in the paper's order:
+
+    read_query -> segment_query -> query_keypoints -> retrieve -> correspondences_2d3d
+    -> estimate_poses -> shortlist -> render_candidates -> score_candidates -> select_pose
+
+Each takes and returns small typed values (NamedTuples of NumPy arrays; shapes below) so a
+stage can be called, tested or replaced on its own. A stage that cannot go on raises
+`StageFailure(code, message)` with a code from `FAILURE_CODES`. The JAX kernels they call are
+compiled once per static shape (padded sizes) and option set and cached at module level.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dinloc_jax import masks, pnp
+from dinloc_jax.features import Features, match_many
+from dinloc_jax.geometry import scale_intrinsics
+
+FAILURE_CODES = ("unreadable_image", "wrong_size", "no_masks", "too_few_keypoints", "no_consensus", "error")
+
+
+class StageFailure(Exception):
+    """A query cannot be localized: `code` (one of FAILURE_CODES) and a human-readable message."""
+
+    def __init__(self, code: str, message: str):
+        if code not in FAILURE_CODES:
+            raise ValueError(f"unknown failure code {code!r}")
+        super().__init__(message)
+        self.code, self.message = code, message
+
+
+class QueryMasks(NamedTuple):
+    """instances (H, W) uint8 compact ids (0 = background); category (M,) int32 after the small-mask
+    reassignment (masks.STATIC / DYNAMIC / UNKNOWN); dynamic (H, W) bool, pixels on DYNAMIC masks."""
+    instances: np.ndarray
+    category: np.ndarray
+    dynamic: np.ndarray
+
+
+class Retrieved(NamedTuple):
+    """indices (k,) int64 of the database images, best first; similarity (k,) float32 (cosine)."""
+    indices: np.ndarray
+    similarity: np.ndarray
+
+
+class Correspondences(NamedTuple):
+    """2D-3D correspondences of the k retrieved images, padded to a power-of-two bucket n:
+    uv (k, n, 2) float32 query pixels, X (k, n, 3) float32 world points (m), valid (k, n) bool;
+    num_matches (k,) int, the valid count per image (after the mask filter)."""
+    uv: np.ndarray
+    X: np.ndarray
+    valid: np.ndarray
+    num_matches: np.ndarray
+
+
+class PoseCandidates(NamedTuple):
+    """One PnP pose per retrieved image: R (k, 3, 3), t (k, 3) float64 world-to-camera;
+    num_inliers (k,) int (0 on failure); success (k,) bool."""
+    R: np.ndarray
+    t: np.ndarray
+    num_inliers: np.ndarray
+    success: np.ndarray
+
+
+class Renders(NamedTuple):
+    """Candidate views at the verification resolution (h, w): grey (l, h, w) float32 in [0, 1],
+    valid (l, h, w) bool (geometry hit), zero-padded to the static count l; count = real views;
+    K (3, 3) their intrinsics."""
+    grey: np.ndarray
+    valid: np.ndarray
+    count: int
+    K: np.ndarray
+
+
+class Selection(NamedTuple):
+    """The chosen candidate: index into the shortlist, R (3, 3), t (3,), its inlier count."""
+    index: int
+    R: np.ndarray
+    t: np.ndarray
+    num_inliers: int
+
+
+# ----------------------------------------------------------------------------------- kernels
+@lru_cache(maxsize=None)
+def _small_kernel():
+    return jax.jit(masks.reassign_small_masks)
+
+
+@lru_cache(maxsize=None)
+def _keep_kernel():
+    return jax.jit(masks.keep_matches)
+
+
+@lru_cache(maxsize=None)
+def _filter_kernel(min_track_length: int):
+    """vmap over the k images of: beta on the query and the database image, reassignment of
+    unknown masks, match filtering (Algorithm 1, lines 21-25)."""
+
+    def one(q_inst, q_cat, db_ids, db_sizes, db_cat, uv_q, valid, length, delta):
+        M = q_cat.shape[0]
+        beta_q = masks.moving_object_criterion(q_inst, uv_q, valid, length, valid, num_instances=M,
+                                               min_track_length=min_track_length)
+        beta_db = masks.criterion_from_ids(db_ids, valid, length, valid, db_sizes, min_track_length=min_track_length)
+        cq = masks.reassign_unknown_masks(q_cat, beta_q, delta)
+        cdb = masks.reassign_unknown_masks(db_cat, beta_db, delta)
+        return masks.keep_matches(q_inst, cq, uv_q, valid) & masks.keep_by_ids(db_ids, cdb, valid)
+
+    return jax.jit(jax.vmap(one, in_axes=(None, None, 0, 0, 0, 0, 0, 0, None)))
+
+
+@lru_cache(maxsize=None)
+def _pnp_kernel(K: tuple, threshold_px: float, num_hypotheses: int, adaptive: bool, confidence: float):
+    Kj = jnp.asarray(np.array(K).reshape(3, 3), jnp.float32)
+    return jax.jit(jax.vmap(lambda k, uv, X, v: pnp.ransac_pnp(
+        k, uv, X, v, Kj, threshold_px=threshold_px, num_hypotheses=num_hypotheses, adaptive=adaptive,
+        confidence=confidence)))
+
+
+@lru_cache(maxsize=None)
+def _score_kernel(scorer):
+    return jax.jit(scorer)
+
+
+# ------------------------------------------------------------------------------------ stages
+def read_query(dataset, split: str, name: str, size: tuple[int, int]) -> np.ndarray:
+    """The query photo (H, W, 3) uint8; size = (W, H) the map's. Fails with `unreadable_image`
+    or `wrong_size`."""
+    from dinloc_jax.dataset import DatasetError
+
+    try:
+        rgb = dataset.read_rgb(split, name)
+    except DatasetError as e:
+        raise StageFailure("unreadable_image", f"unreadable query image: {e}") from None
+    if rgb.shape[1::-1] != tuple(size):
+        raise StageFailure("wrong_size", f"query image size {rgb.shape[1::-1]} differs from intrinsics {tuple(size)}")
+    return rgb
+
+
+def segment_query(segmenter, dataset, split: str, name: str, rgb: np.ndarray, gamma: int,
+                  num_instances: int = masks.NUM_INSTANCES) -> QueryMasks:
+    """Instance masks of the query (Algorithm 1, lines 13-14): segment, relabel compactly, small
+    unknown masks (< gamma px) made static. Fails with `no_masks`."""
+    from dinloc_jax.segmentation import SegmentationError, segment_compact
+
+    try:
+        inst, cat = segment_compact(segmenter, dataset, split, name, rgb, num_instances)
+    except SegmentationError as e:
+        raise StageFailure("no_masks", f"no masks: {e}") from None
+    cat = np.asarray(_small_kernel()(jnp.asarray(inst), jnp.asarray(cat), gamma))
+    return QueryMasks(inst, cat, cat[inst] == masks.DYNAMIC)
+
+
+def query_keypoints(features: Features, query_masks: QueryMasks | None, pad_to: int) -> Features:
+    """Query keypoints (line 15), without those on dynamic masks when `query_masks` is given
+    (padded to `pad_to` inside the kernel so it compiles once). Fails with `too_few_keypoints`
+    below 4."""
+    if query_masks is not None and len(features):
+        n = len(features)
+        size = max(pad_to, n)
+        kp = np.zeros((size, 2), np.float32)
+        kp[:n] = features.keypoints
+        keep = np.asarray(_keep_kernel()(jnp.asarray(query_masks.instances), jnp.asarray(query_masks.category),
+                                         jnp.asarray(kp), jnp.asarray(np.arange(size) < n)))[:n]
+        features = Features(features.keypoints[keep], features.descriptors[keep], features.scores[keep])
+    if len(features) < 4:
+        raise StageFailure("too_few_keypoints", "fewer than 4 query keypoints"
+                           + (" off dynamic masks" if query_masks is not None else ""))
+    return features
+
+
+def retrieve(describer, rgb: np.ndarray, keep: np.ndarray | None, database_desc: np.ndarray, k: int) -> Retrieved:
+    """Top-k database images by the global descriptor (line 16); `keep` (H, W) bool leaves the
+    other pixels out of the query's descriptor (None: the whole image)."""
+    from dinloc_jax.retrieval import top_k
+
+    g = describer(rgb, keep)[None]
+    idx = top_k(g, database_desc, k)[0]
+    return Retrieved(idx, (g @ database_desc[idx].T)[0].astype(np.float32))
+
+
+def correspondences_2d3d(extractor, query: Features, retrieved: Retrieved, db_features: list[Features], map_,
+                         query_masks: QueryMasks | None, *, image_size: tuple[int, int], max_correspondences: int,
+                         min_track_length: int, delta: float) -> Correspondences:
+    """2D-3D correspondences for all k retrieved images (lines 19-25): matches (one batched call),
+    the 3D point of each matched database keypoint (its own depth, else its track's point),
+    and with `query_masks` the beta criterion on both images, reassignment of unknown masks
+    (delta) and match filtering, for all k images in one jit call. At most
+    `max_correspondences` a image, padded to a power-of-two bucket (>= 256)."""
+    N = max_correspondences
+    k = len(retrieved.indices)
+    all_matches = match_many(extractor, query, db_features, image_size)
+    per_image = []
+    for i, m in zip(retrieved.indices, all_matches):
+        sl = map_.image_slice(int(i))
+        xyz = map_.kp_xyz[sl][m[:, 1]]
+        track = map_.kp_track[sl][m[:, 1]]
+        fallback = np.where(track[:, None] >= 0, map_.track_xyz[np.maximum(track, 0)], np.nan)
+        xyz = np.where(np.isfinite(xyz), xyz, fallback)
+        per_image.append((m, sl, xyz, np.all(np.isfinite(xyz), 1)))
+    if query_masks is not None:
+        uv_q = np.zeros((k, N, 2), np.float32)
+        ids = np.zeros((k, N), np.int32)
+        length = np.zeros((k, N), np.int32)
+        valid = np.zeros((k, N), bool)
+        for r, (m, sl, _, _) in enumerate(per_image):
+            n = min(len(m), N)
+            uv_q[r, :n] = query.keypoints[m[:n, 0]]
+            ids[r, :n] = map_.kp_instance[sl][m[:n, 1]]
+            length[r, :n] = map_.kp_track_length[sl][m[:n, 1]]
+            valid[r, :n] = True
+        idx = np.asarray(retrieved.indices)
+        keep = np.asarray(_filter_kernel(min_track_length)(
+            jnp.asarray(query_masks.instances), jnp.asarray(query_masks.category), jnp.asarray(ids),
+            jnp.asarray(map_.mask_pixels[idx]), jnp.asarray(map_.mask_category[idx].astype(np.int32)),
+            jnp.asarray(uv_q), jnp.asarray(valid), jnp.asarray(length), delta))
+        per_image = [(m, sl, xyz, ok & _pad_to(keep[r], len(m)))
+                     for r, (m, sl, xyz, ok) in enumerate(per_image)]
+    chosen = [(query.keypoints[m[np.nonzero(ok)[0][:N], 0]], xyz[np.nonzero(ok)[0][:N]]) for m, _, xyz, ok in per_image]
+    num = np.array([len(uv) for uv, _ in chosen], np.int64)
+    n_pad = min(N, max(256, 1 << (int(num.max(initial=1)) - 1).bit_length()))
+    uv_all = np.zeros((k, n_pad, 2), np.float32)
+    X_all = np.zeros((k, n_pad, 3), np.float32)
+    valid_all = np.zeros((k, n_pad), bool)
+    for r, (uv, xyz) in enumerate(chosen):
+        uv_all[r, :len(uv)], X_all[r, :len(uv)], valid_all[r, :len(uv)] = uv, xyz, True
+    return Correspondences(uv_all, X_all, valid_all, num)
+
+
+def _pad_to(keep: np.ndarray, n: int) -> np.ndarray:
+    """The first n entries of a padded (N,) mask, False beyond N."""
+    out = np.zeros(n, bool)
+    out[:min(n, len(keep))] = keep[:min(n, len(keep))]
+    return out
+
+
+def estimate_poses(key: jax.Array, corr: Correspondences, K: np.ndarray, *, threshold_px: float,
+                   num_hypotheses: int, adaptive: bool = False, confidence: float = 0.999) -> PoseCandidates:
+    """Absolute poses of all k retrieved images in one vmap'ed LO-RANSAC PnP call (lines 26-28);
+    `key` is split into one key a problem. Fails with `no_consensus` when no pose succeeds."""
+    kern = _pnp_kernel(tuple(np.asarray(K, np.float64).ravel().tolist()), float(threshold_px), int(num_hypotheses),
+                       bool(adaptive), float(confidence))
+    keys = jax.random.split(key, corr.uv.shape[0])
+    res = kern(keys, jnp.asarray(corr.uv), jnp.asarray(corr.X), jnp.asarray(corr.valid))
+    succ = np.asarray(res.success)
+    inl = np.where(succ, np.asarray(res.num_inliers), 0).astype(np.int64)
+    if not succ.any():
+        raise StageFailure("no_consensus",
+                           f"no PnP consensus (matches per retrieved image: {corr.num_matches.tolist()})")
+    return PoseCandidates(np.asarray(res.R, np.float64), np.asarray(res.t, np.float64), inl, succ)
+
+
+def shortlist(poses: PoseCandidates, l: int) -> np.ndarray:
+    """Indices (<= l,) of the successful poses with most inliers, descending (line 31; ties keep
+    retrieval order)."""
+    order = np.argsort(-np.where(poses.success, poses.num_inliers, -1), kind="stable")
+    return np.array([int(j) for j in order if poses.success[j]][:l], np.int64)
+
+
+def render_candidates(renderer, poses: PoseCandidates, order: np.ndarray, K: np.ndarray, size: tuple[int, int],
+                      scale: float, pad_to: int) -> Renders:
+    """Renders the shortlisted poses from the map mesh at `scale` x the query size (line 34),
+    grey in [0, 1], zero-padded to `pad_to` views so the scorer compiles once."""
+    import cv2
+
+    W, H = size
+    w_s, h_s = max(32, int(round(W * scale))), max(32, int(round(H * scale)))
+    K_s = scale_intrinsics(K, (W, H), (w_s, h_s))
+    rgb, _, valid = renderer.render_views(K_s, [(poses.R[j], poses.t[j]) for j in order], w_s, h_s)
+    greys = np.stack([cv2.cvtColor(c, cv2.COLOR_RGB2GRAY) for c in rgb]).astype(np.float32) / 255.0
+    pad = pad_to - len(order)
+    greys = np.concatenate([greys, np.zeros((pad, h_s, w_s), np.float32)])
+    valid = np.concatenate([valid, np.zeros((pad, h_s, w_s), bool)])
+    return Renders(greys, valid, len(order), K_s)
+
+
+def score_candidates(scorer, rgb: np.ndarray, dynamic: np.ndarray | None, renders: Renders) -> np.ndarray:
+    """Errors (count,) of the rendered candidates against the query, lower = better, +inf when
+    nothing could be compared (line 35). `dynamic` (H, W) bool: query pixels left out
+    (D-InLoc); None compares every pixel. `scorer` is an entry of `scoring.SCORERS`."""
+    import cv2
+
+    h_s, w_s = renders.grey.shape[1:]
+    q_grey = cv2.resize(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY), (w_s, h_s), interpolation=cv2.INTER_AREA)
+    keep = np.ones((h_s, w_s), bool)
+    if dynamic is not None:
+        keep = cv2.resize(dynamic.astype(np.float32), (w_s, h_s), interpolation=cv2.INTER_AREA) == 0
+    errors = _score_kernel(scorer)(jnp.asarray(q_grey.astype(np.float32) / 255.0), jnp.asarray(keep),
+                                   jnp.asarray(renders.grey), jnp.asarray(renders.valid))
+    return np.asarray(errors)[:renders.count]
+
+
+def select_pose(poses: PoseCandidates, order: np.ndarray, errors: np.ndarray) -> Selection:
+    """The candidate with the lowest error (line 37; sort_poses_ascending, first); when no
+    candidate could be scored, the one with most inliers."""
+    i = int(np.argmin(errors)) if np.isfinite(errors).any() else 0
+    j = int(order[i])
+    return Selection(i, poses.R[j], poses.t[j], int(poses.num_inliers[j]))

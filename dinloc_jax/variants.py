@@ -1,0 +1,45 @@
+"""The variant registry: which switches of Algorithm 1 each named method turns on.
+
+A variant only switches stages or their options; the stages themselves are in `stages`. Add a
+variant by adding a `Variant` to `VARIANTS` (its `scorer` names an entry of `scoring.SCORERS`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class Variant:
+    """Switches of Algorithm 1.
+
+    masks_in_matching: query keypoints on dynamic masks dropped, beta criterion + match filtering;
+    masks_in_verification: dynamic query pixels left out of the candidate score;
+    masks_in_retrieval: dynamic query pixels left out of the global descriptor (not in the paper);
+    scorer: the candidate scoring stage (`scoring.SCORERS`)."""
+    name: str
+    masks_in_matching: bool
+    masks_in_verification: bool
+    masks_in_retrieval: bool = False
+    scorer: str = "dsift"
+
+    @property
+    def uses_masks(self) -> bool:
+        return self.masks_in_matching or self.masks_in_verification or self.masks_in_retrieval
+
+
+VARIANTS = {
+    "inloc": Variant("inloc", masks_in_matching=False, masks_in_verification=False),
+    # D-InLoc as this library runs it: the paper's masks in matching and verification, and also in
+    # retrieval (dynamic pixels left out of the global descriptor), where the generated data shows
+    # the largest loss (people in front of the camera push the right database images out of the top k).
+    "d-inloc": Variant("d-inloc", masks_in_matching=True, masks_in_verification=True, masks_in_retrieval=True),
+    # Exactly the paper's Algorithm 1 (retrieval without masks), for the ablation.
+    "d-inloc-alg1": Variant("d-inloc-alg1", masks_in_matching=True, masks_in_verification=True),
+}
+
+
+def get_variant(name: str) -> Variant:
+    if name not in VARIANTS:
+        raise ValueError(f"unknown variant {name!r}; choose one of {', '.join(VARIANTS)}")
+    return VARIANTS[name]

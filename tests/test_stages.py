@@ -1,0 +1,247 @@
+"""Each online stage of Algorithm 1 on its own (inputs built by hand or from `tiny`), and every
+failure code of the per-query record."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import jax
+import numpy as np
+import pytest
+
+from dinloc_jax import stages
+from dinloc_jax.dataset import load
+from dinloc_jax.features import Features
+from dinloc_jax.mapping import load_map
+from dinloc_jax.masks import DYNAMIC, STATIC, UNKNOWN
+from dinloc_jax.pipeline import LocalizeConfig, Localizer, localize
+from dinloc_jax.segmentation import OracleSegmenter
+
+jax.config.update("jax_default_matmul_precision", "highest")
+
+
+@pytest.fixture(scope="module")
+def loc(tiny_map, tiny_dataset):
+    ds = load(tiny_dataset, check_files=False)
+    return Localizer(load_map(tiny_map), ds, LocalizeConfig(variant="d-inloc"), progress=False)
+
+
+class HandSegmenter:
+    """A fixed instance image and class table (what a real segmenter returns)."""
+    name = "hand"
+
+    def __init__(self, instances, table):
+        self.instances, self.table = instances, table
+
+    def __call__(self, dataset, split, name, rgb):
+        return self.instances, self.table
+
+
+def _first(ds, split="query_dynamic"):
+    return ds[split].names[0]
+
+
+def test_read_query_and_its_failures(loc, tiny_dataset, tmp_path):
+    import cv2
+
+    ds = loc.ds
+    rgb = stages.read_query(ds, "query_static", _first(ds, "query_static"), loc.size)
+    assert rgb.shape == (loc.size[1], loc.size[0], 3) and rgb.dtype == np.uint8
+    copy = tmp_path / "ds"
+    shutil.copytree(tiny_dataset, copy, ignore=shutil.ignore_patterns("scene", "db", "query_dynamic"))
+    bad = load(copy, splits=("query_static",), check_files=False)
+    names = bad["query_static"].names
+    (copy / "query_static" / "rgb" / f"{names[0]}.png").unlink()
+    cv2.imwrite(str(copy / "query_static" / "rgb" / f"{names[1]}.png"), np.zeros((10, 12, 3), np.uint8))
+    (copy / "query_static" / "rgb" / f"{names[2]}.png").write_bytes(b"not a png")
+    for name, code in ((names[0], "unreadable_image"), (names[1], "wrong_size"), (names[2], "unreadable_image")):
+        with pytest.raises(stages.StageFailure) as e:
+            stages.read_query(bad, "query_static", name, loc.size)
+        assert e.value.code == code, e.value.message
+        assert name in e.value.message or code == "wrong_size"
+
+
+def test_segment_query_applies_gamma_and_fails_with_no_masks(loc):
+    h, w = loc.size[1], loc.size[0]
+    inst = np.zeros((h, w), np.int32)
+    inst[:10, :10] = 7          # 100 px chair: small, becomes static at gamma 400
+    inst[20:60, 20:60] = 9      # 1600 px chair: stays unknown
+    inst[60:100, 100:140] = 3   # 1600 px person: dynamic
+    inst[0:2, 200:202] = 4      # 4 px person: small but dynamic masks are not reassigned
+    seg = HandSegmenter(inst, {7: "chair", 9: "chair", 3: "person", 4: "person"})
+    rgb = np.zeros((h, w, 3), np.uint8)
+    m = stages.segment_query(seg, loc.ds, "query_dynamic", "x", rgb, gamma=400)
+    cat_of = {old: m.category[m.instances[np.argwhere(inst == old)[0][0], np.argwhere(inst == old)[0][1]]]
+              for old in (7, 9, 3, 4)}
+    assert cat_of == {7: STATIC, 9: UNKNOWN, 3: DYNAMIC, 4: DYNAMIC}
+    assert np.array_equal(m.dynamic, (inst == 3) | (inst == 4))
+    assert m.instances.dtype == np.uint8 and m.category[0] == STATIC
+    # Wrong size and missing mask files are `no_masks`.
+    with pytest.raises(stages.StageFailure) as e:
+        stages.segment_query(HandSegmenter(inst[:-1], {}), loc.ds, "query_dynamic", "x", rgb, gamma=400)
+    assert e.value.code == "no_masks" and "size" in e.value.message
+    with pytest.raises(stages.StageFailure) as e:
+        stages.segment_query(OracleSegmenter(), loc.ds, "query_dynamic", "no_such_image", rgb, gamma=400)
+    assert e.value.code == "no_masks" and "no_such_image" in e.value.message
+
+
+def test_query_keypoints_drops_dynamic_ones(seed):
+    rng = np.random.default_rng(seed)
+    h, w = 60, 80
+    inst = np.zeros((h, w), np.uint8)
+    inst[:, :40] = 1
+    masks = stages.QueryMasks(inst, np.array([STATIC, DYNAMIC] + [STATIC] * 62, np.int32), inst == 1)
+    kp = np.column_stack([rng.uniform(0, w - 1, 50), rng.uniform(0, h - 1, 50)]).astype(np.float32)
+    feat = Features(kp, rng.normal(size=(50, 8)).astype(np.float32), np.ones(50, np.float32))
+    kept = stages.query_keypoints(feat, masks, pad_to=64)
+    expect = np.round(kp[:, 0]) >= 40
+    assert np.array_equal(kept.keypoints, kp[expect]) and len(kept.descriptors) == expect.sum()
+    assert stages.query_keypoints(feat, None, pad_to=64) is feat
+    with pytest.raises(stages.StageFailure) as e:
+        stages.query_keypoints(Features(kp[:3], feat.descriptors[:3], feat.scores[:3]), None, pad_to=64)
+    assert e.value.code == "too_few_keypoints"
+    on_person = kp[:, 0] < 39
+    with pytest.raises(stages.StageFailure) as e:
+        stages.query_keypoints(Features(kp[on_person], feat.descriptors[on_person], feat.scores[on_person]), masks, 64)
+    assert e.value.code == "too_few_keypoints" and "dynamic" in e.value.message
+
+
+def test_retrieve_orders_by_cosine_and_passes_the_keep_mask(seed):
+    rng = np.random.default_rng(seed)
+    db = rng.normal(size=(30, 16)).astype(np.float32)
+    db /= np.linalg.norm(db, axis=1, keepdims=True)
+    q = db[7] + 0.05 * rng.normal(size=16).astype(np.float32)
+    seen = {}
+
+    def describer(rgb, keep):
+        seen["keep"] = keep
+        return q / np.linalg.norm(q)
+
+    keep = np.ones((4, 4), bool)
+    r = stages.retrieve(describer, np.zeros((4, 4, 3), np.uint8), keep, db, 5)
+    sim = db @ (q / np.linalg.norm(q))
+    assert r.indices[0] == 7 and np.array_equal(r.indices, np.argsort(-sim)[:5])
+    assert np.allclose(r.similarity, sim[r.indices], atol=1e-6) and seen["keep"] is keep
+    assert len(stages.retrieve(describer, np.zeros((4, 4, 3), np.uint8), None, db, 100).indices) == 30
+
+
+def _correspondences(loc, split, name, masked):
+    rgb = stages.read_query(loc.ds, split, name, loc.size)
+    m = stages.segment_query(loc.segmenter, loc.ds, split, name, rgb, 400) if masked else None
+    feat = stages.query_keypoints(loc.query_features(split, name, rgb), m, 2048)
+    r = stages.retrieve(loc.describer, rgb, None, loc.map.global_desc, 10)
+    corr = stages.correspondences_2d3d(loc.extractor, feat, r, [loc.db_features(int(i)) for i in r.indices], loc.map,
+                                       m, image_size=loc.size, max_correspondences=2048, min_track_length=3,
+                                       delta=3e-5)
+    return rgb, m, corr
+
+
+def test_correspondences_reproject_at_the_true_pose_and_avoid_dynamic_pixels(loc):
+    from dinloc_jax.camera import project
+
+    split = "query_dynamic"
+    sp = loc.ds[split]
+    total_masked, best_fraction = 0, []
+    for qi in range(4):
+        name = sp.names[qi]
+        _, m, corr = _correspondences(loc, split, name, masked=True)
+        assert corr.uv.shape[0] == 10 and corr.uv.shape[1] >= 256 and (corr.uv.shape[1] & (corr.uv.shape[1] - 1)) == 0
+        assert np.array_equal(corr.valid.sum(1), corr.num_matches)
+        consistent = []
+        for r in range(10):
+            uv_r, X_r = corr.uv[r][corr.valid[r]], corr.X[r][corr.valid[r]]
+            if len(uv_r) >= 20:
+                proj, _ = map(np.asarray, project(loc.K, sp.R[qi], sp.t[qi], X_r))
+                consistent.append(np.mean(np.linalg.norm(proj - uv_r, axis=1) < 8))
+        print(name, np.round(consistent, 2))
+        best_fraction.append(max(consistent, default=0.0))
+        uv = corr.uv[corr.valid]
+        px = np.clip(np.rint(uv).astype(int), 0, [loc.size[0] - 1, loc.size[1] - 1])
+        assert not m.dynamic[px[:, 1], px[:, 0]].any()               # nothing on a dynamic mask survives
+        _, _, unmasked = _correspondences(loc, split, name, masked=False)
+        total_masked += int(unmasked.num_matches.sum() - corr.num_matches.sum())
+    assert total_masked > 0                  # the dynamic queries lose some matches to the masks
+    # Some retrieved image of most queries gives matches consistent with the true pose.
+    assert sorted(best_fraction)[1] > 0.5, best_fraction
+
+
+def test_estimate_poses_batch_and_no_consensus(loc, seed):
+    from test_pnp import K_SMALL, make_problem
+
+    rng = np.random.default_rng(seed)
+    probs = [make_problem(rng, N=300, outliers=0.3) for _ in range(2)]
+    uv = np.zeros((3, 512, 2), np.float32)
+    X = np.zeros((3, 512, 3), np.float32)
+    valid = np.zeros((3, 512), bool)
+    for r, (obs, pts, *_rest) in enumerate(probs):
+        uv[r, :300], X[r, :300], valid[r, :300] = obs, pts, True
+    uv[2, :300] = rng.uniform(0, 600, (300, 2))                    # pure outliers
+    X[2, :300] = rng.uniform(-5, 5, (300, 3))
+    valid[2, :300] = True
+    corr = stages.Correspondences(uv, X, valid, valid.sum(1))
+    for adaptive in (False, True):
+        poses = stages.estimate_poses(jax.random.PRNGKey(seed % 1000), corr, K_SMALL, threshold_px=8.0,
+                                      num_hypotheses=256, adaptive=adaptive)
+        for r in range(2):
+            C = -poses.R[r].T @ poses.t[r]
+            assert poses.success[r] and np.linalg.norm(C - probs[r][4]) < 0.05
+            assert poses.num_inliers[r] >= 180
+        assert poses.num_inliers[2] < 30
+        assert stages.shortlist(poses, 10).tolist()[:2] == sorted([0, 1], key=lambda j: -poses.num_inliers[j])
+    nothing = stages.Correspondences(uv[2:], X[2:], np.zeros((1, 512), bool), np.zeros(1, int))
+    with pytest.raises(stages.StageFailure) as e:
+        stages.estimate_poses(jax.random.PRNGKey(0), nothing, K_SMALL, threshold_px=8.0, num_hypotheses=64)
+    assert e.value.code == "no_consensus"
+
+
+def test_shortlist_keeps_successes_by_inliers_then_retrieval_order():
+    poses = stages.PoseCandidates(np.zeros((5, 3, 3)), np.zeros((5, 3)), np.array([10, 50, 0, 50, 20]),
+                                  np.array([True, True, False, True, True]))
+    assert stages.shortlist(poses, 3).tolist() == [1, 3, 4]
+    assert stages.shortlist(poses, 10).tolist() == [1, 3, 4, 0]
+
+
+def test_render_score_select_prefers_the_true_pose(loc):
+    from scipy.spatial.transform import Rotation
+
+    split = "query_static"
+    sp = loc.ds[split]
+    name = sp.names[0]
+    rgb = stages.read_query(loc.ds, split, name, loc.size)
+    R, t = sp.R[0], sp.t[0]
+    dR = Rotation.from_rotvec([0, np.deg2rad(12), 0]).as_matrix()
+    poses = stages.PoseCandidates(np.stack([dR @ R, R]), np.stack([dR @ t + [0.4, 0, 0], t]), np.array([90, 80]),
+                                  np.array([True, True]))
+    order = stages.shortlist(poses, 10)
+    assert order.tolist() == [0, 1]
+    renders = stages.render_candidates(loc.renderer, poses, order, loc.K, loc.size, 1 / 3, pad_to=10)
+    assert renders.grey.shape[0] == 10 and renders.count == 2 and renders.valid[:2].mean() > 0.9
+    assert not renders.valid[2:].any()
+    errors = stages.score_candidates(loc.scorer, rgb, None, renders)
+    assert errors.shape == (2,) and errors[1] < errors[0]
+    best = stages.select_pose(poses, order, errors)
+    assert best.index == 1 and np.array_equal(best.R, R) and best.num_inliers == 80
+    # Nothing comparable: the candidate with most inliers.
+    fallback = stages.select_pose(poses, order, np.array([np.inf, np.inf]))
+    assert fallback.index == 0 and fallback.num_inliers == 90
+
+
+def test_unexpected_exception_is_an_error_record(tiny_map, tiny_dataset, tmp_path, monkeypatch):
+    def broken(*args, **kwargs):
+        raise RuntimeError("boom")
+
+    monkeypatch.setattr(stages, "retrieve", broken)
+    s = localize(tiny_map, tiny_dataset, "query_static", tmp_path / "r.txt", LocalizeConfig(), progress=False,
+                 limit=1)
+    (name,) = s["failure_codes"]
+    assert s["failure_codes"][name] == "error" and "boom" in s["failed"][name]
+    rec = json.loads((tmp_path / "r.txt.jsonl").read_text().splitlines()[0])
+    assert rec["failure"] == "error" and rec["R"] is None
+
+
+def test_failure_codes_are_a_fixed_set():
+    with pytest.raises(ValueError):
+        stages.StageFailure("something_else", "x")
+    assert set(stages.FAILURE_CODES) == {"unreadable_image", "wrong_size", "no_masks", "too_few_keypoints",
+                                         "no_consensus", "error"}
