@@ -31,76 +31,86 @@ enable_compilation_cache()
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--problems", type=int, default=64)
-    ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--hypotheses", type=int, default=128,
-                    help="P3P samples per problem (128: an all-inlier sample with p = 0.99997 at 50 %% outliers)")
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--hypotheses", type=int, default=256,
+                    help="P3P samples per problem (the maximum on the adaptive path; the library default)")
+    ap.add_argument("--outliers", type=float, nargs="+", default=[0.5, 0.75])
     args = ap.parse_args()
-    rng = np.random.default_rng(0)
-    probs = [make_problem(rng) for _ in range(args.problems)]
-    C_gt = np.stack([p[4] for p in probs])
-    obs = np.stack([p[0] for p in probs]).astype(np.float32)
-    X = np.stack([p[1] for p in probs]).astype(np.float32)
-    rows = []
-
-    def timed(fn):
-        ts, out = [], None
-        for _ in range(args.repeats):
-            t0 = time.perf_counter()
-            out = fn()
-            ts.append(time.perf_counter() - t0)
-        return float(np.median(ts)) / args.problems, out
-
     cam = {"model": "PINHOLE", "width": 672, "height": 378, "params": [517.0, 517.0, 335.5, 188.5]}
-
-    def run_poselib():
-        return np.stack([poselib.estimate_absolute_pose(o, x, cam, {"max_reproj_error": 8.0}, {})[0].center()
-                         for o, x in zip(obs.astype(np.float64), X.astype(np.float64))])
-
-    def run_cv():
-        out = []
-        for o, x in zip(obs, X):
-            ok, rv, tv, _ = cv2.solvePnPRansac(x, o, K_SMALL, None, reprojectionError=8.0, iterationsCount=1000,
-                                               flags=cv2.SOLVEPNP_P3P)
-            R = cv2.Rodrigues(rv)[0]
-            out.append(-R.T @ tv.ravel())
-        return np.stack(out)
-
     K = jnp.asarray(K_SMALL, jnp.float32)
-    keys = jax.random.split(jax.random.PRNGKey(0), args.problems)
-    valid = jnp.ones(obs.shape[:2], bool)
-    single = jax.jit(lambda k, a, b, v: ransac_pnp(k, a, b, v, K, num_hypotheses=args.hypotheses))
-    batched = jax.jit(jax.vmap(lambda k, a, b, v: ransac_pnp(k, a, b, v, K, num_hypotheses=args.hypotheses)))
-    jo, jx = jnp.asarray(obs), jnp.asarray(X)
-    single(keys[0], jo[0], jx[0], valid[0]).R.block_until_ready()
-    batched(keys, jo, jx, valid).R.block_until_ready()
+    H = args.hypotheses
+    kernels = {
+        "single": jax.jit(lambda k, a, b, v: ransac_pnp(k, a, b, v, K, num_hypotheses=H)),
+        "batched": jax.jit(jax.vmap(lambda k, a, b, v: ransac_pnp(k, a, b, v, K, num_hypotheses=H))),
+        "batched_fixed": jax.jit(jax.vmap(lambda k, a, b, v: ransac_pnp(k, a, b, v, K, num_hypotheses=H,
+                                                                        adaptive=False))),
+    }
+    console = Console(width=160)
+    for outliers in args.outliers:
+        rng = np.random.default_rng(0)
+        probs = [make_problem(rng, outliers=outliers) for _ in range(args.problems)]
+        C_gt = np.stack([p[4] for p in probs])
+        obs = np.stack([p[0] for p in probs]).astype(np.float32)
+        X = np.stack([p[1] for p in probs]).astype(np.float32)
+        jo, jx = jnp.asarray(obs), jnp.asarray(X)
+        keys = jax.random.split(jax.random.PRNGKey(0), args.problems)
+        valid = jnp.ones(obs.shape[:2], bool)
+        for name in ("batched", "batched_fixed"):
+            kernels[name](keys, jo, jx, valid).R.block_until_ready()
+        kernels["single"](keys[0], jo[0], jx[0], valid[0]).R.block_until_ready()
 
-    def run_single():
-        out = []
-        for i in range(args.problems):
-            r = single(keys[i], jo[i], jx[i], valid[i])
-            out.append(-np.asarray(r.R).T @ np.asarray(r.t))
-        return np.stack(out)
+        def timed(fn):
+            ts, out = [], None
+            for _ in range(args.repeats):
+                t0 = time.perf_counter()
+                out = fn()
+                ts.append(time.perf_counter() - t0)
+            return float(np.median(ts)) / args.problems, out
 
-    def run_batched():
-        r = batched(keys, jo, jx, valid)
-        r.R.block_until_ready()
-        return -np.einsum("nji,nj->ni", np.asarray(r.R), np.asarray(r.t))
+        def run_poselib():
+            return np.stack([poselib.estimate_absolute_pose(o, x, cam, {"max_reproj_error": 8.0}, {})[0].center()
+                             for o, x in zip(obs.astype(np.float64), X.astype(np.float64))])
 
-    for name, fn in (("PoseLib", run_poselib), ("OpenCV P3P-RANSAC (1000 it)", run_cv),
-                     (f"dinloc-jax single ({args.hypotheses} samples)", run_single),
-                     (f"dinloc-jax batched x{args.problems}", run_batched)):
-        t, C = timed(fn)
-        err = np.linalg.norm(C - C_gt, axis=1)
-        rows.append((name, t * 1e3, float(np.median(err)), float((err < 0.05).mean())))
-    ref = rows[0][1]
-    table = Table(title=f"PnP: N=1000, 50% outliers, 0.5 px noise, {args.problems} problems, "
-                        f"median of {args.repeats}, {os.cpu_count()} CPU threads")
-    for c in ("method", "ms / problem", "vs PoseLib", "median pos. err (m)", "success (<5 cm)"):
-        table.add_column(c)
-    for name, t, e, s in rows:
-        table.add_row(name, f"{t:.2f}", f"{ref / t:.2f}x faster" if t < ref else f"{t / ref:.2f}x slower",
-                      f"{e:.5f}", f"{s:.0%}")
-    Console().print(table)
+        def run_cv():
+            out = []
+            for o, x in zip(obs, X):
+                ok, rv, tv, _ = cv2.solvePnPRansac(x, o, K_SMALL, None, reprojectionError=8.0, iterationsCount=1000,
+                                                   flags=cv2.SOLVEPNP_P3P)
+                R = cv2.Rodrigues(rv)[0] if ok else np.eye(3)
+                out.append(-R.T @ tv.ravel() if ok else np.full(3, np.inf))
+            return np.stack(out)
+
+        def run_single():
+            out = []
+            for i in range(args.problems):
+                r = kernels["single"](keys[i], jo[i], jx[i], valid[i])
+                out.append(-np.asarray(r.R).T @ np.asarray(r.t))
+            return np.stack(out)
+
+        def run_batched(name):
+            r = kernels[name](keys, jo, jx, valid)
+            r.R.block_until_ready()
+            return -np.einsum("nji,nj->ni", np.asarray(r.R), np.asarray(r.t))
+
+        rows = []
+        for name, fn in (("PoseLib estimate_absolute_pose", run_poselib),
+                         ("OpenCV solvePnPRansac P3P (1000 it)", run_cv),
+                         (f"dinloc-jax adaptive, single problem (max {H})", run_single),
+                         (f"dinloc-jax adaptive, batched x{args.problems} (max {H})", lambda: run_batched("batched")),
+                         (f"dinloc-jax fixed {H} samples, batched x{args.problems}",
+                          lambda: run_batched("batched_fixed"))):
+            t, C = timed(fn)
+            err = np.linalg.norm(C - C_gt, axis=1)
+            rows.append((name, t * 1e3, float(np.median(err)), float((err < 0.05).mean())))
+        pl, cv = rows[0][1], rows[1][1]
+        table = Table(title=f"PnP: N=1000, {100 * (1 - outliers):.0f}% inliers, 0.5 px noise, {args.problems} "
+                            f"problems, median of {args.repeats} runs, {os.cpu_count()} CPU threads, same run")
+        for c in ("method", "ms / problem", "PoseLib / this", "OpenCV / this", "median pos. err (m)",
+                  "success (<5 cm)"):
+            table.add_column(c, justify="right")
+        for name, t, e, s in rows:
+            table.add_row(name, f"{t:.2f}", f"{pl / t:.2f}", f"{cv / t:.2f}", f"{e:.5f}", f"{s:.0%}")
+        console.print(table)
 
 
 if __name__ == "__main__":
