@@ -17,6 +17,7 @@ from rich.console import Console
 from rich.table import Table
 
 from dinloc_jax.dataset import load
+from dinloc_jax.evaluate import pose_errors
 from dinloc_jax.jax_setup import enable_compilation_cache
 from dinloc_jax.pipeline import LocalizeConfig, localize
 from dinloc_jax.records import read_records
@@ -25,10 +26,9 @@ THRESHOLDS = ((0.25, 10.0), (1.0, 10.0))
 
 
 def _errors(R, t, R_gt, t_gt) -> tuple[float, float]:
-    R, t = np.asarray(R), np.asarray(t)
-    pos = float(np.linalg.norm(-R.T @ t + R_gt.T @ t_gt))
-    rot = float(np.degrees(np.arccos(np.clip((np.trace(R.T @ R_gt) - 1) / 2, -1, 1))))
-    return pos, rot
+    """(position m, rotation deg) of one pose, by the evaluation's own formula."""
+    pos, rot = pose_errors({"q": (np.asarray(R), np.asarray(t))}, ["q"], R_gt[None], t_gt[None])
+    return float(pos[0]), float(rot[0])
 
 
 def summarize(jsonl: Path, split) -> dict:

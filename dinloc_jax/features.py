@@ -139,14 +139,17 @@ class Extractor:
         return Features(kp.numpy().astype(np.float32), desc.numpy().astype(np.float32),
                         score.numpy().astype(np.float32))
 
+    @property
+    def mnn_options(self) -> dict:
+        """Mutual-nearest-neighbour settings of the MNN backends: XFeat cosine >= 0.8, RootSIFT Lowe's ratio 0.8."""
+        return {"min_similarity": 0.8} if self.detector_name == "xfeat" else {"max_ratio": 0.8}
+
     def match(self, a: Features, b: Features, image_size: tuple[int, int]) -> np.ndarray:
         """Matches (M, 2) int32 index pairs into a and b. image_size = (width, height)."""
         if len(a) == 0 or len(b) == 0:
             return np.zeros((0, 2), np.int32)
         if self.matcher is None:
-            if self.detector_name == "xfeat":
-                return mutual_nearest_neighbours(a.descriptors, b.descriptors, min_similarity=0.8)
-            return mutual_nearest_neighbours(a.descriptors, b.descriptors, max_ratio=0.8)   # RootSIFT: Lowe's test
+            return mutual_nearest_neighbours(a.descriptors, b.descriptors, **self.mnn_options)
         import torch
 
         size = torch.tensor([list(image_size)], dtype=torch.float32)   # (width, height)
@@ -165,10 +168,8 @@ def match_many(extractor: "Extractor", query: Features, others: list[Features], 
     LightGlue backends one call per image."""
     if extractor.matcher is not None:
         return [extractor.match(query, b, image_size) for b in others]
-    if extractor.detector_name == "xfeat":
-        return batched_mutual_nearest_neighbours(query.descriptors, [b.descriptors for b in others],
-                                                 min_similarity=0.8)
-    return batched_mutual_nearest_neighbours(query.descriptors, [b.descriptors for b in others], max_ratio=0.8)
+    return batched_mutual_nearest_neighbours(query.descriptors, [b.descriptors for b in others],
+                                             **extractor.mnn_options)
 
 
 _SCRATCH: dict[str, np.ndarray] = {}

@@ -323,11 +323,6 @@ def ransac_pnp(key: jax.Array, uv: Float[Array, "N 2"], X: Float[Array, "N 3"], 
       most of them wrong), where the adaptive loop would run to the maximum anyway, and when a
       fixed cost per call matters.
     """
-    if adaptive:
-        return _ransac_pnp_adaptive(key, uv, X, valid, K, threshold_px=threshold_px, max_hypotheses=num_hypotheses,
-                                    confidence=confidence, round_size=round_size,
-                                    preemptive_points=preemptive_points, preemptive_keep=preemptive_keep,
-                                    lo_rounds=lo_rounds, lo_steps=lo_steps, min_inliers=min_inliers)
     dt, uv, X, K, valid = _prepare(uv, X, valid, K)
     N = uv.shape[0]
     n_valid = jnp.sum(valid).astype(jnp.int32)
@@ -335,29 +330,71 @@ def ransac_pnp(key: jax.Array, uv: Float[Array, "N 2"], X: Float[Array, "N 3"], 
     if N < 3:  # static shape: nothing to sample
         return PnPResult(jnp.eye(3, dtype=dt), jnp.zeros(3, dt), jnp.zeros(N, bool), jnp.int32(0), jnp.bool_(False),
                          jnp.int32(0))
-
     order = jnp.argsort(~valid, stable=True)          # valid points first
     n_s = jnp.maximum(n_valid, 3)
-    k_sample, k_sub = jax.random.split(key)
-    triples = order[_distinct_triples(k_sample, n_s, num_hypotheses)]
     rays = jnp.concatenate([uv, jnp.ones((N, 1), dt)], axis=1) @ jnp.linalg.inv(K).T
+
+    def sample_round(k, num):
+        return _sample_round(k, num, order, n_s, rays, X, uv, valid, K, thr2, preemptive_points, preemptive_keep)
+
+    if adaptive:
+        R, t, best_cost, num_samples = _adaptive_rounds(sample_round, key, uv, X, valid, K, n_valid, thr2, dt,
+                                                        max_hypotheses=num_hypotheses, confidence=confidence,
+                                                        round_size=round_size)
+    else:
+        (R, t, best_cost), num_samples = sample_round(key, num_hypotheses), jnp.int32(num_hypotheses)
+    return _local_optimisation(R, t, best_cost, K, X, uv, valid, n_valid, thr2, lo_rounds, lo_steps, min_inliers,
+                               num_samples)
+
+
+def _sample_round(key, num, order, n_s, rays, X, uv, valid, K, thr2, preemptive_points, preemptive_keep):
+    """`num` minimal samples solved at once, ranked by MSAC cost on `preemptive_points` random valid
+    points, the best `preemptive_keep` scored on all points: the winner's R, t and MSAC cost."""
+    k_sample, k_sub = jax.random.split(key)
+    triples = order[_distinct_triples(k_sample, n_s, num)]
     Rs, ts, oks = jax.vmap(p3p)(rays[triples], X[triples])
     Rs, ts, oks = Rs.reshape(-1, 3, 3), ts.reshape(-1, 3), oks.reshape(-1)
-
-    P = min(preemptive_points, N)
+    P = min(preemptive_points, X.shape[0])
     sub = order[jnp.minimum((jax.random.uniform(k_sub, (P,)) * n_s).astype(jnp.int32), n_s - 1)]
-    sub_valid = valid[sub]
-    cost_sub = _msac_costs(Rs, ts, K, X[sub], uv[sub], sub_valid, thr2)
-    cost_sub = jnp.where(oks, cost_sub, jnp.inf)
-    keep = min(preemptive_keep, Rs.shape[0])
-    _, top = jax.lax.top_k(-cost_sub, keep)
-    cost_full = _msac_costs(Rs[top], ts[top], K, X, uv, valid, thr2)
-    cost_full = jnp.where(oks[top], cost_full, jnp.inf)
+    cost_sub = jnp.where(oks, _msac_costs(Rs, ts, K, X[sub], uv[sub], valid[sub], thr2), jnp.inf)
+    _, top = jax.lax.top_k(-cost_sub, min(preemptive_keep, Rs.shape[0]))
+    cost_full = jnp.where(oks[top], _msac_costs(Rs[top], ts[top], K, X, uv, valid, thr2), jnp.inf)
     b = top[jnp.argmin(cost_full)]
-    R, t = Rs[b], ts[b]
-    best_cost = jnp.min(cost_full)
-    return _local_optimisation(R, t, best_cost, K, X, uv, valid, n_valid, thr2, lo_rounds, lo_steps, min_inliers,
-                               jnp.int32(num_hypotheses))
+    return Rs[b], ts[b], jnp.min(cost_full)
+
+
+def _adaptive_rounds(sample_round, key, uv, X, valid, K, n_valid, thr2, dt, *, max_hypotheses, confidence,
+                     round_size):
+    """The adaptive path of `ransac_pnp`: rounds of `sample_round` in a `lax.while_loop` until the
+    best pose's inlier ratio satisfies the confidence bound or `max_hypotheses` samples are spent.
+    Returns the best R, t, its MSAC cost and the samples drawn."""
+    round_size = max(1, min(round_size, max_hypotheses))
+    max_rounds = -(-max_hypotheses // round_size)
+    log_fail = jnp.log(jnp.asarray(1.0 - confidence, jnp.float32))
+
+    def needed_rounds(R, t):
+        r2, front = _squared_reprojection(R, t, K, X, uv)
+        w = jnp.sum(valid & front & (r2 < thr2)) / jnp.maximum(n_valid, 1).astype(jnp.float32)
+        p_good = jnp.clip(w.astype(jnp.float32) ** 3, 1e-12, 1.0 - 1e-7)
+        return jnp.ceil(log_fail / jnp.log1p(-p_good) / round_size).astype(jnp.int32)
+
+    def cond(state):
+        r, _, _, _, need, _ = state
+        return (r < max_rounds) & (r < need)
+
+    def body(state):
+        r, R, t, cost, _, k = state
+        k, k_round = jax.random.split(k)
+        R_r, t_r, c_r = sample_round(k_round, round_size)
+        better = c_r < cost
+        R = jnp.where(better, R_r, R)
+        t = jnp.where(better, t_r, t)
+        cost = jnp.where(better, c_r, cost)
+        return r + 1, R, t, cost, needed_rounds(R, t), k
+
+    init = (jnp.int32(0), jnp.eye(3, dtype=dt), jnp.zeros(3, dt), jnp.asarray(jnp.inf, dt), jnp.int32(max_rounds), key)
+    rounds, R, t, best_cost, _, _ = jax.lax.while_loop(cond, body, init)
+    return R, t, best_cost, rounds * round_size
 
 
 def _local_optimisation(R, t, best_cost, K, X, uv, valid, n_valid, thr2, lo_rounds, lo_steps, min_inliers,
@@ -393,60 +430,3 @@ def _prepare(uv, X, valid, K):
     uv = jnp.where(valid[:, None], uv, 0.0)
     X = jnp.where(valid[:, None], X, 0.0)
     return dt, uv, X, K, valid
-
-
-def _ransac_pnp_adaptive(key, uv, X, valid, K, *, threshold_px, max_hypotheses, confidence, round_size,
-                         preemptive_points, preemptive_keep, lo_rounds, lo_steps, min_inliers) -> PnPResult:
-    """The adaptive path of `ransac_pnp` (rounds in a `lax.while_loop`)."""
-    dt, uv, X, K, valid = _prepare(uv, X, valid, K)
-    N = uv.shape[0]
-    n_valid = jnp.sum(valid).astype(jnp.int32)
-    thr2 = jnp.asarray(threshold_px, dt) ** 2
-    if N < 3:
-        return PnPResult(jnp.eye(3, dtype=dt), jnp.zeros(3, dt), jnp.zeros(N, bool), jnp.int32(0), jnp.bool_(False),
-                         jnp.int32(0))
-    round_size = max(1, min(round_size, max_hypotheses))
-    max_rounds = -(-max_hypotheses // round_size)
-    order = jnp.argsort(~valid, stable=True)
-    n_s = jnp.maximum(n_valid, 3)
-    rays = jnp.concatenate([uv, jnp.ones((N, 1), dt)], axis=1) @ jnp.linalg.inv(K).T
-    P = min(preemptive_points, N)
-    log_fail = jnp.log(jnp.asarray(1.0 - confidence, jnp.float32))
-
-    def one_round(k):
-        k_sample, k_sub = jax.random.split(k)
-        triples = order[_distinct_triples(k_sample, n_s, round_size)]
-        Rs, ts, oks = jax.vmap(p3p)(rays[triples], X[triples])
-        Rs, ts, oks = Rs.reshape(-1, 3, 3), ts.reshape(-1, 3), oks.reshape(-1)
-        sub = order[jnp.minimum((jax.random.uniform(k_sub, (P,)) * n_s).astype(jnp.int32), n_s - 1)]
-        cost_sub = jnp.where(oks, _msac_costs(Rs, ts, K, X[sub], uv[sub], valid[sub], thr2), jnp.inf)
-        _, top = jax.lax.top_k(-cost_sub, min(preemptive_keep, Rs.shape[0]))
-        cost_full = jnp.where(oks[top], _msac_costs(Rs[top], ts[top], K, X, uv, valid, thr2), jnp.inf)
-        b = top[jnp.argmin(cost_full)]
-        return Rs[b], ts[b], jnp.min(cost_full)
-
-    def needed_rounds(R, t):
-        r2, front = _squared_reprojection(R, t, K, X, uv)
-        w = jnp.sum(valid & front & (r2 < thr2)) / jnp.maximum(n_valid, 1).astype(jnp.float32)
-        p_good = jnp.clip(w.astype(jnp.float32) ** 3, 1e-12, 1.0 - 1e-7)
-        samples = log_fail / jnp.log1p(-p_good)
-        return jnp.ceil(samples / round_size).astype(jnp.int32)
-
-    def cond(state):
-        r, _, _, _, need, _ = state
-        return (r < max_rounds) & (r < need)
-
-    def body(state):
-        r, R, t, cost, _, k = state
-        k, k_round = jax.random.split(k)
-        R_r, t_r, c_r = one_round(k_round)
-        better = c_r < cost
-        R = jnp.where(better, R_r, R)
-        t = jnp.where(better, t_r, t)
-        cost = jnp.where(better, c_r, cost)
-        return r + 1, R, t, cost, needed_rounds(R, t), k
-
-    init = (jnp.int32(0), jnp.eye(3, dtype=dt), jnp.zeros(3, dt), jnp.asarray(jnp.inf, dt), jnp.int32(max_rounds), key)
-    rounds, R, t, best_cost, _, _ = jax.lax.while_loop(cond, body, init)
-    return _local_optimisation(R, t, best_cost, K, X, uv, valid, n_valid, thr2, lo_rounds, lo_steps, min_inliers,
-                               rounds * round_size)

@@ -87,14 +87,8 @@ class Selection(NamedTuple):
 
 
 # ----------------------------------------------------------------------------------- kernels
-@lru_cache(maxsize=None)
-def _small_kernel():
-    return jax.jit(masks.reassign_small_masks)
-
-
-@lru_cache(maxsize=None)
-def _keep_kernel():
-    return jax.jit(masks.keep_matches)
+_reassign_small = jax.jit(masks.reassign_small_masks)
+_keep_matches = jax.jit(masks.keep_matches)
 
 
 @lru_cache(maxsize=None)
@@ -152,7 +146,7 @@ def segment_query(segmenter, dataset, split: str, name: str, rgb: np.ndarray, ga
         inst, cat = segment_compact(segmenter, dataset, split, name, rgb, num_instances)
     except SegmentationError as e:
         raise StageFailure("no_masks", f"no masks: {e}") from None
-    cat = np.asarray(_small_kernel()(jnp.asarray(inst), jnp.asarray(cat), gamma))
+    cat = np.asarray(_reassign_small(jnp.asarray(inst), jnp.asarray(cat), gamma))
     return QueryMasks(inst, cat, cat[inst] == masks.DYNAMIC)
 
 
@@ -165,7 +159,7 @@ def query_keypoints(features: Features, query_masks: QueryMasks | None, pad_to: 
         size = max(pad_to, n)
         kp = np.zeros((size, 2), np.float32)
         kp[:n] = features.keypoints
-        keep = np.asarray(_keep_kernel()(jnp.asarray(query_masks.instances), jnp.asarray(query_masks.category),
+        keep = np.asarray(_keep_matches(jnp.asarray(query_masks.instances), jnp.asarray(query_masks.category),
                                          jnp.asarray(kp), jnp.asarray(np.arange(size) < n)))[:n]
         features = Features(features.keypoints[keep], features.descriptors[keep], features.scores[keep])
     if len(features) < 4:
@@ -221,7 +215,8 @@ def correspondences_2d3d(extractor, query: Features, retrieved: Retrieved, db_fe
             jnp.asarray(uv_q), jnp.asarray(valid), jnp.asarray(length), delta))
         per_image = [(m, sl, xyz, ok & _pad_to(keep[r], len(m)))
                      for r, (m, sl, xyz, ok) in enumerate(per_image)]
-    chosen = [(query.keypoints[m[np.nonzero(ok)[0][:N], 0]], xyz[np.nonzero(ok)[0][:N]]) for m, _, xyz, ok in per_image]
+    kept = [(m, xyz, np.nonzero(ok)[0][:N]) for m, _, xyz, ok in per_image]
+    chosen = [(query.keypoints[m[keep, 0]], xyz[keep]) for m, xyz, keep in kept]
     num = np.array([len(uv) for uv, _ in chosen], np.int64)
     n_pad = min(N, max(256, 1 << (int(num.max(initial=1)) - 1).bit_length()))
     uv_all = np.zeros((k, n_pad, 2), np.float32)
