@@ -149,7 +149,10 @@ def test_ransac_edge_cases(case, seed):
         valid[:] = False
         valid[:3] = True
     elif case == "all_outliers":
+        # 60 random correspondences: with 200, a chance pose explains >= 6 of them within 8 px for
+        # ~0.5 % of seeds (a true consensus, not a failure of the edge case); with 60, 0 of 2000 runs.
         X = rng.uniform(-5, 5, X.shape)
+        valid[60:] = False
     elif case == "collinear":
         X = np.column_stack([np.linspace(0, 5, 200), np.zeros(200), np.zeros(200)])
     elif case == "behind":
@@ -202,5 +205,5 @@ def test_adaptive_ransac_edge_cases(seed):
     r = run(jax.random.PRNGKey(0), jnp.asarray(obs, jnp.float32), jnp.asarray(X, jnp.float32), jnp.asarray(valid))
     assert not bool(r.success) and np.isfinite(np.asarray(r.R)).all()
     r = run(jax.random.PRNGKey(0), jnp.asarray(obs, jnp.float32), jnp.asarray(rng.uniform(-5, 5, X.shape), jnp.float32),
-            jnp.ones(200, bool))
+            jnp.asarray(np.arange(200) < 60))      # 60 random correspondences (see test_ransac_edge_cases)
     assert not bool(r.success) and int(r.num_inliers) == 0
