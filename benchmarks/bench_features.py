@@ -52,10 +52,9 @@ def main():
             t0 = time.perf_counter()
             s = localize(m.root, data, split, out, LocalizeConfig(variant="inloc"), progress=True, limit=args.limit)
             wall = (time.perf_counter() - t0) / s["queries"]
-            rows = evaluate([out], data, split, work / f"eval_{backend}_{split}", labels=[backend])
-            r = rows[backend]
+            r = evaluate([out], data, split, work / f"eval_{backend}_{split}", labels=[backend])["rows"][backend]
             st = s["stage_seconds"]
-            table.add_row(backend, split, f"{r['0.25m_10deg']:.1f}", f"{r['1m_10deg']:.1f}",
+            table.add_row(backend, split, f"{r['0.25m_10deg']['recall']:.1f}", f"{r['1m_10deg']['recall']:.1f}",
                           f"{t['features'] / m.info['num_images']:.3f}",
                           f"{t['pair_matching'] / max(1, m.info['num_pairs']):.3f}",
                           f"{(st.get('features', 0) + st.get('matching', 0)) / s['queries']:.3f}", f"{wall:.2f}")

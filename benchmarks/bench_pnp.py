@@ -7,6 +7,7 @@ OpenCV P3P-RANSAC, this library single and batched (vmap), after compilation; wi
 from __future__ import annotations
 
 import argparse
+import inspect
 import os
 import sys
 import time
@@ -32,8 +33,9 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--problems", type=int, default=64)
     ap.add_argument("--repeats", type=int, default=5)
-    ap.add_argument("--hypotheses", type=int, default=256,
-                    help="P3P samples per problem (the maximum on the adaptive path; the library default)")
+    library_default = inspect.signature(ransac_pnp).parameters["num_hypotheses"].default
+    ap.add_argument("--hypotheses", type=int, default=library_default,
+                    help="P3P samples per problem (the maximum on the adaptive path); default: the library's")
     ap.add_argument("--outliers", type=float, nargs="+", default=[0.5, 0.75])
     args = ap.parse_args()
     cam = {"model": "PINHOLE", "width": 672, "height": 378, "params": [517.0, 517.0, 335.5, 188.5]}

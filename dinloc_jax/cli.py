@@ -47,11 +47,17 @@ def _cmd_localize(args) -> int:
 
 
 def _cmd_evaluate(args) -> int:
-    from dinloc_jax.evaluate import evaluate, format_table
+    from dinloc_jax.evaluate import evaluate
 
-    rows = evaluate(args.results, args.gt, args.split, args.out, labels=args.labels)
-    print(format_table(rows))
-    print(f"wrote {args.out}/table.md, metrics.json, curves.png")
+    labels = args.labels or [Path(r).name.removesuffix(".txt") for r in args.results]
+    comparisons = []
+    if args.compare:
+        a, b = args.compare
+        by_file = {str(Path(r)): lab for r, lab in zip(args.results, labels)}
+        comparisons = [(by_file.get(str(Path(a)), a), by_file.get(str(Path(b)), b))]
+    ev = evaluate(args.results, args.gt, args.split, args.out, labels=labels, seed=args.seed, comparisons=comparisons)
+    print(ev["text"])
+    print(f"wrote {args.out}/table.md, metrics.json, curves.png" + (", comparisons.json" if comparisons else ""))
     return 0
 
 
@@ -108,6 +114,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--split", required=True)
     e.add_argument("--out", required=True, help="output folder")
     e.add_argument("--labels", nargs="*", default=None)
+    e.add_argument("--compare", nargs=2, metavar=("A", "B"), default=None,
+                   help="paired comparison of B against A (labels, or results files given above)")
+    e.add_argument("--seed", type=int, default=0, help="seed of the bootstrap intervals")
     e.set_defaults(func=_cmd_evaluate)
 
     d = sub.add_parser("demo", help="generate `small`, build its map, localize both query splits with every "

@@ -13,7 +13,7 @@ DEMO_SPLITS = ("query_static", "query_dynamic")
 
 
 def run_demo(out: Path, seed: int = 0, preset: str = "small", progress: bool = True) -> dict:
-    from dinloc_jax.evaluate import evaluate, format_table
+    from dinloc_jax.evaluate import evaluate
     from dinloc_jax.jax_setup import enable_compilation_cache
     from dinloc_jax.mapping import MapConfig, MapError, build_map, load_map
     from dinloc_jax.pipeline import LocalizeConfig, localize
@@ -55,9 +55,10 @@ def run_demo(out: Path, seed: int = 0, preset: str = "small", progress: bool = T
                 stage_totals[f"query: {k}"] = stage_totals.get(f"query: {k}", 0.0) + v
             files.append(path)
             results[f"{variant} {split}"] = {"localized": summary["localized"], "queries": summary["queries"]}
-        rows = evaluate(files, data, split, out / "eval" / split, labels=list(DEMO_VARIANTS))
-        tables[split] = rows
-        print(f"\n{split}\n" + format_table(rows))
+        ev = evaluate(files, data, split, out / "eval" / split, labels=list(DEMO_VARIANTS), seed=seed,
+                      comparisons=[("inloc", "d-inloc"), ("inloc", "d-inloc-alg1")])
+        tables[split] = ev["text"]
+        print(f"\n{split}\n" + ev["text"])
     total = sum(timings.values())
     lines = ["| step | seconds | share |", "|---|---|---|"]
     lines += [f"| {k} | {v:.1f} | {100 * v / total:.1f}% |" for k, v in timings.items()]
@@ -66,8 +67,8 @@ def run_demo(out: Path, seed: int = 0, preset: str = "small", progress: bool = T
     stage_lines += [f"| {k} | {v:.1f} | {100 * v / stage_sum:.1f}% |" for k, v in stage_totals.items()]
     print("\ntiming\n" + "\n".join(lines) + f"\ntotal {total:.1f} s\n\nper stage\n" + "\n".join(stage_lines))
     report = [f"# dinloc demo ({preset}, seed {seed})", ""]
-    for split, rows in tables.items():
-        report += [f"## {split}", "", format_table(rows), "", f"![curves](eval/{split}/curves.png)", ""]
+    for split, text in tables.items():
+        report += [f"## {split}", "", text, "", f"![curves](eval/{split}/curves.png)", ""]
     report += ["## Timing", "", *lines, f"\ntotal {total:.1f} s", "", *stage_lines, ""]
     (out / "report.md").write_text("\n".join(report))
     (out / "timings.json").write_text(json.dumps({"steps": timings, "stages": stage_totals}, indent=1))

@@ -3,6 +3,16 @@
 cumulative curves over distance for several result files in one plot, and the same restricted
 to queries whose dynamic occupancy exceeds 30 % (the paper's figure). A query missing from a
 results file (failed) counts as not localized, with infinite error.
+
+Every percentage comes with a 95 % percentile-bootstrap interval over queries (seeded;
+`dinloc_jax.statistics`), two methods on the same queries with a paired comparison. With the
+per-query records beside a results file (`<results>.jsonl`), evaluation also gives the
+oracle-among-candidates ceiling (the rate if verification always picked the best verified
+candidate) and, for each miss, where it was lost: `failed` (no pose: the record's failure code),
+`retrieval` (no retrieved database image within 2 m and 45 deg of the truth and no verified
+candidate within the threshold), `pose` (a retrieved image near the truth, but no verified
+candidate within the threshold) or `selection` (a verified candidate within the threshold, not
+chosen).
 """
 
 from __future__ import annotations
@@ -12,7 +22,20 @@ from pathlib import Path
 
 import numpy as np
 
+from dinloc_jax.statistics import PairedComparison, bootstrap_ci, paired_comparison
+
 THRESHOLDS = ((0.25, 10.0), (0.5, 10.0), (1.0, 10.0))
+MISS_CAUSES = ("failed", "retrieval", "pose", "selection")
+NEAR_M, NEAR_DEG = 2.0, 45.0          # a retrieved image "near the truth" (the retrieval recall's rule)
+
+
+def threshold_key(d: float, a: float) -> str:
+    return f"{d:g}m_{a:g}deg"
+
+
+def hits_at(pos: np.ndarray, rot: np.ndarray, d: float, a: float) -> np.ndarray:
+    """(Q,) bool: within d metres and a degrees."""
+    return (pos <= d) & (rot <= a)
 
 
 class EvaluateError(ValueError):
@@ -44,9 +67,13 @@ def pose_errors(results: dict, names: list[str], R_gt: np.ndarray, t_gt: np.ndar
     return pos, rot
 
 
-def summarize(pos: np.ndarray, rot: np.ndarray) -> dict:
-    row = {f"{d:g}m_{a:g}deg": float(100 * np.mean((pos <= d) & (rot <= a))) if len(pos) else 0.0
-           for d, a in THRESHOLDS}
+def summarize(pos: np.ndarray, rot: np.ndarray, seed: int = 0) -> dict:
+    """Per threshold {"recall": % , "ci95": [lo, hi]}, median errors, query counts."""
+    row = {}
+    for d, a in THRESHOLDS:
+        hits = hits_at(pos, rot, d, a)
+        row[threshold_key(d, a)] = {"recall": float(100 * hits.mean()) if len(pos) else 0.0,
+                                    "ci95": list(bootstrap_ci(hits, seed=seed))}
     row["median_position_m"] = float(np.median(pos)) if len(pos) else float("nan")
     row["median_rotation_deg"] = float(np.median(rot)) if len(rot) else float("nan")
     row["queries"] = int(len(pos))
@@ -54,43 +81,132 @@ def summarize(pos: np.ndarray, rot: np.ndarray) -> dict:
     return row
 
 
+def _cell(v: dict) -> str:
+    return f"{v['recall']:.1f} [{v['ci95'][0]:.1f}, {v['ci95'][1]:.1f}]"
+
+
 def format_table(rows: dict[str, dict]) -> str:
-    """Markdown table, one row per method."""
-    cols = [f"{d:g} m, {a:g} deg" for d, a in THRESHOLDS]
+    """Markdown table, one row per method: each rate with its 95 % bootstrap interval."""
+    cols = [f"{d:g} m, {a:g} deg [95 % CI]" for d, a in THRESHOLDS]
     head = "| method | queries | " + " | ".join(cols) + " | median pos. (m) | median rot. (deg) |"
     lines = [head, "|" + "---|" * (len(cols) + 4)]
     for name, r in rows.items():
-        vals = [f"{r[f'{d:g}m_{a:g}deg']:.1f}" for d, a in THRESHOLDS]
+        vals = [_cell(r[threshold_key(d, a)]) for d, a in THRESHOLDS]
         lines.append(f"| {name} | {r['queries']} | " + " | ".join(vals) +
                      f" | {r['median_position_m']:.3f} | {r['median_rotation_deg']:.2f} |")
     return "\n".join(lines)
 
 
+def miss_analysis(records: dict, names: list[str], pos: np.ndarray, rot: np.ndarray, R_gt: np.ndarray,
+                  t_gt: np.ndarray, db_poses: dict[str, tuple[np.ndarray, np.ndarray]], seed: int = 0) -> dict:
+    """From the per-query records {name: QueryRecord} and the chosen poses' errors pos, rot (Q,):
+    per threshold the oracle-among-candidates ceiling {"recall", "ci95"} and the misses counted by
+    cause (MISS_CAUSES, see the module docstring). db_poses: {db name: (R, t)}."""
+    q = len(names)
+    failed = np.zeros(q, bool)
+    near = np.zeros(q, bool)
+    candidate_errors: list[tuple[np.ndarray, np.ndarray]] = []
+    for i, n in enumerate(names):
+        r = records.get(n)
+        failed[i] = r is None or not r.localized
+        cands = r.candidates if r is not None else []
+        candidate_errors.append(pose_errors({j: (np.asarray(c.R), np.asarray(c.t)) for j, c in enumerate(cands)},
+                                            list(range(len(cands))), np.repeat(R_gt[i][None], len(cands), 0),
+                                            np.repeat(t_gt[i][None], len(cands), 0)))
+        C_q, axis_q = -R_gt[i].T @ t_gt[i], R_gt[i][2]
+        for db in (r.retrieved if r is not None else []):
+            if db in db_poses:
+                R_d, t_d = db_poses[db]
+                angle = np.degrees(np.arccos(np.clip(R_d[2] @ axis_q, -1.0, 1.0)))
+                if np.linalg.norm(-R_d.T @ t_d - C_q) < NEAR_M and angle < NEAR_DEG:
+                    near[i] = True
+                    break
+    out = {}
+    for d, a in THRESHOLDS:
+        good = np.array([bool(np.any(hits_at(cp, cr, d, a))) for cp, cr in candidate_errors], bool)
+        miss = ~hits_at(pos, rot, d, a)
+        out[threshold_key(d, a)] = {
+            "ceiling": {"recall": float(100 * good.mean()) if q else 0.0, "ci95": list(bootstrap_ci(good, seed=seed))},
+            "misses": {"failed": int(np.sum(miss & failed)),
+                       "retrieval": int(np.sum(miss & ~failed & ~good & ~near)),
+                       "pose": int(np.sum(miss & ~failed & ~good & near)),
+                       "selection": int(np.sum(miss & ~failed & good))}}
+    return out
+
+
+def format_analysis(analysis: dict[str, dict]) -> str:
+    """Markdown table: per method and threshold the ceiling and the misses by cause."""
+    head = "| method | threshold | ceiling [95 % CI] | " + " | ".join(f"lost: {c}" for c in MISS_CAUSES) + " |"
+    lines = [head, "|" + "---|" * (3 + len(MISS_CAUSES))]
+    for name, per in analysis.items():
+        for d, a in THRESHOLDS:
+            v = per[threshold_key(d, a)]
+            lines.append(f"| {name} | {d:g} m, {a:g} deg | {_cell(v['ceiling'])} | "
+                         + " | ".join(str(v["misses"][c]) for c in MISS_CAUSES) + " |")
+    return "\n".join(lines)
+
+
+def compare(results_a: str | Path, results_b: str | Path, dataset_root: str | Path, split: str, seed: int = 0
+) -> dict[str, PairedComparison]:
+    """Paired comparison of B against A on the split's queries, per threshold."""
+    from dinloc_jax.dataset import load
+
+    sp = load(dataset_root, splits=(split,), check_files=False)[split]
+    pa, ra = pose_errors(read_results(results_a), sp.names, sp.R, sp.t)
+    pb, rb = pose_errors(read_results(results_b), sp.names, sp.R, sp.t)
+    return {threshold_key(d, a): paired_comparison(hits_at(pa, ra, d, a), hits_at(pb, rb, d, a), seed=seed)
+            for d, a in THRESHOLDS}
+
+
 def evaluate(results: list[str | Path], dataset_root: str | Path, split: str, out: str | Path,
-             labels: list[str] | None = None, occupancy_threshold: float = 0.30) -> dict:
+             labels: list[str] | None = None, occupancy_threshold: float = 0.30, seed: int = 0,
+             comparisons: list[tuple[str, str]] = ()) -> dict:
     """Evaluates result files against `split` of the dataset; writes `out`/table.md,
-    `out`/metrics.json and `out`/curves.png. Returns {label: summary} (and `label (occ>30%)`)."""
+    `out`/metrics.json ({label: {threshold: {"recall", "ci95", and with records "ceiling",
+    "misses"}, medians, counts}}), `out`/curves.png and, for each (A, B) label pair in
+    `comparisons`, the paired comparison of B against A in `out`/comparisons.json. Returns
+    {label: summary} (and `label (occupancy > 30%)`)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     from dinloc_jax.dataset import load
+    from dinloc_jax.records import read_records
 
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    ds = load(dataset_root, splits=(split,), check_files=False)
-    sp = ds[split]
     labels = labels or [Path(r).name.removesuffix(".txt") for r in results]
+    if len(labels) != len(results):
+        raise EvaluateError(f"{len(labels)} labels for {len(results)} results files")
+    for a, b in comparisons:
+        for lab in (a, b):
+            if lab not in labels:
+                raise EvaluateError(f"--compare {a} {b}: {lab!r} is not one of the labels {labels}")
+    out.mkdir(parents=True, exist_ok=True)
+    ds = load(dataset_root, check_files=False)
+    if split not in ds.splits:
+        raise EvaluateError(f"dataset {dataset_root} has no split {split!r}")
+    sp = ds[split]
+    db_poses = {n: (ds["db"].R[i], ds["db"].t[i]) for i, n in enumerate(ds["db"].names)} if "db" in ds.splits else {}
     occ = np.array([sp.occupancy.get(n, np.nan) for n in sp.names])
     busy = occ > occupancy_threshold
-    rows, curves = {}, {}
+    rows, curves, analysis = {}, {}, {}
     for label, path in zip(labels, results):
         pos, rot = pose_errors(read_results(path), sp.names, sp.R, sp.t)
-        rows[label] = summarize(pos, rot)
+        rows[label] = summarize(pos, rot, seed)
         curves[label] = (pos, rot)
+        jsonl = Path(str(path) + ".jsonl")
+        if jsonl.exists():
+            analysis[label] = miss_analysis(read_records(jsonl), sp.names, pos, rot, sp.R, sp.t, db_poses, seed)
+            for key, v in analysis[label].items():
+                rows[label][key].update(v)
         if busy.any():
-            rows[f"{label} (occupancy > {100 * occupancy_threshold:.0f}%)"] = summarize(pos[busy], rot[busy])
+            rows[f"{label} (occupancy > {100 * occupancy_threshold:.0f}%)"] = summarize(pos[busy], rot[busy], seed)
+    paired = {}
+    for a, b in comparisons:
+        paired[f"{b} vs {a}"] = {
+            threshold_key(d, ang): paired_comparison(hits_at(*curves[a], d, ang), hits_at(*curves[b], d, ang),
+                                                     seed=seed) for d, ang in THRESHOLDS}
     panels = [("all queries", np.ones(len(sp.names), bool))] + ([(f"occupancy > {100 * occupancy_threshold:.0f}%",
                                                                    busy)] if busy.any() else [])
     fig, axes = plt.subplots(1, len(panels), figsize=(5.5 * len(panels), 4), squeeze=False)
@@ -108,6 +224,26 @@ def evaluate(results: list[str | Path], dataset_root: str | Path, split: str, ou
     fig.tight_layout()
     fig.savefig(out / "curves.png", dpi=110)
     plt.close(fig)
-    (out / "table.md").write_text(format_table(rows) + "\n")
+    text = format_table(rows) + "\n"
+    if analysis:
+        text += ("\nOracle-among-candidates ceiling and where the misses were lost:\n\n"
+                 + format_analysis(analysis) + "\n")
+    if paired:
+        text += "\nPaired comparisons (difference in percentage points, paired bootstrap 95 % CI):\n\n" \
+            + format_comparisons(paired) + "\n"
+    (out / "table.md").write_text(text)
     (out / "metrics.json").write_text(json.dumps(rows, indent=1))
-    return rows
+    if paired:
+        (out / "comparisons.json").write_text(json.dumps(
+            {k: {th: {"difference_pp": c.difference, "ci95": list(c.ci95), "won": c.won, "lost": c.lost,
+                      "queries": c.queries, "significant": c.significant} for th, c in v.items()}
+             for k, v in paired.items()}, indent=1))
+    return {"rows": rows, "analysis": analysis, "comparisons": paired, "text": text}
+
+
+def format_comparisons(paired: dict[str, dict]) -> str:
+    head = "| comparison | " + " | ".join(f"{d:g} m, {a:g} deg" for d, a in THRESHOLDS) + " |"
+    lines = [head, "|" + "---|" * (1 + len(THRESHOLDS))]
+    for name, per in paired.items():
+        lines.append(f"| {name} | " + " | ".join(per[threshold_key(d, a)].describe() for d, a in THRESHOLDS) + " |")
+    return "\n".join(lines)

@@ -172,26 +172,17 @@ def match_many(extractor: "Extractor", query: Features, others: list[Features], 
                                              **extractor.mnn_options)
 
 
-_SCRATCH: dict[str, np.ndarray] = {}
-
-
-def _scratch(size: int) -> np.ndarray:
-    """A reused float32 buffer of at least `size` elements: the (Na, k * Nmax) similarity matrix
-    is ~170 MB at k = 10, and allocating it afresh (page faults) costs as much as the product."""
-    buf = _SCRATCH.get("sim")
-    if buf is None or buf.size < size:
-        buf = _SCRATCH["sim"] = np.empty(size, np.float32)
-    return buf[:size]
+ROW_BLOCK = 128   # query rows a product block: (128, k Nmax) float32 is ~10 MB at k = 10, Nmax = 2048
 
 
 def batched_mutual_nearest_neighbours(da: np.ndarray, dbs: list[np.ndarray], min_similarity: float = 0.0,
-                                      max_ratio: float = 1.0) -> list[np.ndarray]:
+                                      max_ratio: float = 1.0, row_block: int = ROW_BLOCK) -> list[np.ndarray]:
     """`mutual_nearest_neighbours(da, db)` for every db in `dbs` at once; returns k arrays (M_i, 2)
-    int32 equal to the one-image function's. One (Na, D) x (D, k Nmax) product (torch, into a
-    reused buffer), the best database keypoint of every query keypoint and image by NumPy's
-    SIMD argmax on it, and the reverse check only for the candidates that pass the similarity
-    (and ratio) test: their database rows against all query keypoints. Not thread-safe (one
-    shared buffer)."""
+    int32 equal to the one-image function's. The (Na, D) x (D, k Nmax) product (torch) runs in
+    blocks of `row_block` query rows, each reduced (NumPy's SIMD argmax: the best database keypoint
+    of every query keypoint and image) while it is still in cache, so the ~140 MB similarity
+    matrix is never written to memory; the reverse check runs only for the candidates that pass
+    the similarity (and ratio) test: their database rows against all query keypoints."""
     import torch
 
     k = len(dbs)
@@ -205,18 +196,29 @@ def batched_mutual_nearest_neighbours(da: np.ndarray, dbs: list[np.ndarray], min
     for i, d in enumerate(dbs):
         pad[i, :len(d)] = d
     ta, tb = torch.from_numpy(np.ascontiguousarray(da, np.float32)), torch.from_numpy(pad)
-    sim = _scratch(na * k * n_max).reshape(na, k * n_max)
-    torch.matmul(ta, tb.reshape(k * n_max, dim).T, out=torch.from_numpy(sim))
-    sim = sim.reshape(na, k, n_max)
-    for i, n in enumerate(sizes):
-        sim[:, i, n:] = -np.inf                                   # padding never wins
-    best_b = sim.argmax(2)                                        # (Na, k)
-    rows = np.arange(na)[:, None]
-    best = sim[rows, np.arange(k)[None], best_b]                  # (Na, k) similarity of the best
+    tb_t = tb.reshape(k * n_max, dim).T
+    rows_n = min(row_block, na)
+    block = np.empty((rows_n, k, n_max), np.float32)
+    block_t = torch.from_numpy(block).reshape(rows_n, k * n_max)
+    best_b = np.empty((na, k), np.int64)
+    best = np.empty((na, k), np.float32)
+    second = np.empty((na, k), np.float32) if max_ratio < 1.0 else None
+    images = np.arange(k)[None]
+    for r0 in range(0, na, rows_n):
+        m = min(na, r0 + rows_n) - r0
+        torch.matmul(ta[r0:r0 + m], tb_t, out=block_t[:m])
+        sim = block[:m]
+        for i, n in enumerate(sizes):
+            if n < n_max:
+                sim[:, i, n:] = -np.inf                           # padding never wins
+        rows = np.arange(m)[:, None]
+        best_b[r0:r0 + m] = b = sim.argmax(2)
+        best[r0:r0 + m] = sim[rows, images, b]
+        if second is not None:
+            sim[rows, images, b] = -np.inf
+            second[r0:r0 + m] = sim.max(2)
     passes = best >= min_similarity
-    if max_ratio < 1.0:
-        sim[rows, np.arange(k)[None], best_b] = -np.inf
-        second = sim.max(2)
+    if second is not None:
         d1 = np.sqrt(np.maximum(2.0 - 2.0 * best, 0.0)).astype(np.float32)
         d2 = np.sqrt(np.maximum(2.0 - 2.0 * second, 0.0)).astype(np.float32)
         passes &= (d1 < np.float32(max_ratio) * d2) | ~(np.asarray(sizes) >= 2)[None]

@@ -21,6 +21,7 @@ import numpy as np
 from dinloc_jax import stages
 from dinloc_jax.geometry import Pose, write_pose_file
 from dinloc_jax.records import Candidate, QueryRecord, read_records
+from dinloc_jax.threads import single_threaded_blas
 from dinloc_jax.variants import VARIANTS, get_variant
 
 
@@ -109,7 +110,8 @@ class Localizer:
         with its code and message, never raised."""
         rec = QueryRecord(name)
         try:
-            self._run(split, name, index, rec)
+            with single_threaded_blas():
+                self._run(split, name, index, rec)
         except stages.StageFailure as e:
             rec.failure, rec.reason = e.code, e.message
         return rec

@@ -78,6 +78,45 @@ def _det_coeffs(D1, D2):
     return c3, c2, c1, c0
 
 
+def eigh_sym3(A: Float[Array, "3 3"]) -> tuple[Float[Array, "3"], Float[Array, "3 3"]]:
+    """Eigenvalues (3,) ascending and unit eigenvectors (columns of (3, 3)) of a symmetric 3 x 3
+    matrix in closed form: the trigonometric solution of the characteristic cubic (Smith 1961)
+    and each extreme eigenvector as the largest cross product of two rows of A - w I (the middle
+    one completes the frame). Element-wise work that vectorises under vmap; `jnp.linalg.eigh`
+    on a batch of 3 x 3 matrices is one LAPACK call a matrix on the CPU (70 % of a P3P sample's
+    time). Eigenvector signs are arbitrary, as LAPACK's."""
+    dt = A.dtype
+    off = A[0, 1] ** 2 + A[0, 2] ** 2 + A[1, 2] ** 2
+    q = (A[0, 0] + A[1, 1] + A[2, 2]) / 3.0
+    p2 = (A[0, 0] - q) ** 2 + (A[1, 1] - q) ** 2 + (A[2, 2] - q) ** 2 + 2.0 * off
+    p = jnp.sqrt(p2 / 6.0)
+    ps = jnp.where(p > 0, p, 1.0)
+    Bm = (A - q * jnp.eye(3, dtype=dt)) / ps
+    r = jnp.clip(jnp.dot(Bm[0], jnp.cross(Bm[1], Bm[2])) / 2.0, -1.0, 1.0)
+    phi = jnp.arccos(r) / 3.0
+    w_max = q + 2.0 * p * jnp.cos(phi)
+    w_min = q + 2.0 * p * jnp.cos(phi + 2.0 * jnp.pi / 3.0)
+    w = jnp.stack([w_min, 3.0 * q - w_max - w_min, w_max])
+
+    def vector(lam, fallback):
+        M = A - lam * jnp.eye(3, dtype=dt)
+        c = jnp.stack([jnp.cross(M[0], M[1]), jnp.cross(M[0], M[2]), jnp.cross(M[1], M[2])])
+        n2 = jnp.sum(c * c, axis=1)
+        best = jnp.argmax(n2)
+        ok = n2[best] > 0
+        return jnp.where(ok, c[best] / jnp.sqrt(jnp.where(ok, n2[best], 1.0)), fallback)
+
+    v0 = vector(w_min, jnp.eye(3, dtype=dt)[0])
+    v2 = vector(w_max, jnp.eye(3, dtype=dt)[2])
+    v2 = v2 - jnp.dot(v2, v0) * v0                     # exact orthogonality (and a frame when w is repeated)
+    n = jnp.linalg.norm(v2)
+    helper = jnp.where(jnp.abs(v0[0]) < 0.6, jnp.eye(3, dtype=dt)[0], jnp.eye(3, dtype=dt)[1])
+    v2 = jnp.where(n > 1e-3, v2 / jnp.where(n > 1e-3, n, 1.0), jnp.cross(v0, helper) /
+                   jnp.linalg.norm(jnp.cross(v0, helper)))
+    v1 = jnp.cross(v2, v0)
+    return w, jnp.stack([v0, v1, v2], axis=1)
+
+
 def _frame(p0, p1, p2):
     """Orthonormal frame (columns) from three points and whether it is well defined."""
     a, b = p1 - p0, p2 - p0
@@ -110,7 +149,7 @@ def p3p(bearings: Float[Array, "3 3"], X: Float[Array, "3 3"]
     D2 = M13 * a23 - M23 * a13
     gammas, real = _cubic_real_roots(*_det_coeffs(D1, D2))
     D0s = D1[None] + gammas[:, None, None] * D2[None]
-    w, V = jnp.linalg.eigh(D0s)                       # ascending eigenvalues: (-, 0, +) wanted
+    w, V = jax.vmap(eigh_sym3)(D0s)                   # ascending eigenvalues: (-, 0, +) wanted
     indef = jnp.minimum(-w[:, 0], w[:, 2]) / (jnp.abs(w[:, 0]) + jnp.abs(w[:, 2]) + 1e-30)
     k = jnp.argmax(jnp.where(real, indef, -1.0))
     gamma, wk, Vk = gammas[k], w[k], V[k]
@@ -202,14 +241,20 @@ def p3p(bearings: Float[Array, "3 3"], X: Float[Array, "3 3"]
 
 
 # ------------------------------------------------------------------------------------ RANSAC
+def _camera_points(R, t, X):
+    """x, y, z (N,) each: X (N, 3) in the camera, x_cam = R X + t, written out element-wise (a
+    (N, 3) x (3, 3) product under vmap is a loop of tiny matrix products on the CPU, ~10x slower)."""
+    return tuple(R[i, 0] * X[:, 0] + R[i, 1] * X[:, 1] + R[i, 2] * X[:, 2] + t[i] for i in range(3))
+
+
 def _squared_reprojection(R, t, K, X, uv):
     """(N,) squared pixel residuals and (N,) in-front flags."""
-    xc = X @ R.T + t
-    z = xc[:, 2]
+    x, y, z = _camera_points(R, t, X)
     zs = jnp.where(z > 1e-9, z, 1.0)
-    p = xc[:, :2] / zs[:, None]
-    proj = p @ K[:2, :2].T + K[:2, 2]
-    return jnp.sum((proj - uv) ** 2, axis=1), z > 1e-9
+    px, py = x / zs, y / zs
+    u = K[0, 0] * px + K[0, 1] * py + K[0, 2]
+    v = K[1, 0] * px + K[1, 1] * py + K[1, 2]
+    return (u - uv[:, 0]) ** 2 + (v - uv[:, 1]) ** 2, z > 1e-9
 
 
 def _msac_cost(R, t, K, X, uv, valid, thr2):
@@ -219,17 +264,16 @@ def _msac_cost(R, t, K, X, uv, valid, thr2):
 
 
 def _msac_costs(Rs, ts, K, X, uv, valid, thr2):
-    """(H,) MSAC costs of H poses Rs (H, 3, 3), ts (H, 3) on the same N points, as one
-    (3H, 4) x (4, N) product and (H, N) element-wise work; a vmap over poses of `_msac_cost`
-    builds (H, N, 3) intermediates and runs several times slower on the CPU."""
-    H, N = Rs.shape[0], X.shape[0]
+    """(H,) MSAC costs of H poses Rs (H, 3, 3), ts (H, 3) on the same N points: the projections
+    P_h = K [R_h | t_h] applied to all points as (H, N) element-wise products (a vmap over poses
+    of `_msac_cost` builds (H, N, 3) intermediates; a (3H, 4) x (4, N) product under a vmap over
+    problems is a loop of small matrix products; both run several times slower on the CPU)."""
     M = jnp.einsum("ij,hjk->hik", K, jnp.concatenate([Rs, ts[:, :, None]], axis=2))    # (H, 3, 4)
-    X4 = jnp.concatenate([X, jnp.ones((N, 1), X.dtype)], axis=1)
-    p = (M.reshape(3 * H, 4) @ X4.T).reshape(H, 3, N)
-    z = p[:, 2]
-    front = z > 1e-9
-    zs = jnp.where(front, z, 1.0)
-    r2 = (p[:, 0] / zs - uv[:, 0]) ** 2 + (p[:, 1] / zs - uv[:, 1]) ** 2
+    p = [M[:, i, 0:1] * X[None, :, 0] + M[:, i, 1:2] * X[None, :, 1] + M[:, i, 2:3] * X[None, :, 2] + M[:, i, 3:4]
+         for i in range(3)]                                                             # 3 x (H, N)
+    front = p[2] > 1e-9
+    zs = jnp.where(front, p[2], 1.0)
+    r2 = (p[0] / zs - uv[None, :, 0]) ** 2 + (p[1] / zs - uv[None, :, 1]) ** 2
     r2 = jnp.where(front, jnp.minimum(r2, thr2), thr2)
     return jnp.sum(jnp.where(valid[None, :], r2, 0.0), axis=1)
 
@@ -259,8 +303,7 @@ def _gauss_newton(R, t, K, X, uv, w, steps: int):
 
     def body(_, carry):
         R, t = carry
-        xc = X @ R.T + t
-        x, y, z = xc[:, 0], xc[:, 1], xc[:, 2]
+        x, y, z = _camera_points(R, t, X)
         zs = jnp.where(z > 1e-9, z, 1.0)
         u = fx * x / zs + K[0, 2]
         v = fy * y / zs + K[1, 2]
@@ -298,7 +341,7 @@ def _distinct_triples(key, n, num):
 
 
 def ransac_pnp(key: jax.Array, uv: Float[Array, "N 2"], X: Float[Array, "N 3"], valid: Bool[Array, "N"],
-               K: Float[Array, "3 3"], *, threshold_px: float = 8.0, num_hypotheses: int = 256,
+               K: Float[Array, "3 3"], *, threshold_px: float = 8.0, num_hypotheses: int = 512,
                adaptive: bool = True, confidence: float = 0.999, round_size: int = 64,
                preemptive_points: int = 128, preemptive_keep: int = 16, lo_rounds: int = 2,
                lo_steps: int = 4, min_inliers: int = 6) -> PnPResult:
@@ -315,9 +358,11 @@ def ransac_pnp(key: jax.Array, uv: Float[Array, "N 2"], X: Float[Array, "N 3"], 
     - `adaptive=True` (default): samples are drawn in rounds of `round_size` inside a
       `lax.while_loop`, each round ranked as above against the best so far, until the best
       inlier ratio w gives the usual bound 1 - (1 - w^3)^n >= `confidence` or `num_hypotheses`
-      samples (the maximum) are spent. Use it for one problem at a time, or for a batch whose
-      problems have similar inlier ratios: under `vmap` the loop runs until the batch's slowest
-      problem stops (a batch with one hopeless problem costs the maximum).
+      samples (the maximum) are spent. The default maximum, 512, reaches 0.999 confidence down to
+      ~25 % inliers (439 samples); raise it for harder problems. Use it for one problem at a
+      time, or for a batch whose problems have similar inlier ratios: under `vmap` the loop runs
+      until the batch's slowest problem stops (a batch with one hopeless problem costs the
+      maximum).
     - `adaptive=False`: exactly `num_hypotheses` samples in one pass (no loop). Use it under
       `vmap` over problems of very different difficulty (the pipeline's k retrieved images,
       most of them wrong), where the adaptive loop would run to the maximum anyway, and when a

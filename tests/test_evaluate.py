@@ -33,8 +33,11 @@ def test_known_errors_and_missing_queries(tmp_path, seed):
     assert np.allclose(pos[:5], shifts, atol=1e-6) and np.allclose(rot[:5], turns, atol=1e-4)
     assert np.isinf(pos[5]) and np.isinf(rot[5])
     row = summarize(pos, rot)
-    assert row["0.25m_10deg"] == pytest.approx(100 / 6)          # q4 is within 0.25 m but turned 20 deg
-    assert row["0.5m_10deg"] == pytest.approx(200 / 6) and row["1m_10deg"] == pytest.approx(300 / 6)
+    assert row["0.25m_10deg"]["recall"] == pytest.approx(100 / 6)          # q4 is within 0.25 m but turned 20 deg
+    assert row["0.5m_10deg"]["recall"] == pytest.approx(200 / 6)
+    assert row["1m_10deg"]["recall"] == pytest.approx(300 / 6)
+    lo, hi = row["1m_10deg"]["ci95"]
+    assert 0 <= lo < 50 < hi <= 100
     assert row["localized"] == 5 and row["queries"] == 6
     assert row["median_position_m"] == pytest.approx(0.5)        # median of 0.1 0.1 0.3 0.7 2 inf
 

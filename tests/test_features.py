@@ -103,6 +103,9 @@ def test_batched_mnn_equals_one_image_calls(mode, seed):
     assert len(batched) == len(dbs)
     for b, got in zip(dbs, batched):
         assert np.array_equal(got, mutual_nearest_neighbours(a, b, **kw)), len(b)
+    for row_block in (1, 7, 1000):                  # blocks of the product: one row, a ragged last block, one block
+        again = batched_mutual_nearest_neighbours(a, dbs, row_block=row_block, **kw)
+        assert all(np.array_equal(x, y) for x, y in zip(batched, again)), row_block
     assert sum(len(m) for m in batched) > 50
     assert [m.shape for m in batched_mutual_nearest_neighbours(a[:0], dbs)] == [(0, 2)] * len(dbs)
     assert batched_mutual_nearest_neighbours(a, []) == []

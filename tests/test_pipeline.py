@@ -38,8 +38,12 @@ def test_localizes_most_static_queries_reproducibly(tiny_map, tiny_dataset, tmp_
     a = tmp_path / "a.txt"
     s = localize(tiny_map, tiny_dataset, "query_static", a, LocalizeConfig(variant="inloc"), progress=False)
     assert s["localized"] == s["queries"]
-    rows = evaluate([a], tiny_dataset, "query_static", tmp_path / "eval", labels=["inloc"])
-    assert rows["inloc"]["0.25m_10deg"] > 50, rows
+    rows = evaluate([a], tiny_dataset, "query_static", tmp_path / "eval", labels=["inloc"])["rows"]
+    assert rows["inloc"]["0.25m_10deg"]["recall"] > 50, rows
+    lo, hi = rows["inloc"]["0.25m_10deg"]["ci95"]
+    assert lo <= rows["inloc"]["0.25m_10deg"]["recall"] <= hi
+    ceiling = rows["inloc"]["0.25m_10deg"]["ceiling"]["recall"]          # from the records beside the results
+    assert ceiling >= rows["inloc"]["0.25m_10deg"]["recall"]
     assert (tmp_path / "eval" / "curves.png").stat().st_size > 1000
     b = tmp_path / "b.txt"
     localize(tiny_map, tiny_dataset, "query_static", b, LocalizeConfig(variant="inloc"), progress=False)
@@ -85,7 +89,8 @@ def test_bad_queries_fail_one_by_one(tiny_map, tiny_dataset, tmp_path):
     assert codes[names[3]] == "too_few_keypoints"          # every keypoint on the person
     assert set(codes) == set(names[:4])
     assert s["localized"] == 2 and set(read_results(out)) == set(names[4:6])
-    rows = evaluate([out], ds, "query_dynamic", tmp_path / "ev", labels=["x"])
+    rows = evaluate([out], ds, "query_dynamic", tmp_path / "ev", labels=["x"])["rows"]
+    assert rows["x"]["1m_10deg"]["misses"]["failed"] == 4            # the four failure codes above
     assert rows["x"]["localized"] == 2 and rows["x"]["queries"] == len(names)
 
 

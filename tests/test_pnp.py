@@ -57,6 +57,30 @@ def test_p3p_recovers_true_pose_in_float32(seed):
     assert (err < 1e-3).mean() > 0.99       # all configurations, degenerate ones included
 
 
+def test_eigh_sym3_matches_numpy_float64(seed):
+    from dinloc_jax.pnp import eigh_sym3
+
+    rng = np.random.default_rng(seed)
+    A = rng.normal(size=(500, 3, 3))
+    A = A + A.transpose(0, 2, 1)
+    A[0] = np.diag([3.0, -1.0, 0.5])                  # already diagonal
+    A[1] = np.diag([2.0, 2.0, -1.0])                  # a repeated eigenvalue
+    A[2] = 0.0                                        # all zero
+    A[3] = np.outer([1.0, 2.0, 2.0], [1.0, 2.0, 2.0])   # rank one
+    w, V = jax.vmap(eigh_sym3)(jnp.asarray(A, jnp.float32))
+    w, V = np.asarray(w, np.float64), np.asarray(V, np.float64)
+    w_ref = np.linalg.eigh(A)[0]
+    scale = np.abs(w_ref).max(1, keepdims=True) + 1e-12
+    assert np.all(np.abs(w - w_ref) <= 2e-5 * scale + 1e-6)
+    assert np.allclose(np.einsum("nji,njk->nik", V, V), np.eye(3), atol=1e-5)          # orthonormal frames
+    # Extreme eigenvectors (well separated from the middle one): A v = w v.
+    gap = np.minimum(w_ref[:, 1] - w_ref[:, 0], w_ref[:, 2] - w_ref[:, 1]) / scale[:, 0]
+    sep = gap > 1e-2
+    for col in (0, 2):
+        r = np.einsum("nij,nj->ni", A, V[:, :, col]) - w_ref[:, col:col + 1] * V[:, :, col]
+        assert np.abs(r[sep]).max() < 1e-3 * scale.max()
+
+
 def test_p3p_degenerate_inputs_are_flagged():
     X = np.array([[0, 0, 5.0], [1, 0, 5.0], [2, 0, 5.0]])          # collinear
     y = X / np.linalg.norm(X, axis=1, keepdims=True)
