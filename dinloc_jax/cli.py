@@ -76,7 +76,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
 
     g = sub.add_parser("generate", help="render a dataset with movable objects (Mitsuba 3)")
-    g.add_argument("--preset", required=True, help="tiny | small | paper")
+    g.add_argument("--preset", required=True, help="tiny | small | medium | paper")
     g.add_argument("--seed", type=int, default=0)
     g.add_argument("--out", required=True, help="output dataset folder")
     g.add_argument("--occupancy", type=float, default=0.20,

@@ -32,6 +32,11 @@ PRESETS: dict[str, dict] = {
     "small": dict(width=672, height=378, focal=517.0, room_height=2.7, rooms=[(5.0, 4.6), (5.6, 4.6), (5.0, 4.6)],
                   corridor=(9.6, 2.2), sweep_spacing=1.5, query_sweeps=4, models_per_class=2, map_copies=1,
                   supersample=2),
+    "medium": dict(width=672, height=378, focal=517.0, room_height=2.7,
+                   rooms=[(5.0, 4.6), (5.6, 4.6), (5.0, 4.6), (5.4, 4.6), (5.0, 4.6), (5.6, 4.6), (5.0, 4.6),
+                          (5.4, 4.6)],
+                   corridor=(21.6, 2.2), sweep_spacing=1.5, query_sweeps=15, models_per_class=2, map_copies=1,
+                   supersample=2),
     "paper": dict(width=1344, height=756, focal=1034.0, room_height=2.8,
                   rooms=[(6.0, 5.0), (5.5, 5.0), (6.5, 5.0), (6.0, 5.0), (5.0, 5.0), (6.5, 5.0), (6.0, 5.0),
                          (6.0, 5.0), (5.5, 5.0), (6.0, 5.0), (6.5, 5.0)],
@@ -41,6 +46,8 @@ PRESETS: dict[str, dict] = {
 DEFAULT_OCCUPANCY = 0.20
 CAMERA_HEIGHT = 1.5
 BATCH_PIXELS = 12 * 672 * 378   # pixels rendered per Mitsuba kernel launch
+OCCUPANCY_TOLERANCE = 0.01      # accepted |measured mean occupancy - target|
+OCCUPANCY_ATTEMPTS = 6          # placements tried, each aimed by the previous shortfall
 
 
 class GenerateError(ValueError):
@@ -66,7 +73,7 @@ def _library(rng, textures: dict, per_class: int) -> dict:
 
 def _select_query_sweeps(sweeps: list, spaces: list, n: int, rng) -> list[int]:
     """Held-out sweeps spread over the spaces, each with a map sweep within 2.2 m and no other
-    query sweep within 2.5 m."""
+    query sweep within 2.5 m (relaxed to 2.0, then 1.6 m when the space holds fewer than n)."""
     pts = np.asarray(sweeps)
     perm = [int(i) for i in rng.permutation(len(sweeps))]
     seen: dict = {}
@@ -75,17 +82,20 @@ def _select_query_sweeps(sweeps: list, spaces: list, n: int, rng) -> list[int]:
         rank[i] = seen.get(spaces[i], 0)
         seen[spaces[i]] = rank[i] + 1
     order = sorted(perm, key=lambda i: rank[i])
-    chosen: list[int] = []
-    for i in order:
+    for separation in (2.5, 2.0, 1.6):
+        chosen: list[int] = []
+        for i in order:
+            if len(chosen) >= n:
+                break
+            others = [j for j in range(len(sweeps)) if j != i and j not in chosen]
+            d_map = np.linalg.norm(pts[others] - pts[i], axis=1) if others else np.array([np.inf])
+            if d_map.min() > 2.2 or sum(d_map < 2.2) < 2:
+                continue
+            if chosen and np.linalg.norm(pts[chosen] - pts[i], axis=1).min() < separation:
+                continue
+            chosen.append(i)
         if len(chosen) >= n:
             break
-        others = [j for j in range(len(sweeps)) if j != i and j not in chosen]
-        d_map = np.linalg.norm(pts[others] - pts[i], axis=1) if others else np.array([np.inf])
-        if d_map.min() > 2.2 or sum(d_map < 2.2) < 2:
-            continue
-        if chosen and np.linalg.norm(pts[chosen] - pts[i], axis=1).min() < 2.5:
-            continue
-        chosen.append(i)
     return sorted(chosen)
 
 
@@ -164,15 +174,26 @@ def generate(preset: str, seed: int, out: str | Path, occupancy: float = DEFAULT
     wl, hl = W // low, H // low
     base_depth = map_renderer.cast_views(K_low, [(R, t) for _, R, t in query_views], wl, hl)[0]
     est = placement.SilhouetteEstimator(K_low, (wl, hl), [(R, t) for _, R, t in query_views], base_depth)
-    q_floor = placement.Floor(lay.free_area, [lay.sweeps[i] for i in q_idx])
-    q_floor.taken = list(floor.taken)
-    added, moved, _ = placement.place_dynamic_objects(
-        q_floor, rng, library, map_objs, textures, [lay.sweeps[i] for i in q_idx], len(cameras.DB_YAWS), est,
-        occupancy, first_id=n_tv + len(map_objs) + 1)
-    linear = {k: tx.srgb_to_linear(v) for k, v in textures.items()}
-    dyn_objs = [o for o in map_objs if o.instance not in moved] + added
-    dyn_renderer = SceneRenderer(base_shapes + [s for o in dyn_objs for s in _shapes(o.parts, linear, o.instance)],
+    q_sweeps = [lay.sweeps[i] for i in q_idx]
+
+    def place(aim: float):
+        """Dynamic objects for an estimated target `aim`, their renderer and the occupancy of every
+        query view measured as occupancy.txt reports it (full resolution, added/moved pixels)."""
+        q_floor = placement.Floor(lay.free_area, q_sweeps)
+        q_floor.taken = list(floor.taken)
+        added, moved, _ = placement.place_dynamic_objects(
+            q_floor, rng, library, map_objs, textures, q_sweeps, len(cameras.DB_YAWS), est, aim,
+            first_id=n_tv + len(map_objs) + 1)
+        linear = {k: tx.srgb_to_linear(v) for k, v in textures.items()}
+        dyn_objs = [o for o in map_objs if o.instance not in moved] + added
+        renderer = SceneRenderer(base_shapes + [s for o in dyn_objs for s in _shapes(o.parts, linear, o.instance)],
                                  lights, spaces)
+        ids = np.array(sorted(o.instance for o in added), np.int64)
+        occ = measure_occupancy(renderer, K, [(R, t) for _, R, t in query_views], W, H, ids)
+        return added, moved, renderer, occ
+
+    added, moved, dyn_renderer, attempts = _place_to_target(place, occupancy)
+    linear = {k: tx.srgb_to_linear(v) for k, v in textures.items()}
     for name, R, t in query_views:
         views.append(View("query_static", name, R, t))
     for name, R, t in query_views:
@@ -227,6 +248,7 @@ def generate(preset: str, seed: int, out: str | Path, occupancy: float = DEFAULT
             "objects": {"map": len(map_objs), "moved": len(moved),
                         "added": len(added), "people": sum(o.cls == "person" for o in added)},
             "occupancy_target": occupancy,
+            "occupancy_attempts": attempts,
             "occupancy": {"mean": float(occ.mean()), "median": float(np.median(occ)), "min": float(occ.min()),
                           "max": float(occ.max()),
                           "histogram_0.1": np.histogram(occ, bins=np.linspace(0, 1, 11))[0].tolist()},
@@ -240,6 +262,42 @@ def generate(preset: str, seed: int, out: str | Path, occupancy: float = DEFAULT
         raise
     summary["seconds"] = time.perf_counter() - t_start
     return summary
+
+
+def measure_occupancy(renderer, K: np.ndarray, poses: list, width: int, height: int, dynamic_ids: np.ndarray
+                      ) -> np.ndarray:
+    """(V,) fraction of each view's pixels (at pixel centres, full resolution) whose nearest surface
+    is one of `dynamic_ids`: the measure query_dynamic/occupancy.txt reports."""
+    batch = max(1, BATCH_PIXELS // (width * height))
+    out = []
+    for b0 in range(0, len(poses), batch):
+        _, inst = renderer.cast_views(K, poses[b0:b0 + batch], width, height)
+        out += [float(np.isin(i, dynamic_ids).mean()) for i in inst]
+    return np.asarray(out)
+
+
+def _place_to_target(place, target: float):
+    """Runs `place(aim)` -> (added, moved, renderer, per-view occupancy) with the aim corrected by
+    the measured shortfall (the placement's estimate is at 1/8 resolution and biased) until the
+    measured mean lies within OCCUPANCY_TOLERANCE of `target`, at most OCCUPANCY_ATTEMPTS times;
+    keeps the closest attempt. Returns it and the attempts' (aim, measured mean) list."""
+    aim, best, attempts = target, None, []
+    for _ in range(OCCUPANCY_ATTEMPTS):
+        added, moved, renderer, occ = place(aim)
+        mean = float(occ.mean())
+        attempts.append({"aim": round(aim, 4), "measured": round(mean, 4), "objects": len(added)})
+        if best is None or abs(mean - target) < abs(best[3] - target):
+            best = (added, moved, renderer, mean)
+            for a in attempts:
+                a["chosen"] = a is attempts[-1]
+        if abs(mean - target) <= OCCUPANCY_TOLERANCE:
+            break
+        aim = float(np.clip(aim + (target - mean), 0.005, 0.95))
+    if abs(best[3] - target) > 0.02:
+        print(f"warning: query_dynamic occupancy {best[3]:.1%} misses the target {target:.0%} by "
+              f"{100 * abs(best[3] - target):.1f} points after {len(attempts)} placements (the free floor near the "
+              "query sweeps holds no more objects, or the target is too low for one object a view)", file=sys.stderr)
+    return best[0], best[1], best[2], attempts
 
 
 def _write_scene(d: Path, lay, map_objs, added, moved, q_idx, map_idx, cfg, preset, seed, occupancy):
@@ -279,6 +337,9 @@ def format_summary(s: dict) -> str:
         f"{o['median']:.1%}, min {o['min']:.1%}, max {o['max']:.1%}",
         "  histogram (0-10%, 10-20%, ...): " + " ".join(str(c) for c in o["histogram_0.1"]),
     ]
+    if s.get("occupancy_attempts"):
+        lines.append("  placements (estimated aim -> measured mean): " + ", ".join(
+            f"{a['aim']:.1%} -> {a['measured']:.1%}" for a in s["occupancy_attempts"]))
     if "seconds" in s:
         lines.append(f"time {s['seconds']:.1f} s")
     return "\n".join(lines)

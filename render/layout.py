@@ -277,7 +277,7 @@ def _furnish(lay, s, si, rng, textures, busy):
     for side in sides:   # posters on free wall stretches
         _, _, length = _wall_frame(s, side)
         for _ in range(int(rng.integers(1, 3))):
-            img = tx.framed(tx.photo(str(rng.choice(tx.PHOTOS)), 256))
+            img = tx.framed(tx.unique_print(rng, 256))
             w = rng.uniform(0.6, 1.0)
             h = w * img.shape[0] / img.shape[1]
             a = _free_interval(busy[side], length, w, rng)

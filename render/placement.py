@@ -2,9 +2,12 @@
 of what to add to the dynamic queries.
 
 Map objects (class unknown, e.g. chairs, boxes) stand in the map and in both query splits;
-some of them are *moved* in `query_dynamic`. The dynamic split also gets people and further
-copies of the map's models at other places (the repetitive-structure trap of the paper), added
-one by one near the query sweeps until the mean dynamic occupancy reaches the target.
+some of them are *moved* in `query_dynamic`: nudged a short way where they stand (a chair pushed
+back: its features lie close to the map's, the outliers of the paper's section 3) or carried in
+front of a query view. The dynamic split also gets people and further copies of the map's models
+at other places (the repetitive-structure trap of the paper), added one by one near the query
+sweeps, each in front of the emptiest query view not yet full, until the estimated mean dynamic
+occupancy reaches the target (the generator corrects the estimate by measuring).
 Collisions are checked on floor footprints (convex hulls of the meshes, shapely): an object
 must lie inside the free floor (spaces minus furniture and door zones), clear of every other
 object and of the camera positions.
@@ -22,6 +25,9 @@ from render import models
 from render.primitives import Part, merge
 
 CAMERA_CLEARANCE = 0.45  # m between a camera position and any object
+MAX_VIEW_FAILS = 40      # failed placements before a query view counts as full
+NUDGE_RADIUS = 4.5       # m: map objects this close to a query sweep may be nudged
+NUDGE_DISTANCE = (0.25, 0.9)   # m a nudged object moves
 
 
 @dataclass
@@ -147,23 +153,36 @@ def place_dynamic_objects(floor: Floor, rng, library: dict, map_objects: list[Pl
     moved: list[int] = []
     movable_map = list(map_objects)
     rng.shuffle(movable_map)
-    nid, n_people, fails = first_id, 0, 0
-    while occ.mean() < target and len(added) < max_objects and fails < 200:
-        # Fill the emptiest view: spreads objects over views instead of crowding a few.
-        per_view = occ.reshape(n_views, -1).mean(1)
+    nid, n_people = first_id, 0
+    view_fails = np.zeros(n_views, int)       # a view whose floor is full (a wall close ahead) is given up
+    while occ.mean() < target and len(added) < max_objects and np.any(view_fails < MAX_VIEW_FAILS):
+        # Fill the emptiest open view: spreads objects over views instead of crowding a few.
+        per_view = np.where(view_fails < MAX_VIEW_FAILS, occ.reshape(n_views, -1).mean(1), np.inf)
         emptiest = np.flatnonzero(per_view == per_view.min())
         view = int(emptiest[rng.integers(len(emptiest))])
         cx, cy = query_sweeps[view // views_per_sweep]
         heading = estimator.headings[view]
+
+        def near():
+            a, d = heading + rng.uniform(-0.5, 0.5), rng.uniform(0.7, 3.5)
+            return cx + d * np.cos(a), cy + d * np.sin(a)
+
         r = rng.random()
-        moved_from = None
+        src, sampler = None, near
+        nearby = [o for o in movable_map if np.hypot(o.x - cx, o.y - cy) < NUDGE_RADIUS]
         if r < 0.45:
             key = f"person{n_people}"
             cls, parts = "person", models.person(rng, textures, key)
+        elif r < 0.53 and nearby:
+            # Nudged: a map object in view shifted a short way and turned (a chair pushed back), so
+            # its features lie close to where the map has them (the paper's section 3 failure).
+            src = nearby[int(rng.integers(len(nearby)))]
+
+            def sampler(o=src):
+                a, d = rng.uniform(0, 2 * np.pi), rng.uniform(*NUDGE_DISTANCE)
+                return o.x + d * np.cos(a), o.y + d * np.sin(a)
         elif r < 0.6 and movable_map:
-            src = movable_map[-1]
-            key, cls, parts = src.model, src.cls, library[src.model][1]
-            moved_from = src.instance
+            src = movable_map[-1]                        # carried elsewhere, in front of this view
         elif r < 0.9:
             key = list(library)[int(rng.integers(len(library)))]
             cls, parts = library[key]
@@ -171,31 +190,26 @@ def place_dynamic_objects(floor: Floor, rng, library: dict, map_objects: list[Pl
             cls = str(rng.choice(models.MOVABLE_CLASSES))
             key = f"new_{cls}{nid}"
             parts = models.MOVABLE_BUILDERS[cls](rng, textures, key)
-
-        def near():
-            a, d = heading + rng.uniform(-0.45, 0.45), rng.uniform(1.0, 3.2)
-            return cx + d * np.cos(a), cy + d * np.sin(a)
-
-        res = try_place(floor, rng, parts, near, tries=20)
-        if res is None:
-            fails += 1
+        if src is not None:
+            key, cls, parts = src.model, src.cls, library[src.model][1]
+        taken = floor.taken
+        if src is not None:                              # the object leaves its own place
+            floor.taken = [t for t in taken if not t.equals(src.footprint())]
+        res = try_place(floor, rng, parts, sampler, tries=20)
+        sil = estimator.silhouette(res[3]) if res is not None else None
+        if res is None or not (sil & ~occ).any():
+            floor.taken = taken
+            view_fails[view] += 1
             continue
         x, y, yaw, p, fp = res
-        sil = estimator.silhouette(p)
-        gain = (sil & ~occ).mean()
-        if gain <= 0:
-            fails += 1
-            continue
-        if moved_from is not None:
-            # The map object leaves its place: its footprint is freed, its copy stands here.
-            src = movable_map.pop()
+        if src is not None:
+            movable_map.remove(src)
             moved.append(src.instance)
-            floor.taken = [t for t in floor.taken if not t.equals(src.footprint())]
         if cls == "person":
             n_people += 1
         floor.taken.append(fp)
         occ |= sil
-        added.append(Placement(nid, cls, key, x, y, yaw, "moved" if moved_from is not None else "added", p,
-                               moved_from))
+        added.append(Placement(nid, cls, key, x, y, yaw, "moved" if src is not None else "added", p,
+                               src.instance if src is not None else None))
         nid += 1
     return added, moved, occ.reshape(n_views, -1).mean(1)

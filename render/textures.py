@@ -36,6 +36,41 @@ def photo(name: str, size: int | None = 256) -> np.ndarray:
     return img.astype(np.float32)
 
 
+def unique_print(rng: np.random.Generator, size: int = 256) -> np.ndarray:
+    """A printed picture no other surface repeats (posters, box labels, TV screens): half the time
+    a random crop (30-70 % of each side, anywhere) of one of the sample photographs, flipped or
+    not, with its own colour balance (per-channel gain and gamma, grey photographs tinted); the
+    other half a procedural print (a smooth colour field with random rectangles and discs).
+    Real buildings rarely hang the same picture twice; repeated prints would make rooms alias."""
+    if rng.random() < 0.5:
+        name = str(rng.choice(PHOTOS + GREY_PHOTOS))
+        img = photo(name, 512)
+        h, w = img.shape[:2]
+        ch, cw = int(h * rng.uniform(0.3, 0.7)), int(w * rng.uniform(0.3, 0.7))
+        y0, x0 = int(rng.integers(0, h - ch + 1)), int(rng.integers(0, w - cw + 1))
+        img = img[y0:y0 + ch, x0:x0 + cw]
+        if rng.random() < 0.5:
+            img = img[:, ::-1]
+        gain = rng.uniform(0.75, 1.25, 3) if name not in GREY_PHOTOS else rng.uniform(0.4, 1.0, 3)
+        img = np.clip(img, 0, 1) ** rng.uniform(0.7, 1.4) * gain
+    else:
+        ch, cw = size, int(size * rng.uniform(0.6, 1.4))
+        field = np.stack([_value_noise(rng, (ch, cw), int(rng.integers(2, 6))) for _ in range(3)], -1)
+        img = 0.25 + 0.5 * field * rng.uniform(0.5, 1.0, 3)
+        yy, xx = np.mgrid[0:ch, 0:cw]
+        for _ in range(int(rng.integers(4, 12))):
+            color = rng.random(3)
+            cy, cx, r = rng.uniform(0, ch), rng.uniform(0, cw), rng.uniform(0.05, 0.3) * ch
+            if rng.random() < 0.5:
+                img[(yy - cy) ** 2 + (xx - cx) ** 2 < r * r] = color
+            else:
+                img[int(max(0, cy - r)):int(cy + r), int(max(0, cx - r * rng.uniform(0.3, 2))):int(cx + r)] = color
+    h, w = img.shape[:2]
+    scale = size / max(h, w)
+    img = resize(np.ascontiguousarray(img), (max(8, round(h * scale)), max(8, round(w * scale))), anti_aliasing=True)
+    return np.clip(img, 0, 1).astype(np.float32)
+
+
 def _value_noise(rng: np.random.Generator, shape: tuple[int, int], cells: int) -> np.ndarray:
     """Smooth noise in [0, 1] from a bilinearly upsampled random grid; tiles seamlessly."""
     grid = rng.random((cells, cells)).astype(np.float32)
@@ -158,7 +193,7 @@ def fabric(rng: np.random.Generator, size: int = 128) -> np.ndarray:
 def printed_box(rng: np.random.Generator, size: int = 256) -> np.ndarray:
     """Cardboard with a printed photo label and tape: distinctive, so it matches across views."""
     img = carpet(rng, (0.62, 0.47, 0.3), size) * 0.3 + np.asarray((0.62, 0.47, 0.3)) * 0.7
-    label = photo(str(rng.choice(PHOTOS)), size // 2)
+    label = unique_print(rng, size // 2)
     h, w = label.shape[:2]
     y0, x0 = (size - h) // 2, (size - w) // 2
     img[y0:y0 + h, x0:x0 + w] = label
@@ -175,7 +210,7 @@ def framed(img: np.ndarray, frame=(0.1, 0.08, 0.06), border: int = 10) -> np.nda
 
 def screen(rng: np.random.Generator) -> np.ndarray:
     """A TV screen showing a photo, with a black bezel."""
-    return framed(photo(str(rng.choice(PHOTOS)), 256), frame=(0.03, 0.03, 0.03), border=8)
+    return framed(unique_print(rng, 256), frame=(0.03, 0.03, 0.03), border=8)
 
 
 def srgb_to_linear(img: np.ndarray) -> np.ndarray:

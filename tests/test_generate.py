@@ -235,3 +235,46 @@ def test_paper_preset_layout_has_paper_scale():
                         "sweep_spacing": cfg["sweep_spacing"]}, np.random.default_rng(0), {})
     assert 95 <= len(lay.sweeps) <= 140
     assert cfg["width"] == 1344 and cfg["focal"] == 1034.0 and cfg["query_sweeps"] == 15
+
+
+def test_occupancy_measurement_agrees_with_occupancy_txt_and_hits_the_target(tiny_dataset):
+    """The placement's full-resolution measure (summary attempts) is the occupancy.txt figure, which
+    in turn is the fraction of added/moved instance pixels in the written instance images."""
+    ds = dsm.load(tiny_dataset)
+    summary = json.loads((tiny_dataset / "summary.json").read_text())
+    occ = ds["query_dynamic"].occupancy
+    chosen = [a for a in summary["occupancy_attempts"] if a["chosen"]]
+    assert len(chosen) == 1
+    assert abs(chosen[0]["measured"] - np.mean(list(occ.values()))) < 1e-4
+    objects = json.loads((tiny_dataset / "scene" / "objects.json").read_text())["objects"]
+    dynamic = [o["instance"] for o in objects if o["status"] in ("moved", "added")]
+    for name in ds["query_dynamic"].names:
+        inst, _ = ds.read_instances("query_dynamic", name)
+        assert abs(np.isin(inst, dynamic).mean() - occ[name]) < 1e-6, name
+    assert abs(np.mean(list(occ.values())) - summary["occupancy_target"]) <= 0.02
+
+
+def test_medium_preset_has_the_papers_180_queries():
+    from render import layout
+
+    cfg = gen.PRESETS["medium"]
+    for seed in range(4):
+        rng = np.random.default_rng(seed)
+        lay = layout.build({"height": cfg["room_height"], "rooms": cfg["rooms"], "corridor": cfg["corridor"],
+                            "sweep_spacing": cfg["sweep_spacing"]}, rng, {})
+        q = gen._select_query_sweeps(lay.sweeps, lay.sweep_space, cfg["query_sweeps"], rng)
+        assert len(q) * 12 == 180, seed
+        assert len(lay.sweeps) - len(q) >= 25
+    assert (cfg["width"], cfg["height"]) == (672, 378)
+
+
+def test_prints_are_unique(seed):
+    from render.textures import unique_print
+
+    rng = np.random.default_rng(seed)
+    prints = [unique_print(rng, 64) for _ in range(40)]
+    for i in range(len(prints)):
+        for j in range(i):
+            a, b = prints[i], prints[j]
+            if a.shape == b.shape:
+                assert np.abs(a - b).mean() > 0.01, (i, j)

@@ -1,0 +1,148 @@
+"""The benchmark later work reports with: for each preset and seed, generate the dataset (if
+missing), build its map (if missing), localize both query splits with every variant asked for
+(resuming finished queries), evaluate with 95 % bootstrap intervals, and compare each variant
+with the first one on the same queries (paired bootstrap). Prints and writes one table per
+preset and seed, and one pooled over the seeds (the queries of all seeds together), with the
+curves plot of the pooled errors.
+
+    python experiments/benchmark.py [--presets medium] [--seeds 0 1] [--variants inloc d-inloc-alg1 d-inloc]
+                                    [--splits query_static query_dynamic] [--occupancy 0.2] [--out out/benchmark]
+
+Layout under --out: <preset>_s<seed>/data, .../map, .../results/<variant>_<split>.txt(.jsonl),
+.../eval/<split>/ (table.md, metrics.json, comparisons.json, curves.png); <preset>_pooled/<split>/
+(table.md, metrics.json, comparisons.json, curves.png); report.md with every table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from dinloc_jax.dataset import load
+from dinloc_jax.evaluate import (
+    THRESHOLDS,
+    evaluate,
+    format_comparisons,
+    format_table,
+    hits_at,
+    pose_errors,
+    read_results,
+    summarize,
+    threshold_key,
+)
+from dinloc_jax.jax_setup import enable_compilation_cache
+from dinloc_jax.mapping import MapError, build_map, load_map
+from dinloc_jax.pipeline import LocalizeConfig, localize
+from dinloc_jax.statistics import paired_comparison
+
+
+def run_seed(preset: str, seed: int, args, log: list[str]) -> dict:
+    """Generates, maps, localizes and evaluates one (preset, seed); returns {split: {variant: (pos, rot)}}."""
+    from render.generate import format_summary, generate
+
+    root = args.out / f"{preset}_s{seed}"
+    data, map_dir = root / "data", root / "map"
+    if not (data / "summary.json").exists():
+        t0 = time.perf_counter()
+        summary = generate(preset, seed, data, occupancy=args.occupancy, force=True)
+        summary["seconds"] = time.perf_counter() - t0
+        (root / "generate_seconds.txt").write_text(f"{summary['seconds']:.1f}\n")
+    summary = json.loads((data / "summary.json").read_text())
+    if (root / "generate_seconds.txt").exists():
+        summary["seconds"] = float((root / "generate_seconds.txt").read_text())
+    try:
+        m = load_map(map_dir)
+    except MapError:
+        m = build_map(data, map_dir, force=True)
+    map_seconds = sum(m.info["timings"].values())
+    log.append(f"## {preset}, seed {seed}: data and map\n\n```\n{format_summary(summary)}\n"
+               f"map: {m.info['num_images']} images, built in {map_seconds:.0f} s\n```")
+    print(log[-1])
+    errors: dict = {}
+    for split in args.splits:
+        files = []
+        for variant in args.variants:
+            path = root / "results" / f"{variant}_{split}.txt"
+            localize(map_dir, data, split, path, LocalizeConfig(variant=variant, seed=seed))
+            files.append(path)
+        comparisons = [(args.variants[0], v) for v in args.variants[1:]]
+        ev = evaluate(files, data, split, root / "eval" / split, labels=list(args.variants), seed=seed,
+                      comparisons=comparisons)
+        log.append(f"## {preset}, seed {seed}, {split}\n\n{ev['text']}\n![curves]({root.name}/eval/{split}/curves.png)")
+        print(log[-1])
+        sp = load(data, splits=(split,), check_files=False)[split]
+        errors[split] = {v: pose_errors(read_results(f), sp.names, sp.R, sp.t) for v, f in zip(args.variants, files)}
+    return errors
+
+
+def pooled(preset: str, per_seed: list[dict], args, log: list[str]) -> None:
+    """Tables and curves over the queries of all seeds together."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    for split in args.splits:
+        out = args.out / f"{preset}_pooled" / split
+        out.mkdir(parents=True, exist_ok=True)
+        err = {v: tuple(np.concatenate([e[split][v][j] for e in per_seed]) for j in range(2)) for v in args.variants}
+        rows = {v: summarize(*err[v], seed=0) for v in args.variants}
+        paired = {f"{v} vs {args.variants[0]}": {
+            threshold_key(d, a): paired_comparison(hits_at(*err[args.variants[0]], d, a), hits_at(*err[v], d, a))
+            for d, a in THRESHOLDS} for v in args.variants[1:]}
+        text = format_table(rows) + "\n"
+        if paired:
+            text += ("\nPaired comparisons (percentage points, paired bootstrap 95 % CI):\n\n"
+                     + format_comparisons(paired))
+        (out / "table.md").write_text(text + "\n")
+        (out / "metrics.json").write_text(json.dumps(rows, indent=1))
+        (out / "comparisons.json").write_text(json.dumps(
+            {k: {th: {"difference_pp": c.difference, "ci95": list(c.ci95), "won": c.won, "lost": c.lost,
+                      "queries": c.queries, "significant": c.significant} for th, c in v.items()}
+             for k, v in paired.items()}, indent=1))
+        fig, ax = plt.subplots(figsize=(5.5, 4))
+        d = np.linspace(0, 2.0, 201)
+        for v, (pos, rot) in err.items():
+            ok = np.where(rot <= 10.0, pos, np.inf)
+            ax.plot(d, [100 * np.mean(ok <= x) for x in d], label=v)
+        ax.set_xlabel("distance threshold (m), rotation <= 10 deg")
+        ax.set_ylabel("correctly localized queries (%)")
+        ax.set_title(f"{preset} {split}, seeds {' '.join(map(str, args.seeds))} ({len(err[args.variants[0]][0])})")
+        ax.set_ylim(0, 100)
+        ax.grid(alpha=0.3)
+        ax.legend(loc="lower right")
+        fig.tight_layout()
+        fig.savefig(out / "curves.png", dpi=110)
+        plt.close(fig)
+        log.append(f"## {preset}, pooled over seeds {', '.join(map(str, args.seeds))}, {split}\n\n{text}\n"
+                   f"![curves]({preset}_pooled/{split}/curves.png)")
+        print(log[-1])
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--presets", nargs="+", default=["medium"])
+    ap.add_argument("--seeds", nargs="+", type=int, default=[0])
+    ap.add_argument("--variants", nargs="+", default=["inloc", "d-inloc-alg1", "d-inloc"],
+                    help="the first is the reference of the paired comparisons")
+    ap.add_argument("--splits", nargs="+", default=["query_static", "query_dynamic"])
+    ap.add_argument("--occupancy", type=float, default=0.20)
+    ap.add_argument("--out", type=Path, default=Path("out/benchmark"))
+    args = ap.parse_args()
+    enable_compilation_cache()
+    args.out.mkdir(parents=True, exist_ok=True)
+    log: list[str] = []
+    for preset in args.presets:
+        per_seed = [run_seed(preset, seed, args, log) for seed in args.seeds]
+        if len(args.seeds) > 1:
+            pooled(preset, per_seed, args, log)
+    (args.out / "report.md").write_text("# dinloc benchmark\n\n" + "\n\n".join(log) + "\n")
+    print(f"wrote {args.out / 'report.md'}")
+
+
+if __name__ == "__main__":
+    main()
