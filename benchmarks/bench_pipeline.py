@@ -4,7 +4,7 @@ with OpenCV's P3P-RANSAC on the same 2D-3D correspondences, one call per retriev
 NumPy/OpenCV pipeline such as hloc or InLoc would run it).
 
     python benchmarks/bench_pipeline.py [--map out/small_map --data out/small] [--split query_dynamic]
-                                        [--variant d-inloc] [--queries 12]
+                                        [--variant d-inloc] [--queries 12] [--k 10] [--candidates 10]
 
 Without a map at --map (run `make demo` first for the `small` numbers), it generates `tiny`
 and builds its map in a temporary folder (~2 minutes).
@@ -49,6 +49,8 @@ def main():
     ap.add_argument("--split", default="query_dynamic")
     ap.add_argument("--variant", default="d-inloc")
     ap.add_argument("--queries", type=int, default=12)
+    ap.add_argument("--k", type=int, default=10, help="retrieved database images")
+    ap.add_argument("--candidates", type=int, default=10, help="poses verified by rendering (l)")
     args = ap.parse_args()
     try:
         map_ = load_map(args.map)
@@ -62,7 +64,7 @@ def main():
         generate("tiny", 0, data, progress=True)
         map_ = build_map(data, tmp / "tiny_map")
     ds = load(data, splits=(args.split,), check_files=False)
-    cfg = LocalizeConfig(variant=args.variant)
+    cfg = LocalizeConfig(variant=args.variant, retrieval_k=args.k, candidates=args.candidates)
     loc = Localizer(map_, ds, cfg, progress=False)
     names = ds[args.split].names[: args.queries + 1]
     loc.localize_query(args.split, names[0], 0)                     # warm-up: compilation

@@ -37,7 +37,7 @@ def _cmd_localize(args) -> int:
 
     enable_compilation_cache()
     cfg = LocalizeConfig(variant=args.variant, retrieval_k=args.k, candidates=args.candidates, seed=args.seed,
-                         segmenter=args.segmenter)
+                         segmenter=args.segmenter, refine=args.refine)
     summary = localize(args.map, args.dataset, args.split, args.out, cfg, limit=args.limit)
     print(f"{args.out}: {summary['localized']} of {summary['queries']} queries localized")
     for name, reason in list(summary["failed"].items())[:10]:
@@ -105,6 +105,8 @@ def build_parser() -> argparse.ArgumentParser:
     lo.add_argument("--k", type=int, default=10, help="retrieved database images per query")
     lo.add_argument("--candidates", type=int, default=10, help="poses verified by rendering")
     lo.add_argument("--seed", type=int, default=0)
+    lo.add_argument("--refine", action="store_true",
+                    help="refine the best candidates featuremetrically against renders of the map (dinloc_jax.refine)")
     lo.add_argument("--limit", type=int, default=None, help="only the first N queries")
     lo.set_defaults(func=_cmd_localize)
 

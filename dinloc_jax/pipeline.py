@@ -40,6 +40,8 @@ class LocalizeConfig:
     max_correspondences: int = 2048  # padded size of each PnP problem
     verification_scale: float = 1 / 3
     segmenter: str = "oracle"
+    refine: bool = False             # featuremetric refinement of the best candidates (dinloc_jax.refine)
+    refine_top: int = 3              # candidates refined, by verification error
     seed: int = 0
 
     def __post_init__(self):
@@ -161,8 +163,45 @@ class Localizer:
         rec.candidates = [Candidate(self.db_names[int(retrieved.indices[j])], int(poses.num_inliers[j]),
                                     float(e) if np.isfinite(e) else None, poses.R[j].tolist(), poses.t[j].tolist())
                           for j, e in zip(order, errors)]
+        if cfg.refine:
+            best = self._refine(rgb, masks.dynamic if var.masks_in_verification else None, poses, order, errors,
+                                rec)
+            tick("refinement")
         rec.R, rec.t = best.R.tolist(), best.t.tolist()
         rec.num_inliers, rec.selected = best.num_inliers, best.index
+
+    def _refine(self, rgb, dynamic, poses, order, errors, rec: QueryRecord) -> stages.Selection:
+        """Refines the `refine_top` best-scored candidates, re-scores them with the variant's scorer
+        and keeps a refined pose only where its verification error is lower; then selects again.
+        The trace goes to `rec.refinement`."""
+        from dinloc_jax.refine import RefineConfig
+
+        cfg = self.config
+        top = [int(i) for i in np.argsort(errors, kind="stable")[:cfg.refine_top] if np.isfinite(errors[i])]
+        if not top:
+            return stages.select_pose(poses, order, errors)
+        js = order[top]
+        ref = stages.refine_candidates(self.renderer, rgb, dynamic, poses.R[js], poses.t[js], self.K, self.size,
+                                       RefineConfig())
+        refined = stages.PoseCandidates(ref.R, ref.t, poses.num_inliers[js], ref.success)
+        renders = stages.render_candidates(self.renderer, refined, np.arange(len(js)), self.K, self.size,
+                                           cfg.verification_scale, cfg.candidates)
+        new_errors = stages.score_candidates(self.scorer, rgb, dynamic, renders)
+        R, t, errs = poses.R.copy(), poses.t.copy(), np.array(errors, np.float64)
+        for n, (i, j) in enumerate(zip(top, js)):
+            accepted = bool(ref.success[n] and np.isfinite(new_errors[n]) and new_errors[n] < errors[i])
+            rec.refinement.append({"candidate": i, "accepted": accepted, "steps": int(ref.steps[n]),
+                                   "rounds": int(ref.rounds[n]), "cost_before": _num(ref.cost_before[n]),
+                                   "cost_after": _num(ref.cost_after[n]), "error_before": _num(errors[i]),
+                                   "error_after": _num(new_errors[n]), "R": ref.R[n].tolist(), "t": ref.t[n].tolist()})
+            if accepted:
+                R[j], t[j], errs[i] = ref.R[n], ref.t[n], new_errors[n]
+        return stages.select_pose(stages.PoseCandidates(R, t, poses.num_inliers, poses.success), order, errs)
+
+
+def _num(x) -> float | None:
+    """A float for the jsonl (None for NaN / inf)."""
+    return float(x) if np.isfinite(x) else None
 
 
 def localize(map_root: str | Path, dataset_root: str | Path, split: str, out: str | Path,

@@ -36,6 +36,7 @@ class QueryRecord:
     matches: list[int] = field(default_factory=list)
     inliers: list[int] = field(default_factory=list)
     candidates: list[Candidate] = field(default_factory=list)
+    refinement: list[dict] = field(default_factory=list)   # per refined candidate: poses, costs, errors, accepted
     num_inliers: int | None = None
     selected: int | None = None           # index into candidates
 

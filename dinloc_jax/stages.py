@@ -78,6 +78,20 @@ class Renders(NamedTuple):
     K: np.ndarray
 
 
+class RefinedPoses(NamedTuple):
+    """Refined candidates (m of them): R (m, 3, 3), t (m, 3) float64 world-to-camera; steps (m,)
+    accepted LM steps over all rounds; cost_before / cost_after (m,) the featuremetric cost of
+    the first and the last round; success (m,) bool (False: the refinement could not run and the
+    pose is the input's); rounds (m,) renders used."""
+    R: np.ndarray
+    t: np.ndarray
+    steps: np.ndarray
+    cost_before: np.ndarray
+    cost_after: np.ndarray
+    success: np.ndarray
+    rounds: np.ndarray
+
+
 class Selection(NamedTuple):
     """The chosen candidate: index into the shortlist, R (3, 3), t (3,), its inlier count."""
     index: int
@@ -114,6 +128,15 @@ def _pnp_kernel(K: tuple, threshold_px: float, num_hypotheses: int, adaptive: bo
     return jax.jit(jax.vmap(lambda k, uv, X, v: pnp.ransac_pnp(
         k, uv, X, v, Kj, threshold_px=threshold_px, num_hypotheses=num_hypotheses, adaptive=adaptive,
         confidence=confidence)))
+
+
+@lru_cache(maxsize=None)
+def _refine_kernel(cfg):
+    from dinloc_jax.refine import refine_pose
+
+    return jax.jit(jax.vmap(lambda R, t, K, q, keep, g, d, K_r, R_r, t_r: refine_pose(R, t, K, q, keep, g, d, K_r,
+                                                                                        R_r, t_r, cfg),
+                            in_axes=(0, 0, None, None, None, 0, 0, None, 0, 0)))
 
 
 @lru_cache(maxsize=None)
@@ -288,6 +311,52 @@ def score_candidates(scorer, rgb: np.ndarray, dynamic: np.ndarray | None, render
     errors = _score_kernel(scorer)(jnp.asarray(q_grey.astype(np.float32) / 255.0), jnp.asarray(keep),
                                    jnp.asarray(renders.grey), jnp.asarray(renders.valid))
     return np.asarray(errors)[:renders.count]
+
+
+def refine_candidates(renderer, rgb: np.ndarray, dynamic: np.ndarray | None, R: np.ndarray, t: np.ndarray,
+                      K: np.ndarray, size: tuple[int, int], cfg, *, scale: float = 0.5, max_rounds: int = 3,
+                      moved_m: float = 0.03) -> RefinedPoses:
+    """Featuremetric refinement (`dinloc_jax.refine`) of m candidate poses R (m, 3, 3), t (m, 3) in
+    one vmap'ed call a round: each round renders the map mesh (colour and depth) at the current
+    poses at `scale` x the query size, lifts the render's pixels and refines against the query;
+    rounds repeat while some pose moves more than `moved_m` (at most `max_rounds`). `dynamic`
+    (H, W) bool: query pixels left out (None: none). `cfg`: a `refine.RefineConfig`."""
+    import cv2
+
+    W, H = size
+    w_s, h_s = max(32, int(round(W * scale))), max(32, int(round(H * scale)))
+    K_s = scale_intrinsics(K, (W, H), (w_s, h_s))
+    q_grey = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY).astype(np.float32) / 255.0
+    keep = np.ones((H, W), bool) if dynamic is None else ~dynamic
+    kern = _refine_kernel(cfg)
+    R, t = np.asarray(R, np.float64), np.asarray(t, np.float64)
+    m = len(R)
+    steps, rounds = np.zeros(m, np.int64), np.zeros(m, np.int64)
+    success = np.zeros(m, bool)
+    cost_before, cost_after = np.full(m, np.nan), np.full(m, np.nan)
+    active = np.ones(m, bool)
+    for r in range(max_rounds):
+        rgb_r, depth_r, valid_r = renderer.render_views(K_s, list(zip(R, t)), w_s, h_s)
+        greys = np.stack([cv2.cvtColor(c, cv2.COLOR_RGB2GRAY) for c in rgb_r]).astype(np.float32) / 255.0
+        depth_r = np.where(valid_r, depth_r, 0.0).astype(np.float32)
+        out = kern(jnp.asarray(R, jnp.float32), jnp.asarray(t, jnp.float32), jnp.asarray(K, jnp.float32),
+                   jnp.asarray(q_grey), jnp.asarray(keep), jnp.asarray(greys), jnp.asarray(depth_r),
+                   jnp.asarray(K_s, jnp.float32), jnp.asarray(R, jnp.float32), jnp.asarray(t, jnp.float32))
+        R_new, t_new = np.asarray(out.R, np.float64), np.asarray(out.t, np.float64)
+        ok = np.asarray(out.success) & active
+        moved = np.linalg.norm(np.einsum("nji,nj->ni", R_new, t_new) - np.einsum("nji,nj->ni", R, t), axis=1)
+        if r == 0:
+            cost_before = np.where(ok, np.asarray(out.cost_before, np.float64), np.nan)
+            success = ok.copy()
+        R = np.where(ok[:, None, None], R_new, R)
+        t = np.where(ok[:, None], t_new, t)
+        steps += np.where(ok, np.asarray(out.steps), 0)
+        rounds += active
+        cost_after = np.where(ok, np.asarray(out.cost_after, np.float64), cost_after)
+        active = ok & (moved > moved_m)
+        if not active.any():
+            break
+    return RefinedPoses(R, t, steps, cost_before, cost_after, success, rounds)
 
 
 def select_pose(poses: PoseCandidates, order: np.ndarray, errors: np.ndarray) -> Selection:

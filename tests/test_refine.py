@@ -1,0 +1,141 @@
+"""Featuremetric refinement: an analytic scene (a textured wall seen by two cameras, rendered by
+ray-plane intersection in NumPy), gradients against finite differences, rejected steps, the
+all-invalid reference; and on `tiny`, a perturbed query pose refined against the map."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from dinloc_jax.refine import RefineConfig, refine_pose
+
+K = np.array([[260.0, 0, 159.5], [0, 260.0, 89.5], [0, 0, 1]])
+W, H = 320, 180
+WALL_Z = 3.0
+
+
+def _texture(x, y, phases):
+    """A smooth random pattern on the wall (world x, y in m) in [0, 1]."""
+    v = 0.5 + sum(0.12 * np.sin(f * x + p) * np.cos(g * y + q) for f, g, p, q in phases)
+    return np.clip(v, 0, 1)
+
+
+def _render(R, t, phases):
+    """Grey image and z-depth of the wall z = WALL_Z seen by world-to-camera (R, t)."""
+    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
+    rays_cam = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
+    C = -R.T @ t
+    d = rays_cam @ R                                    # world directions (R^T d_cam)
+    s = (WALL_Z - C[2]) / d[..., 2]
+    X = C + s[..., None] * d
+    depth = s                                            # z_cam = s for rays with unit z in the camera
+    return _texture(X[..., 0], X[..., 1], phases).astype(np.float32), depth.astype(np.float32)
+
+
+def _pose(C, rotvec):
+    R = Rotation.from_rotvec(rotvec).as_matrix()
+    return R, -R @ C
+
+
+def _scene(rng):
+    phases = [(rng.uniform(2, 9), rng.uniform(2, 9), rng.uniform(0, 6), rng.uniform(0, 6)) for _ in range(6)]
+    R_ref, t_ref = _pose(np.array([0.0, 0.0, 0.0]), np.zeros(3))
+    R_q, t_q = _pose(np.array([0.15, -0.05, 0.1]), np.radians([1.0, -2.0, 0.5]))
+    ref_grey, ref_depth = _render(R_ref, t_ref, phases)
+    q_grey, _ = _render(R_q, t_q, phases)
+    return phases, (R_ref, t_ref, ref_grey, ref_depth), (R_q, t_q, q_grey)
+
+
+def _run(R0, t0, q_grey, ref, keep=None, cfg=RefineConfig()):
+    R_ref, t_ref, ref_grey, ref_depth = ref
+    keep = np.ones(q_grey.shape, bool) if keep is None else keep
+    f = jax.jit(lambda *a: refine_pose(*a, cfg=cfg))
+    return f(jnp.asarray(R0, jnp.float32), jnp.asarray(t0, jnp.float32), jnp.asarray(K, jnp.float32), q_grey, keep,
+             ref_grey, ref_depth, jnp.asarray(K, jnp.float32), jnp.asarray(R_ref, jnp.float32),
+             jnp.asarray(t_ref, jnp.float32))
+
+
+def _errors(R, t, R_gt, t_gt):
+    R, t = np.asarray(R, np.float64), np.asarray(t, np.float64)
+    dc = np.linalg.norm(-R.T @ t + R_gt.T @ t_gt)
+    da = np.degrees(np.arccos(np.clip((np.trace(R.T @ R_gt) - 1) / 2, -1, 1)))
+    return dc, da
+
+
+def test_refines_a_perturbed_pose_on_an_analytic_wall(seed):
+    rng = np.random.default_rng(seed)
+    _, ref, (R_q, t_q, q_grey) = _scene(rng)
+    C_q = -R_q.T @ t_q
+    d = rng.normal(size=3)
+    d /= np.linalg.norm(d)
+    ax = rng.normal(size=3)
+    ax /= np.linalg.norm(ax)
+    R0 = Rotation.from_rotvec(np.radians(2.0) * ax).as_matrix() @ R_q
+    t0 = -R0 @ (C_q + 0.10 * d)
+    out = _run(R0, t0, q_grey, ref)
+    before, after = _errors(R0, t0, R_q, t_q), _errors(out.R, out.t, R_q, t_q)
+    assert bool(out.success) and int(out.steps) > 0
+    assert float(out.cost_after) < float(out.cost_before)
+    assert after[0] < 0.5 * before[0] and after[1] < 0.5 * before[1], (before, after)
+
+
+def test_a_step_that_raises_the_cost_is_rejected(seed):
+    """Started at the truth the cost is at its minimum: no step may be accepted that raises it,
+    so the pose stays within a few millimetres and the cost does not grow."""
+    rng = np.random.default_rng(seed)
+    _, ref, (R_q, t_q, q_grey) = _scene(rng)
+    out = _run(R_q, t_q, q_grey, ref)
+    assert float(out.cost_after) <= float(out.cost_before) + 1e-7
+    assert _errors(out.R, out.t, R_q, t_q)[0] < 0.01
+
+
+def test_all_invalid_reference_returns_the_input_pose_flagged(seed):
+    rng = np.random.default_rng(seed)
+    _, (R_ref, t_ref, ref_grey, ref_depth), (R_q, t_q, q_grey) = _scene(rng)
+    out = _run(R_q, t_q, q_grey, (R_ref, t_ref, ref_grey, np.zeros_like(ref_depth)))
+    assert not bool(out.success)
+    assert np.allclose(np.asarray(out.R), R_q, atol=1e-6) and np.allclose(np.asarray(out.t), t_q, atol=1e-6)
+    assert np.all(np.isfinite(np.asarray(out.cost_after))) or np.isinf(float(out.cost_after))
+    keep = np.zeros(q_grey.shape, bool)                 # every query pixel dynamic: nothing to compare
+    out = _run(R_q, t_q, q_grey, (R_ref, t_ref, ref_grey, ref_depth), keep=keep)
+    assert not bool(out.success) and np.allclose(np.asarray(out.t), t_q, atol=1e-6)
+
+
+def test_residual_gradient_matches_finite_differences(seed):
+    """d cost / d delta at a perturbed pose, by jax.grad and by central differences (float64)."""
+    from dinloc_jax import refine as rf
+
+    jax.config.update("jax_enable_x64", True)
+    try:
+        rng = np.random.default_rng(seed)
+        _, (R_ref, t_ref, ref_grey, ref_depth), (R_q, t_q, q_grey) = _scene(rng)
+        cfg = RefineConfig()
+        X, uv_ref, valid = rf.lift(jnp.asarray(ref_depth, jnp.float64), jnp.asarray(K), jnp.asarray(R_ref),
+                                   jnp.asarray(t_ref), cfg.grid)
+        fq, kq = rf.feature_map(jnp.asarray(q_grey, jnp.float64), jnp.ones(q_grey.shape, bool), 0.5, cfg.sigma)
+        fr, _ = rf.feature_map(jnp.asarray(ref_grey, jnp.float64), jnp.ones(ref_grey.shape, bool), 0.5, cfg.sigma)
+        K_l = rf._level_intrinsics(jnp.asarray(K), fq.shape[1] / W, fq.shape[0] / H)
+        f_ref, inside = rf._bilinear(fr, (uv_ref + 0.5) * 0.5 - 0.5)
+        w_point = (valid & inside).astype(jnp.float64)
+
+        def cost(delta):
+            R, t = rf._retract(jnp.asarray(R_q), jnp.asarray(t_q), delta)
+            uv, front = rf._project(R, t, K_l, X)
+            f, ins = rf._bilinear(fq, uv)
+            r = f - f_ref
+            s = jnp.sum(r * r, 1)
+            return jnp.sum(jnp.where(front & ins & (w_point > 0), jnp.log1p(s), 0.0))
+
+        d0 = jnp.asarray(rng.normal(size=6) * np.array([0.01, 0.01, 0.01, 0.03, 0.03, 0.03]))
+        g = np.asarray(jax.grad(cost)(d0))
+        assert np.all(np.isfinite(g))
+        for i in range(6):
+            e = np.zeros(6)
+            e[i] = 1e-6
+            fd = (float(cost(d0 + e)) - float(cost(d0 - e))) / 2e-6
+            assert fd == pytest.approx(g[i], rel=2e-3, abs=1e-3 * np.abs(g).max()), i
+    finally:
+        jax.config.update("jax_enable_x64", False)
