@@ -130,6 +130,7 @@ def generate(preset: str, seed: int, out: str | Path, occupancy: float = DEFAULT
     t_start = time.perf_counter()
     cfg = dict(PRESETS[preset])
     rng = np.random.default_rng(seed)
+    tx.new_print_deck(np.random.default_rng((seed, 7)))     # every print a region of its own
     textures: dict = {}
     lay = layout.build({"height": cfg["room_height"], "rooms": cfg["rooms"], "corridor": cfg["corridor"],
                         "sweep_spacing": cfg["sweep_spacing"]}, rng, textures)

@@ -36,18 +36,32 @@ def photo(name: str, size: int | None = 256) -> np.ndarray:
     return img.astype(np.float32)
 
 
+_PRINT_DECK: list[tuple[str, int, int]] = []   # (photo, cell row, cell col) not yet printed
+
+
+def new_print_deck(rng: np.random.Generator) -> None:
+    """Shuffles the deck of photograph regions `unique_print` draws from without replacement:
+    each sample photograph split into 2 x 2 disjoint cells (72 regions). Called once a dataset."""
+    _PRINT_DECK[:] = [(name, r, c) for name in PHOTOS + GREY_PHOTOS for r in range(2) for c in range(2)]
+    order = rng.permutation(len(_PRINT_DECK))
+    _PRINT_DECK[:] = [_PRINT_DECK[i] for i in order]
+
+
 def unique_print(rng: np.random.Generator, size: int = 256) -> np.ndarray:
-    """A printed picture no other surface repeats (posters, box labels, TV screens): half the time
-    a random crop (30-70 % of each side, anywhere) of one of the sample photographs, flipped or
-    not, with its own colour balance (per-channel gain and gamma, grey photographs tinted); the
-    other half a procedural print (a smooth colour field with random rectangles and discs).
-    Real buildings rarely hang the same picture twice; repeated prints would make rooms alias."""
-    if rng.random() < 0.5:
-        name = str(rng.choice(PHOTOS + GREY_PHOTOS))
+    """A printed picture no other surface repeats (posters, box labels, TV screens): one of the
+    72 disjoint regions of scikit-image's sample photographs (a 2 x 2 split of each), drawn
+    without replacement, cropped to 75-100 % of the region at a random offset, flipped or not,
+    with its own colour balance (per-channel gain and gamma; grey photographs tinted). Once the
+    regions are used up, a procedural print (a textured colour field with rectangles and discs).
+    Real buildings rarely hang the same picture twice; repeated prints make rooms alias."""
+    if _PRINT_DECK:
+        name, r, c = _PRINT_DECK.pop()
         img = photo(name, 512)
         h, w = img.shape[:2]
-        ch, cw = int(h * rng.uniform(0.3, 0.7)), int(w * rng.uniform(0.3, 0.7))
-        y0, x0 = int(rng.integers(0, h - ch + 1)), int(rng.integers(0, w - cw + 1))
+        hh, hw = h // 2, w // 2
+        ch, cw = int(hh * rng.uniform(0.75, 1.0)), int(hw * rng.uniform(0.75, 1.0))
+        y0 = r * hh + int(rng.integers(0, hh - ch + 1))
+        x0 = c * hw + int(rng.integers(0, hw - cw + 1))
         img = img[y0:y0 + ch, x0:x0 + cw]
         if rng.random() < 0.5:
             img = img[:, ::-1]
@@ -65,6 +79,7 @@ def unique_print(rng: np.random.Generator, size: int = 256) -> np.ndarray:
                 img[(yy - cy) ** 2 + (xx - cx) ** 2 < r * r] = color
             else:
                 img[int(max(0, cy - r)):int(cy + r), int(max(0, cx - r * rng.uniform(0.3, 2))):int(cx + r)] = color
+        img = img * (0.8 + 0.4 * _value_noise(rng, (ch, cw), 48)[..., None])      # paper grain: keypoints
     h, w = img.shape[:2]
     scale = size / max(h, w)
     img = resize(np.ascontiguousarray(img), (max(8, round(h * scale)), max(8, round(w * scale))), anti_aliasing=True)

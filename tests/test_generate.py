@@ -269,10 +269,11 @@ def test_medium_preset_has_the_papers_180_queries():
 
 
 def test_prints_are_unique(seed):
-    from render.textures import unique_print
+    from render.textures import new_print_deck, unique_print
 
     rng = np.random.default_rng(seed)
-    prints = [unique_print(rng, 64) for _ in range(40)]
+    new_print_deck(rng)
+    prints = [unique_print(rng, 64) for _ in range(80)]      # 72 photograph regions, then procedural
     for i in range(len(prints)):
         for j in range(i):
             a, b = prints[i], prints[j]

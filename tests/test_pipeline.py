@@ -90,7 +90,8 @@ def test_bad_queries_fail_one_by_one(tiny_map, tiny_dataset, tmp_path):
     assert set(codes) == set(names[:4])
     assert s["localized"] == 2 and set(read_results(out)) == set(names[4:6])
     rows = evaluate([out], ds, "query_dynamic", tmp_path / "ev", labels=["x"])["rows"]
-    assert rows["x"]["1m_10deg"]["misses"]["failed"] == 4            # the four failure codes above
+    # No pose: the four failure codes above and the queries beyond the limit (no record).
+    assert rows["x"]["1m_10deg"]["misses"]["failed"] == len(names) - 2
     assert rows["x"]["localized"] == 2 and rows["x"]["queries"] == len(names)
 
 

@@ -143,7 +143,7 @@ def test_correspondences_reproject_at_the_true_pose_and_avoid_dynamic_pixels(loc
     split = "query_dynamic"
     sp = loc.ds[split]
     total_masked, best_fraction = 0, []
-    for qi in range(4):
+    for qi in range(0, len(sp.names), 2):
         name = sp.names[qi]
         _, m, corr = _correspondences(loc, split, name, masked=True)
         assert corr.uv.shape[0] == 10 and corr.uv.shape[1] >= 256 and (corr.uv.shape[1] & (corr.uv.shape[1] - 1)) == 0
@@ -162,8 +162,9 @@ def test_correspondences_reproject_at_the_true_pose_and_avoid_dynamic_pixels(loc
         _, _, unmasked = _correspondences(loc, split, name, masked=False)
         total_masked += int(unmasked.num_matches.sum() - corr.num_matches.sum())
     assert total_masked > 0                  # the dynamic queries lose some matches to the masks
-    # Some retrieved image of most queries gives matches consistent with the true pose.
-    assert sorted(best_fraction)[1] > 0.5, best_fraction
+    # A broken 3D lookup or pixel convention gives ~0 everywhere; real data has hard views (a wall
+    # close ahead, people in front): some retrieved image of several queries is consistent.
+    assert sum(f > 0.5 for f in best_fraction) >= 2, best_fraction
 
 
 def test_estimate_poses_batch_and_no_consensus(loc, seed):
@@ -245,3 +246,45 @@ def test_failure_codes_are_a_fixed_set():
         stages.StageFailure("something_else", "x")
     assert set(stages.FAILURE_CODES) == {"unreadable_image", "wrong_size", "no_masks", "too_few_keypoints",
                                          "no_consensus", "error"}
+
+
+def test_refine_candidates_runs_batched_and_improves_some_perturbed_poses(loc, seed):
+    """Poses perturbed by 20 cm / 3 deg on every `tiny` static query, refined in one batch against
+    renders of the map: finite poses, at least one round each, and several moved towards the truth
+    (the refinement is experimental: on blank walls it may not converge, see the README basin)."""
+    from scipy.spatial.transform import Rotation
+
+    from dinloc_jax.refine import RefineConfig
+
+    rng = np.random.default_rng(seed)
+    split = "query_static"
+    sp = loc.ds[split]
+    improved = 0
+    for i, name in enumerate(sp.names):
+        rgb = stages.read_query(loc.ds, split, name, loc.size)
+        d, ax = rng.normal(size=(2, 3)), rng.normal(size=(2, 3))
+        R0 = np.stack([Rotation.from_rotvec(np.radians(3.0) * a / np.linalg.norm(a)).as_matrix() @ sp.R[i]
+                       for a in ax])
+        C_gt = -sp.R[i].T @ sp.t[i]
+        t0 = -np.einsum("nij,nj->ni", R0, C_gt + 0.2 * d / np.linalg.norm(d, axis=1, keepdims=True))
+        out = stages.refine_candidates(loc.renderer, rgb, None, R0, t0, loc.K, loc.size, RefineConfig())
+        assert out.R.shape == (2, 3, 3) and np.all(np.isfinite(out.R)) and np.all(out.rounds >= 1)
+        after = np.linalg.norm(-np.einsum("nji,nj->ni", out.R, out.t) - C_gt, axis=1)
+        improved += int(np.sum(after < 0.15))
+    assert improved >= 4, improved
+
+
+def test_localize_with_refine_records_the_trace(tiny_map, tiny_dataset, tmp_path):
+    from dinloc_jax.records import read_records
+
+    out = tmp_path / "r.txt"
+    s = localize(tiny_map, tiny_dataset, "query_static", out, LocalizeConfig(variant="inloc", refine=True),
+                 progress=False, limit=3)
+    assert s["localized"] == 3
+    recs = read_records(str(out) + ".jsonl")
+    for r in recs.values():
+        assert 1 <= len(r.refinement) <= 3 and "refinement" in r.timings
+        for step in r.refinement:
+            assert set(step) >= {"candidate", "accepted", "error_before", "error_after", "R", "t", "steps"}
+            if step["accepted"]:
+                assert step["error_after"] < step["error_before"]

@@ -35,7 +35,7 @@ def test_bootstrap_edge_cases_and_seeding(seed):
 
 def test_paired_comparison_counts_and_interval(seed):
     rng = np.random.default_rng(seed)
-    a = rng.random(100) < 0.6
+    a = rng.permutation(np.arange(100) < 60)          # 60 hits, 40 misses
     same = paired_comparison(a, a)
     assert same.difference == 0 and same.ci95 == (0.0, 0.0) and same.won == same.lost == 0 and not same.significant
     b = a.copy()
