@@ -166,11 +166,6 @@ def evaluate(results: list[str | Path], dataset_root: str | Path, split: str, ou
     "misses"}, medians, counts}}), `out`/curves.png and, for each (A, B) label pair in
     `comparisons`, the paired comparison of B against A in `out`/comparisons.json. Returns
     {label: summary} (and `label (occupancy > 30%)`)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     from dinloc_jax.dataset import load
     from dinloc_jax.records import read_records
 
@@ -209,21 +204,7 @@ def evaluate(results: list[str | Path], dataset_root: str | Path, split: str, ou
                                                      seed=seed) for d, ang in THRESHOLDS}
     panels = [("all queries", np.ones(len(sp.names), bool))] + ([(f"occupancy > {100 * occupancy_threshold:.0f}%",
                                                                    busy)] if busy.any() else [])
-    fig, axes = plt.subplots(1, len(panels), figsize=(5.5 * len(panels), 4), squeeze=False)
-    d = np.linspace(0, 2.0, 201)
-    for ax, (title, sel) in zip(axes[0], panels):
-        for label, (pos, rot) in curves.items():
-            ok = np.where(rot[sel] <= 10.0, pos[sel], np.inf)
-            ax.plot(d, [100 * np.mean(ok <= x) for x in d], label=label)
-        ax.set_xlabel("distance threshold (m), rotation <= 10 deg")
-        ax.set_ylabel("correctly localized queries (%)")
-        ax.set_title(f"{split}: {title} ({int(sel.sum())})")
-        ax.set_ylim(0, 100)
-        ax.grid(alpha=0.3)
-        ax.legend(loc="lower right")
-    fig.tight_layout()
-    fig.savefig(out / "curves.png", dpi=110)
-    plt.close(fig)
+    plot_curves(out / "curves.png", curves, [(f"{split}: {title} ({int(sel.sum())})", sel) for title, sel in panels])
     text = format_table(rows) + "\n"
     if analysis:
         text += ("\nOracle-among-candidates ceiling and where the misses were lost:\n\n"
@@ -239,6 +220,32 @@ def evaluate(results: list[str | Path], dataset_root: str | Path, split: str, ou
                       "queries": c.queries, "significant": c.significant} for th, c in v.items()}
              for k, v in paired.items()}, indent=1))
     return {"rows": rows, "analysis": analysis, "comparisons": paired, "text": text}
+
+
+def plot_curves(path: Path, curves: dict[str, tuple[np.ndarray, np.ndarray]], panels: list[tuple[str, np.ndarray]]
+                ) -> None:
+    """Cumulative share of queries within a distance (rotation <= 10 deg) per method, one panel per
+    (title, query selection (Q,) bool); written to `path`."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(panels), figsize=(5.5 * len(panels), 4), squeeze=False)
+    d = np.linspace(0, 2.0, 201)
+    for ax, (title, sel) in zip(axes[0], panels):
+        for label, (pos, rot) in curves.items():
+            ok = np.where(rot[sel] <= 10.0, pos[sel], np.inf)
+            ax.plot(d, [100 * np.mean(ok <= x) for x in d], label=label)
+        ax.set_xlabel("distance threshold (m), rotation <= 10 deg")
+        ax.set_ylabel("correctly localized queries (%)")
+        ax.set_title(title)
+        ax.set_ylim(0, 100)
+        ax.grid(alpha=0.3)
+        ax.legend(loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def format_comparisons(paired: dict[str, dict]) -> str:

@@ -29,6 +29,7 @@ from dinloc_jax.evaluate import (
     format_comparisons,
     format_table,
     hits_at,
+    plot_curves,
     pose_errors,
     read_results,
     summarize,
@@ -81,11 +82,6 @@ def run_seed(preset: str, seed: int, args, log: list[str]) -> dict:
 
 def pooled(preset: str, per_seed: list[dict], args, log: list[str]) -> None:
     """Tables and curves over the queries of all seeds together."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     for split in args.splits:
         out = args.out / f"{preset}_pooled" / split
         out.mkdir(parents=True, exist_ok=True)
@@ -104,20 +100,9 @@ def pooled(preset: str, per_seed: list[dict], args, log: list[str]) -> None:
             {k: {th: {"difference_pp": c.difference, "ci95": list(c.ci95), "won": c.won, "lost": c.lost,
                       "queries": c.queries, "significant": c.significant} for th, c in v.items()}
              for k, v in paired.items()}, indent=1))
-        fig, ax = plt.subplots(figsize=(5.5, 4))
-        d = np.linspace(0, 2.0, 201)
-        for v, (pos, rot) in err.items():
-            ok = np.where(rot <= 10.0, pos, np.inf)
-            ax.plot(d, [100 * np.mean(ok <= x) for x in d], label=v)
-        ax.set_xlabel("distance threshold (m), rotation <= 10 deg")
-        ax.set_ylabel("correctly localized queries (%)")
-        ax.set_title(f"{preset} {split}, seeds {' '.join(map(str, args.seeds))} ({len(err[args.variants[0]][0])})")
-        ax.set_ylim(0, 100)
-        ax.grid(alpha=0.3)
-        ax.legend(loc="lower right")
-        fig.tight_layout()
-        fig.savefig(out / "curves.png", dpi=110)
-        plt.close(fig)
+        n = len(err[args.variants[0]][0])
+        plot_curves(out / "curves.png", err, [(f"{preset} {split}, seeds {' '.join(map(str, args.seeds))} ({n})",
+                                               np.ones(n, bool))])
         log.append(f"## {preset}, pooled over seeds {', '.join(map(str, args.seeds))}, {split}\n\n{text}\n"
                    f"![curves]({preset}_pooled/{split}/curves.png)")
         print(log[-1])
