@@ -146,18 +146,6 @@ def format_analysis(analysis: dict[str, dict]) -> str:
     return "\n".join(lines)
 
 
-def compare(results_a: str | Path, results_b: str | Path, dataset_root: str | Path, split: str, seed: int = 0
-) -> dict[str, PairedComparison]:
-    """Paired comparison of B against A on the split's queries, per threshold."""
-    from dinloc_jax.dataset import load
-
-    sp = load(dataset_root, splits=(split,), check_files=False)[split]
-    pa, ra = pose_errors(read_results(results_a), sp.names, sp.R, sp.t)
-    pb, rb = pose_errors(read_results(results_b), sp.names, sp.R, sp.t)
-    return {threshold_key(d, a): paired_comparison(hits_at(pa, ra, d, a), hits_at(pb, rb, d, a), seed=seed)
-            for d, a in THRESHOLDS}
-
-
 def evaluate(results: list[str | Path], dataset_root: str | Path, split: str, out: str | Path,
              labels: list[str] | None = None, occupancy_threshold: float = 0.30, seed: int = 0,
              comparisons: list[tuple[str, str]] = ()) -> dict:
@@ -165,7 +153,8 @@ def evaluate(results: list[str | Path], dataset_root: str | Path, split: str, ou
     `out`/metrics.json ({label: {threshold: {"recall", "ci95", and with records "ceiling",
     "misses"}, medians, counts}}), `out`/curves.png and, for each (A, B) label pair in
     `comparisons`, the paired comparison of B against A in `out`/comparisons.json. Returns
-    {label: summary} (and `label (occupancy > 30%)`)."""
+    {"rows": {label: summary, and `label (occupancy > 30%)`}, "analysis": {label: miss analysis},
+    "comparisons": {"B vs A": {threshold: PairedComparison}}, "text": the markdown of table.md}."""
     from dinloc_jax.dataset import load
     from dinloc_jax.records import read_records
 
@@ -215,10 +204,7 @@ def evaluate(results: list[str | Path], dataset_root: str | Path, split: str, ou
     (out / "table.md").write_text(text)
     (out / "metrics.json").write_text(json.dumps(rows, indent=1))
     if paired:
-        (out / "comparisons.json").write_text(json.dumps(
-            {k: {th: {"difference_pp": c.difference, "ci95": list(c.ci95), "won": c.won, "lost": c.lost,
-                      "queries": c.queries, "significant": c.significant} for th, c in v.items()}
-             for k, v in paired.items()}, indent=1))
+        (out / "comparisons.json").write_text(comparisons_json(paired))
     return {"rows": rows, "analysis": analysis, "comparisons": paired, "text": text}
 
 
@@ -246,6 +232,13 @@ def plot_curves(path: Path, curves: dict[str, tuple[np.ndarray, np.ndarray]], pa
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def comparisons_json(paired: dict[str, dict[str, PairedComparison]]) -> str:
+    """comparisons.json: {"B vs A": {threshold: {difference_pp, ci95, won, lost, queries, significant}}}."""
+    return json.dumps({k: {th: {"difference_pp": c.difference, "ci95": list(c.ci95), "won": c.won, "lost": c.lost,
+                                "queries": c.queries, "significant": c.significant} for th, c in v.items()}
+                       for k, v in paired.items()}, indent=1)
 
 
 def format_comparisons(paired: dict[str, dict]) -> str:

@@ -29,6 +29,13 @@ def _resample_means(values: np.ndarray, num: int, seed: int) -> np.ndarray:
     return out
 
 
+def _percentile_interval(means: np.ndarray, level: float) -> tuple[float, float]:
+    """The central `level` interval of bootstrap means."""
+    a = (1.0 - level) / 2.0
+    lo, hi = np.quantile(means, [a, 1.0 - a])
+    return float(lo), float(hi)
+
+
 def bootstrap_ci(hits: np.ndarray, level: float = 0.95, num: int = BOOTSTRAP_SAMPLES, seed: int = 0
                  ) -> tuple[float, float]:
     """Percentile-bootstrap interval (lo, hi) in percent of the rate of `hits` (Q,) bool.
@@ -37,10 +44,8 @@ def bootstrap_ci(hits: np.ndarray, level: float = 0.95, num: int = BOOTSTRAP_SAM
     hits = np.asarray(hits, bool)
     if hits.size == 0:
         return float("nan"), float("nan")
-    means = _resample_means(hits.astype(np.float64), num, seed)
-    a = (1.0 - level) / 2.0
-    lo, hi = np.quantile(means, [a, 1.0 - a])
-    return float(100 * lo), float(100 * hi)
+    lo, hi = _percentile_interval(_resample_means(hits.astype(np.float64), num, seed), level)
+    return 100 * lo, 100 * hi
 
 
 @dataclass(frozen=True)
@@ -74,8 +79,6 @@ def paired_comparison(hits_a: np.ndarray, hits_b: np.ndarray, level: float = 0.9
     if a.size == 0:
         return PairedComparison(float("nan"), (float("nan"), float("nan")), 0, 0, 0)
     d = b.astype(np.float64) - a.astype(np.float64)
-    means = _resample_means(d, num, seed)
-    al = (1.0 - level) / 2.0
-    lo, hi = np.quantile(means, [al, 1.0 - al])
+    lo, hi = _percentile_interval(_resample_means(d, num, seed), level)
     return PairedComparison(float(100 * d.mean()), (float(100 * lo), float(100 * hi)),
                             int(np.sum(b & ~a)), int(np.sum(a & ~b)), int(a.size))

@@ -25,6 +25,7 @@ import numpy as np
 from dinloc_jax.dataset import load
 from dinloc_jax.evaluate import (
     THRESHOLDS,
+    comparisons_json,
     evaluate,
     format_comparisons,
     format_table,
@@ -96,10 +97,7 @@ def pooled(preset: str, per_seed: list[dict], args, log: list[str]) -> None:
                      + format_comparisons(paired))
         (out / "table.md").write_text(text + "\n")
         (out / "metrics.json").write_text(json.dumps(rows, indent=1))
-        (out / "comparisons.json").write_text(json.dumps(
-            {k: {th: {"difference_pp": c.difference, "ci95": list(c.ci95), "won": c.won, "lost": c.lost,
-                      "queries": c.queries, "significant": c.significant} for th, c in v.items()}
-             for k, v in paired.items()}, indent=1))
+        (out / "comparisons.json").write_text(comparisons_json(paired))
         n = len(err[args.variants[0]][0])
         plot_curves(out / "curves.png", err, [(f"{preset} {split}, seeds {' '.join(map(str, args.seeds))} ({n})",
                                                np.ones(n, bool))])
