@@ -85,6 +85,11 @@ def eigh_sym3(A: Float[Array, "3 3"]) -> tuple[Float[Array, "3"], Float[Array, "
     one completes the frame). Element-wise work that vectorises under vmap; `jnp.linalg.eigh`
     on a batch of 3 x 3 matrices is one LAPACK call a matrix on the CPU (70 % of a P3P sample's
     time). Eigenvector signs are arbitrary, as LAPACK's."""
+    return _jacobi_polish(A, _eigh_sym3_closed_form(A)[1])
+
+
+def _eigh_sym3_closed_form(A: Float[Array, "3 3"]) -> tuple[Float[Array, "3"], Float[Array, "3 3"]]:
+    """eigh_sym3 before the Jacobi polish (float32 loses digits when eigenvalues are close)."""
     dt = A.dtype
     off = A[0, 1] ** 2 + A[0, 2] ** 2 + A[1, 2] ** 2
     q = (A[0, 0] + A[1, 1] + A[2, 2]) / 3.0
@@ -117,6 +122,37 @@ def eigh_sym3(A: Float[Array, "3 3"]) -> tuple[Float[Array, "3"], Float[Array, "
     return w, jnp.stack([v0, v1, v2], axis=1)
 
 
+def _jacobi_polish(A: Float[Array, "3 3"], V: Float[Array, "3 3"]
+                   ) -> tuple[Float[Array, "3"], Float[Array, "3 3"]]:
+    """One cyclic Jacobi sweep on V^T A V: the closed form loses digits in float32 when two
+    eigenvalues are close (the cubic's trigonometric root and the cross products both degrade);
+    from a nearly diagonal start one sweep restores the eigenvectors to working precision.
+    Written on the columns v_i and A v_i (element-wise; no scatter or tiny matrix products).
+    Returns the eigenvalues ascending and the matching columns."""
+    def dot(a, b):
+        return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+    v = [V[:, i] for i in range(3)]
+    Av = [A[:, 0] * x[0] + A[:, 1] * x[1] + A[:, 2] * x[2] for x in v]
+    for p, q in ((0, 1), (0, 2), (1, 2)):
+        bpp, bqq, bpq = dot(v[p], Av[p]), dot(v[q], Av[q]), dot(v[p], Av[q])
+        # tan(theta) of the rotation that zeroes b_pq: the smaller root of t^2 + 2 tau t - 1 = 0.
+        tiny = jnp.abs(bpq) <= 1e-30 + 1e-12 * (jnp.abs(bpp) + jnp.abs(bqq))
+        tau = (bqq - bpp) / (2.0 * jnp.where(tiny, 1.0, bpq))
+        t = jnp.where(tau >= 0, 1.0, -1.0) / (jnp.abs(tau) + jnp.sqrt(1.0 + jnp.minimum(tau * tau, 1e30)))
+        t = jnp.where(tiny, 0.0, t)
+        c = 1.0 / jnp.sqrt(1.0 + t * t)
+        s = t * c
+        v[p], v[q] = c * v[p] - s * v[q], s * v[p] + c * v[q]
+        Av[p], Av[q] = c * Av[p] - s * Av[q], s * Av[p] + c * Av[q]
+    w = [dot(v[i], Av[i]) for i in range(3)]
+    for i, j in ((0, 1), (1, 2), (0, 1)):              # sort ascending by compare-and-swap
+        swap = w[j] < w[i]
+        w[i], w[j] = jnp.where(swap, w[j], w[i]), jnp.where(swap, w[i], w[j])
+        v[i], v[j] = jnp.where(swap, v[j], v[i]), jnp.where(swap, v[i], v[j])
+    return jnp.stack(w), jnp.stack(v, axis=1)
+
+
 def _frame(p0, p1, p2):
     """Orthonormal frame (columns) from three points and whether it is well defined."""
     a, b = p1 - p0, p2 - p0
@@ -134,6 +170,12 @@ def p3p(bearings: Float[Array, "3 3"], X: Float[Array, "3 3"]
     points; X (3, 3): rows are their world coordinates. Returns up to four world-to-camera
     poses R (4, 3, 3), t (4, 3) with validity flags (4,); invalid entries are identity/zero."""
     dt = bearings.dtype
+    # Relabel the points so that the pair (1, 2) is the farthest apart: both conics D1, D2 are
+    # scaled by a23, so a short pair (1, 2) makes them nearly degenerate and float32 loses the
+    # solution. The pose does not depend on the labelling.
+    d2 = jnp.stack([jnp.sum((X[0] - X[1]) ** 2), jnp.sum((X[0] - X[2]) ** 2), jnp.sum((X[1] - X[2]) ** 2)])
+    order = jnp.array([[2, 0, 1], [1, 0, 2], [0, 1, 2]])[jnp.argmax(d2)]
+    bearings, X = bearings[order], X[order]
     y = bearings / (jnp.linalg.norm(bearings, axis=1, keepdims=True) + 1e-30)
     b12, b13, b23 = y[0] @ y[1], y[0] @ y[2], y[1] @ y[2]
     a12 = jnp.sum((X[0] - X[1]) ** 2)
@@ -149,10 +191,11 @@ def p3p(bearings: Float[Array, "3 3"], X: Float[Array, "3 3"]
     D2 = M13 * a23 - M23 * a13
     gammas, real = _cubic_real_roots(*_det_coeffs(D1, D2))
     D0s = D1[None] + gammas[:, None, None] * D2[None]
-    w, V = jax.vmap(eigh_sym3)(D0s)                   # ascending eigenvalues: (-, 0, +) wanted
+    w, V = jax.vmap(_eigh_sym3_closed_form)(D0s)      # ascending eigenvalues: (-, 0, +) wanted
     indef = jnp.minimum(-w[:, 0], w[:, 2]) / (jnp.abs(w[:, 0]) + jnp.abs(w[:, 2]) + 1e-30)
     k = jnp.argmax(jnp.where(real, indef, -1.0))
-    gamma, wk, Vk = gammas[k], w[k], V[k]
+    gamma = gammas[k]
+    wk, Vk = _jacobi_polish(D0s[k], V[k])              # polish only the conic that is used
     ok_conic = indef[k] > 1e-7
     s = jnp.sqrt(jnp.maximum(-wk[2] / jnp.minimum(wk[0], -1e-30), 0.0))
     D = jnp.where(jnp.abs(gamma) <= 1.0, D2, D1)
