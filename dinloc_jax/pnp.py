@@ -413,37 +413,96 @@ def ransac_pnp(key: jax.Array, uv: Float[Array, "N 2"], X: Float[Array, "N 3"], 
     """
     dt, uv, X, K, valid = _prepare(uv, X, valid, K)
     N = uv.shape[0]
+    if N < 3 or not adaptive:
+        hyp = pnp_hypotheses(key, uv, X, valid, K, num_hypotheses=num_hypotheses,
+                             preemptive_points=preemptive_points)
+        return ransac_from_hypotheses(hyp, uv, X, valid, K, threshold_px=threshold_px, preemptive_keep=preemptive_keep,
+                                      lo_rounds=lo_rounds, lo_steps=lo_steps, min_inliers=min_inliers)
     n_valid = jnp.sum(valid).astype(jnp.int32)
     thr2 = jnp.asarray(threshold_px, dt) ** 2
-    if N < 3:  # static shape: nothing to sample
-        return PnPResult(jnp.eye(3, dtype=dt), jnp.zeros(3, dt), jnp.zeros(N, bool), jnp.int32(0), jnp.bool_(False),
-                         jnp.int32(0))
-    order = jnp.argsort(~valid, stable=True)          # valid points first
-    n_s = jnp.maximum(n_valid, 3)
-    rays = jnp.concatenate([uv, jnp.ones((N, 1), dt)], axis=1) @ jnp.linalg.inv(K).T
+    order, n_s, rays = _sampling_frame(uv, valid, K)
 
     def sample_round(k, num):
-        return _sample_round(k, num, order, n_s, rays, X, uv, valid, K, thr2, preemptive_points, preemptive_keep)
+        hyp = _draw_hypotheses(k, num, order, n_s, rays, X, preemptive_points)
+        return _rank_hypotheses(hyp, X, uv, valid, K, thr2, preemptive_keep)
 
-    if adaptive:
-        R, t, best_cost, num_samples = _adaptive_rounds(sample_round, key, uv, X, valid, K, n_valid, thr2, dt,
-                                                        max_hypotheses=num_hypotheses, confidence=confidence,
-                                                        round_size=round_size)
-    else:
-        (R, t, best_cost), num_samples = sample_round(key, num_hypotheses), jnp.int32(num_hypotheses)
+    R, t, best_cost, num_samples = _adaptive_rounds(sample_round, key, uv, X, valid, K, n_valid, thr2, dt,
+                                                    max_hypotheses=num_hypotheses, confidence=confidence,
+                                                    round_size=round_size)
     return _local_optimisation(R, t, best_cost, K, X, uv, valid, n_valid, thr2, lo_rounds, lo_steps, min_inliers,
                                num_samples)
 
 
-def _sample_round(key, num, order, n_s, rays, X, uv, valid, K, thr2, preemptive_points, preemptive_keep):
-    """`num` minimal samples solved at once, ranked by MSAC cost on `preemptive_points` random valid
-    points, the best `preemptive_keep` scored on all points: the winner's R, t and MSAC cost."""
+class PnPHypotheses(NamedTuple):
+    """The threshold-free half of a fixed-sample RANSAC: P3P poses of every minimal sample,
+    R (H, 3, 3), t (H, 3), ok (H,) (H = 4 x samples), and the indices (P,) of the random point
+    subset that ranks them preemptively. `ransac_from_hypotheses` finishes the estimate for one
+    inlier threshold, so a sweep over thresholds solves the samples once."""
+
+    R: Float[Array, "H 3 3"]
+    t: Float[Array, "H 3"]
+    ok: Bool[Array, "H"]
+    subset: Int[Array, "P"]
+
+
+def _sampling_frame(uv, valid, K):
+    """Valid points first (stable order), the count sampled from (>= 3), the camera rays (N, 3)."""
+    N = uv.shape[0]
+    order = jnp.argsort(~valid, stable=True)
+    n_s = jnp.maximum(jnp.sum(valid).astype(jnp.int32), 3)
+    rays = jnp.concatenate([uv, jnp.ones((N, 1), uv.dtype)], axis=1) @ jnp.linalg.inv(K).T
+    return order, n_s, rays
+
+
+def pnp_hypotheses(key: jax.Array, uv: Float[Array, "N 2"], X: Float[Array, "N 3"], valid: Bool[Array, "N"],
+                   K: Float[Array, "3 3"], *, num_hypotheses: int = 512, preemptive_points: int = 128
+                   ) -> PnPHypotheses:
+    """`num_hypotheses` minimal samples of the valid points, solved by P3P (inputs as
+    `ransac_pnp`); deterministic given the key, independent of the padding N."""
+    dt, uv, X, K, valid = _prepare(uv, X, valid, K)
+    N = uv.shape[0]
+    if N < 3:  # static shape: nothing to sample
+        H, P = 4 * num_hypotheses, min(preemptive_points, N)
+        return PnPHypotheses(jnp.broadcast_to(jnp.eye(3, dtype=dt), (H, 3, 3)), jnp.zeros((H, 3), dt),
+                             jnp.zeros(H, bool), jnp.zeros(P, jnp.int32))
+    order, n_s, rays = _sampling_frame(uv, valid, K)
+    return _draw_hypotheses(key, num_hypotheses, order, n_s, rays, X, preemptive_points)
+
+
+def ransac_from_hypotheses(hyp: PnPHypotheses, uv: Float[Array, "N 2"], X: Float[Array, "N 3"],
+                           valid: Bool[Array, "N"], K: Float[Array, "3 3"], *, threshold_px: float = 8.0,
+                           preemptive_keep: int = 16, lo_rounds: int = 2, lo_steps: int = 4,
+                           min_inliers: int = 6) -> PnPResult:
+    """The rest of the fixed-sample path of `ransac_pnp` for one threshold (which may be traced,
+    e.g. vmapped over a grid): preemptive ranking, MSAC on all points, local optimisation.
+    `ransac_pnp(adaptive=False)` is exactly `pnp_hypotheses` followed by this."""
+    dt, uv, X, K, valid = _prepare(uv, X, valid, K)
+    N = uv.shape[0]
+    num_samples = jnp.int32(hyp.R.shape[0] // 4)
+    if N < 3:
+        return PnPResult(jnp.eye(3, dtype=dt), jnp.zeros(3, dt), jnp.zeros(N, bool), jnp.int32(0), jnp.bool_(False),
+                         num_samples)
+    n_valid = jnp.sum(valid).astype(jnp.int32)
+    thr2 = jnp.asarray(threshold_px, dt) ** 2
+    R, t, best_cost = _rank_hypotheses(hyp, X, uv, valid, K, thr2, preemptive_keep)
+    return _local_optimisation(R, t, best_cost, K, X, uv, valid, n_valid, thr2, lo_rounds, lo_steps, min_inliers,
+                               num_samples)
+
+
+def _draw_hypotheses(key, num, order, n_s, rays, X, preemptive_points) -> PnPHypotheses:
+    """`num` minimal samples solved at once and the random subset (valid points) that ranks them."""
     k_sample, k_sub = jax.random.split(key)
     triples = order[_distinct_triples(k_sample, n_s, num)]
     Rs, ts, oks = jax.vmap(p3p)(rays[triples], X[triples])
-    Rs, ts, oks = Rs.reshape(-1, 3, 3), ts.reshape(-1, 3), oks.reshape(-1)
     P = min(preemptive_points, X.shape[0])
     sub = order[jnp.minimum((jax.random.uniform(k_sub, (P,)) * n_s).astype(jnp.int32), n_s - 1)]
+    return PnPHypotheses(Rs.reshape(-1, 3, 3), ts.reshape(-1, 3), oks.reshape(-1), sub)
+
+
+def _rank_hypotheses(hyp: PnPHypotheses, X, uv, valid, K, thr2, preemptive_keep):
+    """MSAC cost of every hypothesis on the subset, the best `preemptive_keep` on all points: the
+    winner's R, t and MSAC cost."""
+    Rs, ts, oks, sub = hyp
     cost_sub = jnp.where(oks, _msac_costs(Rs, ts, K, X[sub], uv[sub], valid[sub], thr2), jnp.inf)
     _, top = jax.lax.top_k(-cost_sub, min(preemptive_keep, Rs.shape[0]))
     cost_full = jnp.where(oks[top], _msac_costs(Rs[top], ts[top], K, X, uv, valid, thr2), jnp.inf)

@@ -3,6 +3,10 @@
     read_query -> segment_query -> query_keypoints -> retrieve -> correspondences_2d3d
     -> estimate_poses -> shortlist -> render_candidates -> score_candidates -> select_pose
 
+(correspondences_2d3d = match_2d3d, the mask-independent matches, then
+correspondences_from_matches, the mask filter and packing; an ablation over the filter's and
+PnP's settings calls the halves separately, see `dinloc_jax.ablation`.)
+
 Each takes and returns small typed values (NamedTuples of NumPy arrays; shapes below) so a
 stage can be called, tested or replaced on its own. A stage that cannot go on raises
 `StageFailure(code, message)` with a code from `FAILURE_CODES`. The JAX kernels they call are
@@ -59,6 +63,24 @@ class Correspondences(NamedTuple):
     num_matches: np.ndarray
 
 
+class RawMatches(NamedTuple):
+    """The query's matches with each of the k retrieved images before any mask filter (the
+    first `max_correspondences` of each), padded to m: uv (k, m, 2) float32 query pixels;
+    X (k, m, 3) float32 world points (m), 0 where the match has none; has_point (k, m) bool;
+    ids (k, m) int32 the database instance id under the matched keypoint; track_length (k, m)
+    int32; count (k,) int matches per image; db_sizes (k, M) int32 and db_category (k, M) int32
+    the retrieved images' mask pixel counts and categories (map side). Everything a setting
+    of gamma, delta, min_track_length needs, so an ablation computes it once."""
+    uv: np.ndarray
+    X: np.ndarray
+    has_point: np.ndarray
+    ids: np.ndarray
+    track_length: np.ndarray
+    count: np.ndarray
+    db_sizes: np.ndarray
+    db_category: np.ndarray
+
+
 class PoseCandidates(NamedTuple):
     """One PnP pose per retrieved image: R (k, 3, 3), t (k, 3) float64 world-to-camera;
     num_inliers (k,) int (0 on failure); success (k,) bool."""
@@ -105,29 +127,63 @@ _reassign_small = jax.jit(masks.reassign_small_masks)
 _keep_matches = jax.jit(masks.keep_matches)
 
 
-@lru_cache(maxsize=None)
-def _filter_kernel(min_track_length: int):
-    """vmap over the k images of: beta on the query and the database image, reassignment of
-    unknown masks, match filtering (Algorithm 1, lines 21-25)."""
+def select_correspondences(q_inst, q_cat, uv, X, has_point, ids, track_length, count, db_sizes, db_cat, delta,
+                           min_track_length, *, n_pad: int, use_masks: bool):
+    """Algorithm 1, lines 21-25, for the k retrieved images (pure JAX; arrays as `RawMatches`,
+    q_inst (H, W), q_cat (M,) after the small-mask reassignment): with `use_masks` the beta
+    criterion on the query and on each database image, reassignment of unknown masks (delta)
+    and match filtering; then the kept matches with a 3D point packed to the front, in match
+    order, n_pad a image. Returns uv (k, n_pad, 2), X (k, n_pad, 3), valid (k, n_pad), the
+    kept count (k,) and keep (k, m) before packing. delta and min_track_length may be traced
+    (vmapped over an ablation grid)."""
+    m = uv.shape[1]
 
-    def one(q_inst, q_cat, db_ids, db_sizes, db_cat, uv_q, valid, length, delta):
-        M = q_cat.shape[0]
-        beta_q = masks.moving_object_criterion(q_inst, uv_q, valid, length, valid, num_instances=M,
+    def one(uv_r, X_r, has_r, ids_r, len_r, count_r, sizes_r, cat_r):
+        matched = jnp.arange(m) < count_r
+        keep = has_r & matched
+        if use_masks:
+            M = q_cat.shape[0]
+            beta_q = masks.moving_object_criterion(q_inst, uv_r, matched, len_r, matched, num_instances=M,
+                                                   min_track_length=min_track_length)
+            beta_db = masks.criterion_from_ids(ids_r, matched, len_r, matched, sizes_r,
                                                min_track_length=min_track_length)
-        beta_db = masks.criterion_from_ids(db_ids, valid, length, valid, db_sizes, min_track_length=min_track_length)
-        cq = masks.reassign_unknown_masks(q_cat, beta_q, delta)
-        cdb = masks.reassign_unknown_masks(db_cat, beta_db, delta)
-        return masks.keep_matches(q_inst, cq, uv_q, valid) & masks.keep_by_ids(db_ids, cdb, valid)
+            cq = masks.reassign_unknown_masks(q_cat, beta_q, delta)
+            cdb = masks.reassign_unknown_masks(cat_r, beta_db, delta)
+            keep = keep & masks.keep_matches(q_inst, cq, uv_r, matched) & masks.keep_by_ids(ids_r, cdb, matched)
+        order = jnp.argsort(~keep, stable=True)[:n_pad]
+        num = jnp.minimum(jnp.sum(keep), n_pad)
+        valid = jnp.arange(n_pad) < num
+        return (jnp.where(valid[:, None], uv_r[order], 0.0), jnp.where(valid[:, None], X_r[order], 0.0), valid, num,
+                keep)
 
-    return jax.jit(jax.vmap(one, in_axes=(None, None, 0, 0, 0, 0, 0, 0, None)))
+    return jax.vmap(one)(uv, X, has_point, ids, track_length, count, db_sizes, db_cat)
+
+
+_select_kernel = jax.jit(select_correspondences, static_argnames=("n_pad", "use_masks"))
+
+
+def _pnp_hypotheses(keys, uv, X, valid, K, num_hypotheses):
+    return jax.vmap(lambda k, a, b, c: pnp.pnp_hypotheses(k, a, b, c, K, num_hypotheses=num_hypotheses))(
+        keys, uv, X, valid)
+
+
+def _pnp_finish(hyp, uv, X, valid, K, threshold_px):
+    return jax.vmap(lambda h, a, b, c: pnp.ransac_from_hypotheses(h, a, b, c, K, threshold_px=threshold_px))(
+        hyp, uv, X, valid)
+
+
+# The fixed-sample PnP of the pipeline as two kernels (samples solved once, then finished for a
+# threshold), so an ablation over thresholds runs the very same compiled code.
+pnp_hypotheses_kernel = jax.jit(_pnp_hypotheses, static_argnames=("num_hypotheses",))
+pnp_finish_kernel = jax.jit(_pnp_finish)
 
 
 @lru_cache(maxsize=None)
-def _pnp_kernel(K: tuple, threshold_px: float, num_hypotheses: int, adaptive: bool, confidence: float):
-    Kj = jnp.asarray(np.array(K).reshape(3, 3), jnp.float32)
-    return jax.jit(jax.vmap(lambda k, uv, X, v: pnp.ransac_pnp(
-        k, uv, X, v, Kj, threshold_px=threshold_px, num_hypotheses=num_hypotheses, adaptive=adaptive,
-        confidence=confidence)))
+def _pnp_kernel(threshold_px: float, num_hypotheses: int, confidence: float):
+    """The adaptive path (one kernel; K traced)."""
+    return jax.jit(jax.vmap(lambda k, uv, X, v, K: pnp.ransac_pnp(
+        k, uv, X, v, K, threshold_px=threshold_px, num_hypotheses=num_hypotheses, adaptive=True,
+        confidence=confidence), in_axes=(0, 0, 0, 0, None)))
 
 
 @lru_cache(maxsize=None)
@@ -201,75 +257,98 @@ def retrieve(describer, rgb: np.ndarray, keep: np.ndarray | None, database_desc:
     return Retrieved(idx, (g @ database_desc[idx].T)[0].astype(np.float32))
 
 
-def correspondences_2d3d(extractor, query: Features, retrieved: Retrieved, db_features: list[Features], map_,
-                         query_masks: QueryMasks | None, *, image_size: tuple[int, int], max_correspondences: int,
-                         min_track_length: int, delta: float) -> Correspondences:
-    """2D-3D correspondences for all k retrieved images (lines 19-25): matches (one batched call),
-    the 3D point of each matched database keypoint (its own depth, else its track's point),
-    and with `query_masks` the beta criterion on both images, reassignment of unknown masks
-    (delta) and match filtering, for all k images in one jit call. At most
-    `max_correspondences` a image, padded to a power-of-two bucket (>= 256)."""
+def match_2d3d(extractor, query: Features, retrieved: Retrieved, db_features: list[Features], map_, *,
+               image_size: tuple[int, int], max_correspondences: int) -> RawMatches:
+    """The query's matches with all k retrieved images (line 19; one batched call) and, for each
+    matched database keypoint, its 3D point (its own depth, else its track's point), instance id
+    and track length: the mask-independent half of `correspondences_2d3d`."""
     N = max_correspondences
     k = len(retrieved.indices)
     all_matches = match_many(extractor, query, db_features, image_size)
-    per_image = []
-    for i, m in zip(retrieved.indices, all_matches):
+    count = np.array([min(len(m), N) for m in all_matches], np.int64)
+    m_pad = min(N, max(256, 1 << (max(int(count.max(initial=1)), 1) - 1).bit_length()))   # few shapes to compile
+    uv = np.zeros((k, m_pad, 2), np.float32)
+    X = np.zeros((k, m_pad, 3), np.float32)
+    has_point = np.zeros((k, m_pad), bool)
+    ids = np.zeros((k, m_pad), np.int32)
+    length = np.zeros((k, m_pad), np.int32)
+    for r, (i, m) in enumerate(zip(retrieved.indices, all_matches)):
+        m = m[:N]
+        n = len(m)
         sl = map_.image_slice(int(i))
         xyz = map_.kp_xyz[sl][m[:, 1]]
         track = map_.kp_track[sl][m[:, 1]]
         fallback = np.where(track[:, None] >= 0, map_.track_xyz[np.maximum(track, 0)], np.nan)
         xyz = np.where(np.isfinite(xyz), xyz, fallback)
-        per_image.append((m, sl, xyz, np.all(np.isfinite(xyz), 1)))
-    if query_masks is not None:
-        uv_q = np.zeros((k, N, 2), np.float32)
-        ids = np.zeros((k, N), np.int32)
-        length = np.zeros((k, N), np.int32)
-        valid = np.zeros((k, N), bool)
-        for r, (m, sl, _, _) in enumerate(per_image):
-            n = min(len(m), N)
-            uv_q[r, :n] = query.keypoints[m[:n, 0]]
-            ids[r, :n] = map_.kp_instance[sl][m[:n, 1]]
-            length[r, :n] = map_.kp_track_length[sl][m[:n, 1]]
-            valid[r, :n] = True
-        idx = np.asarray(retrieved.indices)
-        keep = np.asarray(_filter_kernel(min_track_length)(
-            jnp.asarray(query_masks.instances), jnp.asarray(query_masks.category), jnp.asarray(ids),
-            jnp.asarray(map_.mask_pixels[idx]), jnp.asarray(map_.mask_category[idx].astype(np.int32)),
-            jnp.asarray(uv_q), jnp.asarray(valid), jnp.asarray(length), delta))
-        per_image = [(m, sl, xyz, ok & _pad_to(keep[r], len(m)))
-                     for r, (m, sl, xyz, ok) in enumerate(per_image)]
-    kept = [(m, xyz, np.nonzero(ok)[0][:N]) for m, _, xyz, ok in per_image]
-    chosen = [(query.keypoints[m[keep, 0]], xyz[keep]) for m, xyz, keep in kept]
-    num = np.array([len(uv) for uv, _ in chosen], np.int64)
-    n_pad = min(N, max(256, 1 << (int(num.max(initial=1)) - 1).bit_length()))
-    uv_all = np.zeros((k, n_pad, 2), np.float32)
-    X_all = np.zeros((k, n_pad, 3), np.float32)
-    valid_all = np.zeros((k, n_pad), bool)
-    for r, (uv, xyz) in enumerate(chosen):
-        uv_all[r, :len(uv)], X_all[r, :len(uv)], valid_all[r, :len(uv)] = uv, xyz, True
-    return Correspondences(uv_all, X_all, valid_all, num)
+        ok = np.all(np.isfinite(xyz), 1)
+        uv[r, :n] = query.keypoints[m[:, 0]]
+        X[r, :n] = np.where(ok[:, None], xyz, 0.0)
+        has_point[r, :n] = ok
+        ids[r, :n] = map_.kp_instance[sl][m[:, 1]]
+        length[r, :n] = map_.kp_track_length[sl][m[:, 1]]
+    idx = np.asarray(retrieved.indices)
+    return RawMatches(uv, X, has_point, ids, length, count, np.asarray(map_.mask_pixels[idx], np.int32),
+                      np.asarray(map_.mask_category[idx], np.int32))
 
 
-def _pad_to(keep: np.ndarray, n: int) -> np.ndarray:
-    """The first n entries of a padded (N,) mask, False beyond N."""
-    out = np.zeros(n, bool)
-    out[:min(n, len(keep))] = keep[:min(n, len(keep))]
-    return out
+def correspondence_padding(raw: RawMatches, max_correspondences: int) -> int:
+    """The padded size of each PnP problem: the power-of-two bucket (>= 256, <= max) of the most
+    matches with a 3D point in one image, before the mask filter (so every setting of the
+    filter gives problems of the same shape)."""
+    most = int(raw.has_point.sum(1).max(initial=1))
+    return min(max_correspondences, max(256, 1 << (max(most, 1) - 1).bit_length()))
+
+
+def correspondences_from_matches(raw: RawMatches, query_masks: QueryMasks | None, *, max_correspondences: int,
+                                 min_track_length: int, delta: float) -> Correspondences:
+    """Lines 21-25 on `RawMatches`: with `query_masks` the beta criterion on both images,
+    reassignment of unknown masks (delta) and match filtering (one jit call for all k images),
+    then the kept matches with a 3D point packed into problems of `correspondence_padding`."""
+    n_pad = correspondence_padding(raw, max_correspondences)
+    if query_masks is None:
+        q_inst, q_cat = jnp.zeros((1, 1), jnp.int32), jnp.zeros(1, jnp.int32)
+    else:
+        q_inst, q_cat = jnp.asarray(query_masks.instances, jnp.int32), jnp.asarray(query_masks.category, jnp.int32)
+    uv, X, valid, num, _ = _select_kernel(q_inst, q_cat, *map(jnp.asarray, raw), jnp.float32(delta),
+                                          jnp.int32(min_track_length), n_pad=n_pad,
+                                          use_masks=query_masks is not None)
+    return Correspondences(np.asarray(uv), np.asarray(X), np.asarray(valid), np.asarray(num).astype(np.int64))
+
+
+def correspondences_2d3d(extractor, query: Features, retrieved: Retrieved, db_features: list[Features], map_,
+                         query_masks: QueryMasks | None, *, image_size: tuple[int, int], max_correspondences: int,
+                         min_track_length: int, delta: float) -> Correspondences:
+    """2D-3D correspondences for all k retrieved images (lines 19-25): `match_2d3d` then
+    `correspondences_from_matches`. At most `max_correspondences` a image."""
+    raw = match_2d3d(extractor, query, retrieved, db_features, map_, image_size=image_size,
+                     max_correspondences=max_correspondences)
+    return correspondences_from_matches(raw, query_masks, max_correspondences=max_correspondences,
+                                        min_track_length=min_track_length, delta=delta)
 
 
 def estimate_poses(key: jax.Array, corr: Correspondences, K: np.ndarray, *, threshold_px: float,
                    num_hypotheses: int, adaptive: bool = False, confidence: float = 0.999) -> PoseCandidates:
-    """Absolute poses of all k retrieved images in one vmap'ed LO-RANSAC PnP call (lines 26-28);
-    `key` is split into one key a problem. Fails with `no_consensus` when no pose succeeds."""
-    kern = _pnp_kernel(tuple(np.asarray(K, np.float64).ravel().tolist()), float(threshold_px), int(num_hypotheses),
-                       bool(adaptive), float(confidence))
+    """Absolute poses of all k retrieved images in vmap'ed LO-RANSAC PnP calls (lines 26-28);
+    `key` is split into one key a problem. Fails with `no_consensus` when no pose succeeds.
+    The fixed-sample path runs `pnp_hypotheses_kernel` then `pnp_finish_kernel`."""
     keys = jax.random.split(key, corr.uv.shape[0])
-    res = kern(keys, jnp.asarray(corr.uv), jnp.asarray(corr.X), jnp.asarray(corr.valid))
+    Kj = jnp.asarray(np.asarray(K, np.float32))
+    uv, X, valid = jnp.asarray(corr.uv), jnp.asarray(corr.X), jnp.asarray(corr.valid)
+    if adaptive:
+        res = _pnp_kernel(float(threshold_px), int(num_hypotheses), float(confidence))(keys, uv, X, valid, Kj)
+    else:
+        hyp = pnp_hypotheses_kernel(keys, uv, X, valid, Kj, num_hypotheses=int(num_hypotheses))
+        res = pnp_finish_kernel(hyp, uv, X, valid, Kj, jnp.float32(threshold_px))
+    return poses_from_result(res, corr.num_matches)
+
+
+def poses_from_result(res: pnp.PnPResult, num_matches: np.ndarray) -> PoseCandidates:
+    """PoseCandidates from a batched PnPResult; `no_consensus` when no pose succeeds."""
     succ = np.asarray(res.success)
     inl = np.where(succ, np.asarray(res.num_inliers), 0).astype(np.int64)
     if not succ.any():
         raise StageFailure("no_consensus",
-                           f"no PnP consensus (matches per retrieved image: {corr.num_matches.tolist()})")
+                           f"no PnP consensus (matches per retrieved image: {np.asarray(num_matches).tolist()})")
     return PoseCandidates(np.asarray(res.R, np.float64), np.asarray(res.t, np.float64), inl, succ)
 
 

@@ -1,0 +1,486 @@
+"""Batched ablations of the online stage: a grid of settings evaluated on inputs computed once.
+
+Per query, what no grid setting changes is computed once and cached on disk (`prepare_query`):
+the query's masks before the small-mask reassignment, its keypoints, the retrieved images and
+the raw 2D-3D matches (`stages.match_2d3d`). The grid then runs the rest of Algorithm 1:
+
+- small-mask reassignment (gamma), beta criterion and match filtering (delta,
+  min_track_length): one `vmap` over all filter settings (`stages.select_correspondences`);
+- RANSAC PnP: the distinct PnP problems of all settings (a (setting, retrieved image) pair
+  whose kept matches equal another's is the same problem with the same key) solved once by the
+  pipeline's own kernels, the minimal samples once per problem and the ranking and local
+  optimisation once per RANSAC threshold (`pnp_threshold_px`);
+- shortlist by inliers (`candidates`), rendering and scoring of the distinct candidate poses,
+  selection.
+
+Every setting's answer is the one the pipeline gives with that `LocalizeConfig` (same kernels,
+same shapes, same keys; tested against `localize` and against `run_query_loop`, the plain loop
+over settings calling the stages). Grid fields are `LocalizeConfig` field names (GRID_FIELDS).
+"""
+
+from __future__ import annotations
+
+import csv
+import itertools
+import json
+import os
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dinloc_jax import masks, stages
+from dinloc_jax.pipeline import LocalizeConfig
+
+GRID_FIELDS = ("gamma", "delta", "min_track_length", "pnp_threshold_px", "candidates", "pnp_hypotheses")
+DEFAULT_GRID = {"gamma": (100, 400, 1600, 6400), "delta": (1e-9, 1e-6, 3e-5, 1e-3), "pnp_threshold_px": (4.0, 8.0, 12.0)}
+METRIC_COLUMNS = ("pct_0.25m_10deg", "pct_0.5m_10deg", "pct_1m_10deg", "median_pos_m", "median_rot_deg")
+CACHE_VERSION = 1
+
+
+class AblationError(ValueError):
+    """Bad grid or inputs (the message names the argument or file)."""
+
+
+class QueryInputs(NamedTuple):
+    """The setting-independent part of one query. failure: '' or a `stages.FAILURE_CODES` code
+    (then only `reason` is meaningful); instances (H, W) uint8 and category (M,) int32 before
+    the small-mask reassignment, dynamic (H, W) bool (empty arrays for a variant without masks);
+    retrieved (k,) int64; raw: `stages.RawMatches`."""
+    name: str
+    failure: str
+    reason: str
+    instances: np.ndarray
+    category: np.ndarray
+    dynamic: np.ndarray
+    retrieved: np.ndarray
+    raw: stages.RawMatches | None
+
+
+class SettingResult(NamedTuple):
+    """One setting's answer for one query: R (3, 3), t (3,) or None with the failure code."""
+    R: np.ndarray | None
+    t: np.ndarray | None
+    failure: str
+    num_inliers: int
+
+
+# ----------------------------------------------------------------------------------------- grid
+def parse_grid(items: list[str] | None) -> dict[str, tuple]:
+    """['gamma=100,400', 'pnp_threshold_px=4,8'] -> {field: values}; None or [] -> DEFAULT_GRID."""
+    if not items:
+        return dict(DEFAULT_GRID)
+    defaults = asdict(LocalizeConfig())
+    grid: dict[str, tuple] = {}
+    for item in items:
+        name, sep, values = item.partition("=")
+        if not sep or not values:
+            raise AblationError(f"--grid {item!r}: expected FIELD=V1,V2,... with FIELD one of {', '.join(GRID_FIELDS)}")
+        if name not in GRID_FIELDS:
+            raise AblationError(f"--grid {item!r}: unknown field {name!r}; choose from {', '.join(GRID_FIELDS)}")
+        kind = type(defaults[name])
+        try:
+            vals = tuple(kind(float(v)) if kind is int else kind(v) for v in values.split(","))
+        except ValueError:
+            raise AblationError(f"--grid {item!r}: values must be {kind.__name__}s") from None
+        if kind is int and any(v < (1 if name in ("candidates", "pnp_hypotheses") else 0) for v in vals):
+            raise AblationError(f"--grid {item!r}: values out of range")
+        grid[name] = tuple(dict.fromkeys(vals))
+    return grid
+
+
+def grid_settings(grid: dict[str, tuple], base: LocalizeConfig) -> list[LocalizeConfig]:
+    """Every combination of the grid's values on top of `base` (row-major in GRID_FIELDS order)."""
+    fields = [f for f in GRID_FIELDS if f in grid]
+    return [replace(base, **dict(zip(fields, combo))) for combo in itertools.product(*(grid[f] for f in fields))]
+
+
+# ------------------------------------------------------------------------------------- inputs
+def prepare_query(loc, split: str, name: str) -> QueryInputs:
+    """Runs the setting-independent stages of one query with a `pipeline.Localizer`."""
+    cfg, var = loc.config, loc.variant
+    empty = np.zeros((0, 0), np.uint8)
+    try:
+        rgb = stages.read_query(loc.ds, split, name, loc.size)
+        qm = None
+        if var.uses_masks:   # gamma 0: no reassignment (the grid applies its own gamma)
+            qm = stages.segment_query(loc.segmenter, loc.ds, split, name, rgb, 0)
+        feat = stages.query_keypoints(loc.query_features(split, name, rgb), qm if var.masks_in_matching else None,
+                                      loc.map.config.max_keypoints)
+        retrieved = stages.retrieve(loc.describer, rgb, ~qm.dynamic if var.masks_in_retrieval else None,
+                                    loc.map.global_desc, cfg.retrieval_k)
+        raw = stages.match_2d3d(loc.extractor, feat, retrieved, [loc.db_features(int(i)) for i in retrieved.indices],
+                                loc.map, image_size=loc.size, max_correspondences=cfg.max_correspondences)
+    except stages.StageFailure as e:
+        return QueryInputs(name, e.code, e.message, empty, np.zeros(0, np.int32), empty.astype(bool),
+                           np.zeros(0, np.int64), None)
+    if qm is None:
+        inst, cat, dyn = empty, np.zeros(0, np.int32), empty.astype(bool)
+    else:
+        inst, cat, dyn = qm.instances, qm.category.astype(np.int32), qm.dynamic
+    return QueryInputs(name, "", "", inst, cat, dyn, np.asarray(retrieved.indices, np.int64), raw)
+
+
+def save_inputs(path: Path, q: QueryInputs) -> None:
+    """Writes one query's inputs as .npz atomically."""
+    arrays = {"name": np.array(q.name), "failure": np.array(q.failure), "reason": np.array(q.reason),
+              "instances": q.instances, "category": q.category, "dynamic": q.dynamic, "retrieved": q.retrieved}
+    if q.raw is not None:
+        arrays.update({f"raw_{k}": v for k, v in q.raw._asdict().items()})
+    tmp = path.with_name(path.name + ".tmp.npz")
+    np.savez(tmp, **arrays)
+    os.replace(tmp, path)
+
+
+def load_inputs(path: Path) -> QueryInputs:
+    with np.load(path, allow_pickle=False) as z:
+        raw = None
+        if "raw_uv" in z:
+            raw = stages.RawMatches(*(z[f"raw_{k}"] for k in stages.RawMatches._fields))
+        return QueryInputs(str(z["name"]), str(z["failure"]), str(z["reason"]), z["instances"], z["category"],
+                           z["dynamic"], z["retrieved"], raw)
+
+
+def cached_inputs(loc, split: str, names: list[str], cache: Path, progress: bool = True) -> list[QueryInputs]:
+    """Inputs of every query, from `cache` where present and valid (same map, dataset, split and
+    setting-independent config), else computed and written."""
+    from tqdm import tqdm
+
+    cfg = loc.config
+    meta = {"version": CACHE_VERSION, "map": str(Path(loc.map.root).resolve()), "dataset": str(loc.ds.root.resolve()),
+            "split": split, "variant": cfg.variant, "retrieval_k": cfg.retrieval_k,
+            "max_correspondences": cfg.max_correspondences, "segmenter": cfg.segmenter}
+    cache.mkdir(parents=True, exist_ok=True)
+    meta_path = cache / "inputs.json"
+    if not meta_path.exists() or json.loads(meta_path.read_text()) != meta:
+        for f in cache.glob("*.npz"):
+            f.unlink()
+        meta_path.write_text(json.dumps(meta, indent=1))
+    out = []
+    for name in tqdm(names, desc="ablation inputs", unit="query", disable=not progress):
+        path = cache / f"{name}.npz"
+        if path.exists():
+            try:
+                out.append(load_inputs(path))
+                continue
+            except (OSError, ValueError, KeyError):
+                path.unlink()
+        with loc_blas():
+            q = prepare_query(loc, split, name)
+        save_inputs(path, q)
+        out.append(q)
+    return out
+
+
+def loc_blas():
+    from dinloc_jax.threads import single_threaded_blas
+
+    return single_threaded_blas()
+
+
+# --------------------------------------------------------------------------------- the batch
+def _filter_grid(q_inst, q_cat, q_sizes, raw, gammas, deltas, lengths, n_pad, use_masks):
+    """`stages.select_correspondences` vmapped over filter settings (F,): gamma (small-mask
+    reassignment of the query), delta and min_track_length."""
+    def one(gamma, delta, length):
+        cat = masks.reassign_small_by_size(q_sizes, q_cat, gamma) if use_masks else q_cat
+        return stages.select_correspondences(q_inst, cat, *raw, delta, length, n_pad=n_pad, use_masks=use_masks)
+
+    return jax.vmap(one)(gammas, deltas, lengths)
+
+
+_filter_grid_kernel = jax.jit(_filter_grid, static_argnames=("n_pad", "use_masks"))
+
+
+def _query_masks(q: QueryInputs, gamma: int) -> stages.QueryMasks:
+    cat = np.asarray(stages._reassign_small(jnp.asarray(q.instances), jnp.asarray(q.category), gamma))
+    return stages.QueryMasks(q.instances, cat, q.dynamic)
+
+
+def run_query_grid(loc, q: QueryInputs, rgb: np.ndarray, index: int, settings: list[LocalizeConfig]
+                   ) -> list[SettingResult]:
+    """Every setting's pose for one query, batched as the module docstring says."""
+    if q.failure:
+        return [SettingResult(None, None, q.failure, 0) for _ in settings]
+    var, K = loc.variant, loc.K
+    use_masks = var.masks_in_matching
+    raw = q.raw
+    k = raw.uv.shape[0]
+    n_pad = stages.correspondence_padding(raw, settings[0].max_correspondences)
+    # 1. filter settings, one vmap
+    fkeys = list(dict.fromkeys((s.gamma, s.delta, s.min_track_length) if use_masks else (0, 0.0, 0) for s in settings))
+    if use_masks:
+        q_inst, q_cat = jnp.asarray(q.instances, jnp.int32), jnp.asarray(q.category, jnp.int32)
+        q_sizes = masks.mask_sizes(q_inst, q_cat.shape[0])
+    else:
+        q_inst, q_cat, q_sizes = jnp.zeros((1, 1), jnp.int32), jnp.zeros(1, jnp.int32), jnp.zeros(1, jnp.int32)
+    g = jnp.asarray([f[0] for f in fkeys], jnp.int32)
+    d = jnp.asarray([f[1] for f in fkeys], jnp.float32)
+    L = jnp.asarray([f[2] for f in fkeys], jnp.int32)
+    uv, X, valid, num, keep = map(np.asarray, _filter_grid_kernel(q_inst, q_cat, q_sizes, tuple(map(jnp.asarray, raw)),
+                                                                  g, d, L, n_pad=n_pad, use_masks=use_masks))
+    # 2. distinct PnP problems: (filter setting, image) pairs with the same kept matches
+    problem_of = np.zeros((len(fkeys), k), np.int64)
+    distinct: dict[tuple[int, bytes], int] = {}
+    first: list[tuple[int, int]] = []
+    for f in range(len(fkeys)):
+        for r in range(k):
+            key = (r, np.packbits(keep[f, r]).tobytes())
+            if key not in distinct:
+                distinct[key] = len(first)
+                first.append((f, r))
+            problem_of[f, r] = distinct[key]
+    P = len(first)
+    Kj = jnp.asarray(np.asarray(K, np.float32))
+    # 3. PnP: per hypothesis count the samples once, per threshold the finish, in chunks of k
+    #    problems (the pipeline's batch shape, so the compiled kernels are the pipeline's).
+    base_key = jax.random.fold_in(jax.random.PRNGKey(settings[0].seed), index)
+    image_keys = np.asarray(jax.random.split(base_key, k))
+    results: dict[tuple[int, float], tuple[np.ndarray, ...]] = {}
+    for hyps in dict.fromkeys(s.pnp_hypotheses for s in settings):
+        R_all = {thr: np.zeros((P, 3, 3)) for thr in dict.fromkeys(s.pnp_threshold_px for s in settings)}
+        t_all = {thr: np.zeros((P, 3)) for thr in R_all}
+        inl_all = {thr: np.zeros(P, np.int64) for thr in R_all}
+        ok_all = {thr: np.zeros(P, bool) for thr in R_all}
+        for c0 in range(0, P, k):
+            chunk = list(range(c0, min(P, c0 + k)))
+            idx = chunk + [chunk[-1]] * (k - len(chunk))
+            fs, rs = zip(*(first[p] for p in idx))
+            fs, rs = np.array(fs), np.array(rs)
+            cuv, cX, cv = jnp.asarray(uv[fs, rs]), jnp.asarray(X[fs, rs]), jnp.asarray(valid[fs, rs])
+            hyp = stages.pnp_hypotheses_kernel(jnp.asarray(image_keys[rs]), cuv, cX, cv, Kj, num_hypotheses=int(hyps))
+            for thr in R_all:
+                res = stages.pnp_finish_kernel(hyp, cuv, cX, cv, Kj, jnp.float32(thr))
+                n = len(chunk)
+                succ = np.asarray(res.success)[:n]
+                R_all[thr][c0:c0 + n] = np.asarray(res.R, np.float64)[:n]
+                t_all[thr][c0:c0 + n] = np.asarray(res.t, np.float64)[:n]
+                inl_all[thr][c0:c0 + n] = np.where(succ, np.asarray(res.num_inliers)[:n], 0)
+                ok_all[thr][c0:c0 + n] = succ
+        for thr in R_all:
+            results[(hyps, thr)] = (R_all[thr], t_all[thr], inl_all[thr], ok_all[thr])
+    # 4. shortlist per setting; render and score the distinct candidate poses
+    per_setting = []
+    wanted: dict[bytes, int] = {}
+    wanted_poses: list[tuple[np.ndarray, np.ndarray]] = []
+    for s in settings:
+        f = fkeys.index((s.gamma, s.delta, s.min_track_length) if use_masks else (0, 0.0, 0))
+        R_p, t_p, inl_p, ok_p = results[(s.pnp_hypotheses, s.pnp_threshold_px)]
+        prob = problem_of[f]
+        poses = stages.PoseCandidates(R_p[prob], t_p[prob], inl_p[prob], ok_p[prob])
+        if not poses.success.any():
+            per_setting.append(None)
+            continue
+        order = stages.shortlist(poses, s.candidates)
+        slots = []
+        for j in order:
+            b = poses.R[j].tobytes() + poses.t[j].tobytes()
+            if b not in wanted:
+                wanted[b] = len(wanted_poses)
+                wanted_poses.append((poses.R[j], poses.t[j]))
+            slots.append(wanted[b])
+        per_setting.append((poses, order, np.array(slots, np.int64)))
+    errors = _score_poses(loc, rgb, q.dynamic if var.masks_in_verification else None, wanted_poses,
+                          max(s.candidates for s in settings))
+    out = []
+    for s, entry in zip(settings, per_setting):
+        if entry is None:
+            out.append(SettingResult(None, None, "no_consensus", 0))
+            continue
+        poses, order, slots = entry
+        best = stages.select_pose(poses, order, errors[slots])
+        out.append(SettingResult(best.R, best.t, "", best.num_inliers))
+    return out
+
+
+def _score_poses(loc, rgb, dynamic, poses: list, batch: int) -> np.ndarray:
+    """Verification errors (len(poses),) of candidate poses, rendered and scored `batch` at a time."""
+    cfg = loc.config
+    errs = []
+    for c0 in range(0, len(poses), batch):
+        chunk = poses[c0:c0 + batch]
+        cand = stages.PoseCandidates(np.stack([p[0] for p in chunk]), np.stack([p[1] for p in chunk]),
+                                     np.zeros(len(chunk), np.int64), np.ones(len(chunk), bool))
+        renders = stages.render_candidates(loc.renderer, cand, np.arange(len(chunk)), loc.K, loc.size,
+                                           cfg.verification_scale, batch)
+        errs.append(stages.score_candidates(loc.scorer, rgb, dynamic, renders))
+    return np.concatenate(errs) if errs else np.zeros(0)
+
+
+def run_query_loop(loc, q: QueryInputs, rgb: np.ndarray, index: int, settings: list[LocalizeConfig]
+                   ) -> list[SettingResult]:
+    """The plain loop: for each setting, the pipeline's stages on the cached inputs (the
+    reference `run_query_grid` is tested against, and the baseline of bench_ablation)."""
+    if q.failure:
+        return [SettingResult(None, None, q.failure, 0) for _ in settings]
+    var = loc.variant
+    out = []
+    for s in settings:
+        qm = _query_masks(q, s.gamma) if var.uses_masks else None
+        corr = stages.correspondences_from_matches(q.raw, qm if var.masks_in_matching else None,
+                                                   max_correspondences=s.max_correspondences,
+                                                   min_track_length=s.min_track_length, delta=s.delta)
+        key = jax.random.fold_in(jax.random.PRNGKey(s.seed), index)
+        try:
+            poses = stages.estimate_poses(key, corr, loc.K, threshold_px=s.pnp_threshold_px,
+                                          num_hypotheses=s.pnp_hypotheses, adaptive=s.pnp_adaptive,
+                                          confidence=s.pnp_confidence)
+        except stages.StageFailure as e:
+            out.append(SettingResult(None, None, e.code, 0))
+            continue
+        order = stages.shortlist(poses, s.candidates)
+        renders = stages.render_candidates(loc.renderer, poses, order, loc.K, loc.size, s.verification_scale,
+                                           s.candidates)
+        errors = stages.score_candidates(loc.scorer, rgb, q.dynamic if var.masks_in_verification else None, renders)
+        best = stages.select_pose(poses, order, errors)
+        out.append(SettingResult(best.R, best.t, "", best.num_inliers))
+    return out
+
+
+# ---------------------------------------------------------------------------------- the run
+@dataclass
+class AblationOutput:
+    settings: list[LocalizeConfig]
+    rows: list[dict]
+    names: list[str]
+    results: list[list[SettingResult]]        # [query][setting]
+    seconds: dict[str, float]
+
+
+def run_ablation(map_root: str | Path, dataset_root: str | Path, split: str, out: str | Path,
+                 grid: dict[str, tuple] | None = None, base: LocalizeConfig = LocalizeConfig(variant="d-inloc"), *,
+                 limit: int | None = None, progress: bool = True, seed: int = 0, mode: str = "batched"
+                 ) -> AblationOutput:
+    """Evaluates every setting of `grid` (GRID_FIELDS -> values; None: DEFAULT_GRID) on the
+    queries of `split`; writes `out/ablation.csv` (one row a setting: the LocalizeConfig fields
+    of GRID_FIELDS, then METRIC_COLUMNS, then 95 % intervals and counts), `out/ablation.md` and
+    heatmaps of each pair of gridded fields (`out/heatmap_A_B.png`, the others at the base
+    config's value). mode 'loop' runs `run_query_loop` instead (same numbers, slower)."""
+    import time
+
+    from tqdm import tqdm
+
+    from dinloc_jax.dataset import load
+    from dinloc_jax.mapping import load_map
+    from dinloc_jax.pipeline import Localizer
+
+    if mode not in ("batched", "loop"):
+        raise AblationError(f"mode {mode!r}: choose 'batched' or 'loop'")
+    grid = dict(DEFAULT_GRID) if grid is None else grid
+    if base.pnp_adaptive and mode == "batched":
+        raise AblationError("the batched ablation runs the fixed-sample PnP (pnp_adaptive=False)")
+    settings = grid_settings(grid, base)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    ds = load(dataset_root, splits=(split,), check_files=False)
+    names = ds[split].names[:limit] if limit else ds[split].names
+    loc = Localizer(load_map(map_root), ds, base, progress)
+    seconds = {}
+    t0 = time.perf_counter()
+    inputs = cached_inputs(loc, split, names, out / "cache" / split, progress)
+    seconds["inputs"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    runner = run_query_grid if mode == "batched" else run_query_loop
+    index_of = {n: i for i, n in enumerate(ds[split].names)}
+    results = []
+    for q in tqdm(inputs, desc=f"ablation {len(settings)} settings ({mode})", unit="query", disable=not progress):
+        rgb = None if q.failure else ds.read_rgb(split, q.name)
+        with loc_blas():
+            results.append(runner(loc, q, rgb, index_of[q.name], settings))
+    seconds["grid"] = time.perf_counter() - t0
+    R_gt, t_gt = _ground_truth(ds, split, names)
+    rows = [_metrics_row(s, [results[i][j] for i in range(len(names))], R_gt, t_gt, seed)
+            for j, s in enumerate(settings)]
+    _write_csv(out / "ablation.csv", rows)
+    (out / "ablation.md").write_text(format_rows(rows, [f for f in GRID_FIELDS if f in grid]) + "\n")
+    plot_heatmaps(rows, grid, base, out)
+    (out / "timings.json").write_text(json.dumps(seconds, indent=1))
+    return AblationOutput(settings, rows, names, results, seconds)
+
+
+def _ground_truth(ds, split, names):
+    sp = ds[split]
+    idx = [sp.index(n) for n in names]
+    return sp.R[idx], sp.t[idx]
+
+
+def _metrics_row(setting: LocalizeConfig, answers: list[SettingResult], R_gt, t_gt, seed: int) -> dict:
+    from dinloc_jax.evaluate import THRESHOLDS, pose_errors, summarize, threshold_key
+
+    names = list(range(len(answers)))
+    found = {i: (a.R, a.t) for i, a in enumerate(answers) if a.R is not None}
+    pos, rot = pose_errors(found, names, R_gt, t_gt)
+    summary = summarize(pos, rot, seed=seed)
+    row = {f: getattr(setting, f) for f in GRID_FIELDS}
+    for (d, a), col in zip(THRESHOLDS, METRIC_COLUMNS[:3]):
+        row[col] = summary[threshold_key(d, a)]["recall"]
+    row["median_pos_m"] = summary["median_position_m"]
+    row["median_rot_deg"] = summary["median_rotation_deg"]
+    for (d, a), col in zip(THRESHOLDS, METRIC_COLUMNS[:3]):
+        lo, hi = summary[threshold_key(d, a)]["ci95"]
+        row[f"{col}_ci_lo"], row[f"{col}_ci_hi"] = lo, hi
+    row["queries"], row["localized"] = summary["queries"], summary["localized"]
+    return row
+
+
+def _write_csv(path: Path, rows: list[dict]) -> None:
+    tmp = path.with_suffix(".tmp")
+    with open(tmp, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in r.items()})
+    os.replace(tmp, path)
+
+
+def format_rows(rows: list[dict], fields: list[str]) -> str:
+    """Markdown table of the grid: the gridded fields, then each rate with its interval."""
+    head = "| " + " | ".join(fields) + " | 0.25 m, 10 deg | 0.5 m, 10 deg | 1 m, 10 deg | median pos. (m) | median rot. (deg) |"
+    lines = [head, "|" + "---|" * (len(fields) + 5)]
+    for r in rows:
+        cells = [f"{r[f]:g}" for f in fields]
+        cells += [f"{r[c]:.1f} [{r[c + '_ci_lo']:.1f}, {r[c + '_ci_hi']:.1f}]" for c in METRIC_COLUMNS[:3]]
+        cells += [f"{r['median_pos_m']:.3f}", f"{r['median_rot_deg']:.2f}"]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def plot_heatmaps(rows: list[dict], grid: dict[str, tuple], base: LocalizeConfig, out: Path,
+                  metrics: tuple[str, ...] = ("pct_0.25m_10deg", "pct_1m_10deg")) -> list[Path]:
+    """One figure per pair of gridded fields (more than one value each): a heatmap per metric,
+    the other fields at the base config's value (or their first grid value)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fields = [f for f in GRID_FIELDS if len(grid.get(f, ())) > 1]
+    fixed = {f: (getattr(base, f) if getattr(base, f) in grid[f] else grid[f][0]) for f in grid}
+    paths = []
+    for a, b in itertools.combinations(fields, 2):
+        fig, axes = plt.subplots(1, len(metrics), figsize=(4.6 * len(metrics), 3.8), squeeze=False)
+        for ax, metric in zip(axes[0], metrics):
+            M = np.full((len(grid[a]), len(grid[b])), np.nan)
+            for r in rows:
+                if all(r[f] == fixed[f] for f in grid if f not in (a, b)):
+                    M[grid[a].index(r[a]), grid[b].index(r[b])] = r[metric]
+            im = ax.imshow(M, cmap="viridis", aspect="auto")
+            for i, j in itertools.product(range(M.shape[0]), range(M.shape[1])):
+                ax.text(j, i, f"{M[i, j]:.1f}", ha="center", va="center", color="w", fontsize=8)
+            ax.set_xticks(range(len(grid[b])), [f"{v:g}" for v in grid[b]])
+            ax.set_yticks(range(len(grid[a])), [f"{v:g}" for v in grid[a]])
+            ax.set_xlabel(b)
+            ax.set_ylabel(a)
+            ax.set_title(metric.replace("pct_", "% ").replace("_", " "))
+            fig.colorbar(im, ax=ax)
+        others = ", ".join(f"{f}={fixed[f]:g}" for f in grid if f not in (a, b))
+        fig.suptitle(f"{a} x {b}" + (f" ({others})" if others else ""), fontsize=9)
+        fig.tight_layout()
+        path = out / f"heatmap_{a}_{b}.png"
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        paths.append(path)
+    return paths
