@@ -34,9 +34,11 @@ import numpy as np
 
 from dinloc_jax import masks, stages
 from dinloc_jax.pipeline import LocalizeConfig
+from dinloc_jax.threads import single_threaded_blas
 
 GRID_FIELDS = ("gamma", "delta", "min_track_length", "pnp_threshold_px", "candidates", "pnp_hypotheses")
-DEFAULT_GRID = {"gamma": (100, 400, 1600, 6400), "delta": (1e-9, 1e-6, 3e-5, 1e-3), "pnp_threshold_px": (4.0, 8.0, 12.0)}
+DEFAULT_GRID = {"gamma": (100, 400, 1600, 6400), "delta": (1e-9, 1e-6, 3e-5, 1e-3),
+                "pnp_threshold_px": (4.0, 8.0, 12.0)}
 METRIC_COLUMNS = ("pct_0.25m_10deg", "pct_0.5m_10deg", "pct_1m_10deg", "median_pos_m", "median_rot_deg")
 CACHE_VERSION = 1
 
@@ -168,17 +170,11 @@ def cached_inputs(loc, split: str, names: list[str], cache: Path, progress: bool
                 continue
             except (OSError, ValueError, KeyError):
                 path.unlink()
-        with loc_blas():
+        with single_threaded_blas():
             q = prepare_query(loc, split, name)
         save_inputs(path, q)
         out.append(q)
     return out
-
-
-def loc_blas():
-    from dinloc_jax.threads import single_threaded_blas
-
-    return single_threaded_blas()
 
 
 # --------------------------------------------------------------------------------- the batch
@@ -388,7 +384,7 @@ def run_ablation(map_root: str | Path, dataset_root: str | Path, split: str, out
     results = []
     for q in tqdm(inputs, desc=f"ablation {len(settings)} settings ({mode})", unit="query", disable=not progress):
         rgb = None if q.failure else ds.read_rgb(split, q.name)
-        with loc_blas():
+        with single_threaded_blas():
             results.append(runner(loc, q, rgb, index_of[q.name], settings))
     seconds["grid"] = time.perf_counter() - t0
     R_gt, t_gt = _ground_truth(ds, split, names)
@@ -438,7 +434,8 @@ def _write_csv(path: Path, rows: list[dict]) -> None:
 
 def format_rows(rows: list[dict], fields: list[str]) -> str:
     """Markdown table of the grid: the gridded fields, then each rate with its interval."""
-    head = "| " + " | ".join(fields) + " | 0.25 m, 10 deg | 0.5 m, 10 deg | 1 m, 10 deg | median pos. (m) | median rot. (deg) |"
+    head = ("| " + " | ".join(fields) + " | 0.25 m, 10 deg | 0.5 m, 10 deg | 1 m, 10 deg | median pos. (m) "
+            "| median rot. (deg) |")
     lines = [head, "|" + "---|" * (len(fields) + 5)]
     for r in rows:
         cells = [f"{r[f]:g}" for f in fields]
