@@ -1,4 +1,4 @@
-"""`dinloc` command line: generate datasets, build maps, localize, evaluate, demo.
+"""`dinloc` command line: generate datasets, build maps, localize, evaluate, report, demo.
 Errors in the user's input end with a one-line message and exit code 2."""
 
 from __future__ import annotations
@@ -61,6 +61,15 @@ def _cmd_evaluate(args) -> int:
     return 0
 
 
+def _cmd_report(args) -> int:
+    from dinloc_jax.report import build_report
+
+    index = build_report(args.results, args.map, args.dataset, args.split, args.out, label=args.label, seed=args.seed)
+    size = sum(f.stat().st_size for f in Path(args.out).rglob("*") if f.is_file())
+    print(f"wrote {index} ({size / 1e6:.1f} MB in {args.out}); open it in a browser, no server needed")
+    return 0
+
+
 def _cmd_demo(args) -> int:
     from dinloc_jax.demo import run_demo
 
@@ -120,6 +129,16 @@ def build_parser() -> argparse.ArgumentParser:
                    help="paired comparison of B against A (labels, or results files given above)")
     e.add_argument("--seed", type=int, default=0, help="seed of the bootstrap intervals")
     e.set_defaults(func=_cmd_evaluate)
+
+    r = sub.add_parser("report", help="static HTML page of a results file: tables, curves, per-query images, 3D view")
+    r.add_argument("results")
+    r.add_argument("--map", required=True)
+    r.add_argument("--dataset", required=True, help="dataset with the queries and their ground truth")
+    r.add_argument("--split", required=True)
+    r.add_argument("--out", required=True, help="output folder (index.html and its files)")
+    r.add_argument("--label", default=None, help="method name shown (default: the results file's name)")
+    r.add_argument("--seed", type=int, default=0, help="seed of the bootstrap intervals")
+    r.set_defaults(func=_cmd_report)
 
     d = sub.add_parser("demo", help="generate `small`, build its map, localize both query splits with every "
                                     "variant, print the table and write the plot")
