@@ -241,7 +241,8 @@ body{font-family:system-ui,sans-serif;margin:1.5em;max-width:1750px;color:#222}
 table{border-collapse:collapse;font-size:13px}td,th{border:1px solid #ccc;padding:3px 7px;text-align:right}
 th{background:#f2f2f2;cursor:pointer}td:first-child{text-align:left}
 section{border-top:1px solid #ddd;margin-top:1.2em;padding-top:.4em}
-.row{display:flex;gap:6px;flex-wrap:wrap}figure{margin:0}figure img{display:block;border:1px solid #ccc;width:min(23vw,400px)}
+.row{display:flex;gap:6px;flex-wrap:wrap}figure{margin:0}
+figure img{display:block;border:1px solid #ccc;width:min(23vw,400px)}
 figcaption{font-size:12px;color:#555}.fail{color:#b30000}tr.sel td{font-weight:bold}
 #queries{max-height:420px;overflow:auto;display:inline-block}
 """

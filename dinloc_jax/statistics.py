@@ -48,6 +48,16 @@ def bootstrap_ci(hits: np.ndarray, level: float = 0.95, num: int = BOOTSTRAP_SAM
     return 100 * lo, 100 * hi
 
 
+def bootstrap_mean_ci(values: np.ndarray, level: float = 0.95, num: int = BOOTSTRAP_SAMPLES, seed: int = 0
+                      ) -> tuple[float, float]:
+    """Percentile-bootstrap interval (lo, hi) of the mean of real `values` (Q,), in their units."""
+    values = np.asarray(values, np.float64)
+    if values.size == 0:
+        return float("nan"), float("nan")
+    lo, hi = _percentile_interval(_resample_means(values, num, seed), level)
+    return float(lo), float(hi)
+
+
 @dataclass(frozen=True)
 class PairedComparison:
     """B minus A on the same queries: difference in percentage points with its paired-bootstrap

@@ -69,7 +69,7 @@ def run_seed(preset: str, seed: int, args, log: list[str]) -> dict:
         files = []
         for variant in args.variants:
             path = root / "results" / f"{variant}_{split}.txt"
-            localize(map_dir, data, split, path, LocalizeConfig(variant=variant, seed=seed))
+            localize(map_dir, data, split, path, LocalizeConfig(variant=variant, seed=seed), limit=args.limit)
             files.append(path)
         comparisons = [(args.variants[0], v) for v in args.variants[1:]]
         ev = evaluate(files, data, split, root / "eval" / split, labels=list(args.variants), seed=seed,
@@ -106,7 +106,7 @@ def pooled(preset: str, per_seed: list[dict], args, log: list[str]) -> None:
         print(log[-1])
 
 
-def main():
+def main(argv: list[str] | None = None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--presets", nargs="+", default=["medium"])
     ap.add_argument("--seeds", nargs="+", type=int, default=[0])
@@ -115,7 +115,8 @@ def main():
     ap.add_argument("--splits", nargs="+", default=["query_static", "query_dynamic"])
     ap.add_argument("--occupancy", type=float, default=0.20)
     ap.add_argument("--out", type=Path, default=Path("out/benchmark"))
-    args = ap.parse_args()
+    ap.add_argument("--limit", type=int, default=None, help="first N queries of each split only (a smoke test)")
+    args = ap.parse_args(argv)
     enable_compilation_cache()
     args.out.mkdir(parents=True, exist_ok=True)
     log: list[str] = []

@@ -108,7 +108,7 @@ def write(result: dict, out: Path) -> str:
     return text
 
 
-def main():
+def main(argv: list[str] | None = None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--data", type=Path, required=True)
     ap.add_argument("--map", type=Path, required=True)
@@ -118,7 +118,7 @@ def main():
     ap.add_argument("--degrees", type=float, nargs="+", default=[2, 5, 10, 15])
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, default=Path("out/refine_basin"))
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     enable_compilation_cache()
     print(write(run(args.data, args.map, args.split, args.queries, args.meters, args.degrees, args.seed), args.out))
 

@@ -1,0 +1,96 @@
+"""Every script in experiments/ runs end to end on `tiny` with short settings and writes its outputs."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+EXPERIMENTS = Path(__file__).resolve().parents[1] / "experiments"
+
+
+def _script(name: str):
+    spec = importlib.util.spec_from_file_location(f"experiments_{name}", EXPERIMENTS / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_every_script_is_covered():
+    assert {p.stem for p in EXPERIMENTS.glob("*.py")} == {"ablation", "benchmark", "curves", "mask_accuracy",
+                                                           "occupancy", "refine_basin"}
+
+
+@pytest.fixture(scope="module")
+def curves(tiny_map, tiny_dataset, tmp_path_factory):
+    out = tmp_path_factory.mktemp("curves")
+    assert _script("curves").main([str(tiny_map), str(tiny_dataset), "--split", "query_dynamic", "--out", str(out),
+                                   "--variants", "inloc", "d-inloc", "--limit", "3"]) == 0
+    return out
+
+
+def test_curves(curves):
+    for f in ("curves.png", "table.md", "metrics.json", "comparisons.json", "results/inloc.txt",
+              "results/d-inloc.txt.jsonl"):
+        assert (curves / f).stat().st_size > 0, f
+    assert "d-inloc vs inloc" in (curves / "table.md").read_text()
+
+
+def test_occupancy(curves, tiny_dataset, tmp_path):
+    code = _script("occupancy").main([str(curves / "results/inloc.txt"), str(curves / "results/d-inloc.txt"),
+                                      "--gt", str(tiny_dataset), "--split", "query_dynamic", "--out", str(tmp_path),
+                                      "--bins", "0", "0.2", "1"])
+    assert code == 0
+    table = json.loads((tmp_path / "occupancy.json").read_text())
+    assert set(table) == {"inloc", "d-inloc"}
+    from dinloc_jax.dataset import load
+
+    n = len(load(tiny_dataset, splits=("query_dynamic",), check_files=False)["query_dynamic"].names)
+    assert sum(r["queries"] for r in table["inloc"]) == n
+    assert (tmp_path / "occupancy.png").stat().st_size > 1000
+
+
+def test_mask_accuracy_oracle_is_perfect(tiny_dataset, tmp_path):
+    assert _script("mask_accuracy").main([str(tiny_dataset), "--split", "query_dynamic", "--out", str(tmp_path),
+                                          "--limit", "3"]) == 0
+    s = json.loads((tmp_path / "mask_accuracy.json").read_text())["summary"]
+    assert s["pixel_accuracy"]["mean"] == 100.0 and s["instance_recall"]["n"] > 0
+
+
+def test_mask_scores_can_fail():
+    import numpy as np
+
+    mod = _script("mask_accuracy")
+    gt = np.zeros((10, 10), np.int32)
+    gt[2:6, 2:6] = 1
+    cat = np.array([0, 1], np.int32)
+    empty = mod.image_scores(gt, cat, np.zeros_like(gt), cat)
+    assert empty["hits"] == 0 and empty["count"] == 1 and empty["iou"] == 0.0
+    assert empty["pixel_accuracy"] == pytest.approx(0.84)
+
+
+def test_ablation_script(tiny_map, tiny_dataset, tmp_path):
+    assert _script("ablation").main([str(tiny_map), str(tiny_dataset), "--split", "query_dynamic", "--out",
+                                     str(tmp_path), "--limit", "2", "--grid", "delta=3e-5,1e-2",
+                                     "pnp_threshold_px=8"]) == 0
+    assert (tmp_path / "ablation.csv").read_text().count("\n") == 3
+    assert _script("ablation").main([str(tiny_map), str(tiny_dataset), "--split", "query_dynamic", "--out",
+                                     str(tmp_path), "--grid", "gama=1"]) == 2
+
+
+def test_benchmark_script(tiny_map, tiny_dataset, tmp_path):
+    root = tmp_path / "tiny_s0"
+    root.mkdir()
+    (root / "data").symlink_to(tiny_dataset)      # reuse the session's dataset and map
+    (root / "map").symlink_to(tiny_map)
+    _script("benchmark").main(["--presets", "tiny", "--seeds", "0", "--variants", "inloc", "d-inloc",
+                               "--splits", "query_dynamic", "--limit", "2", "--out", str(tmp_path)])
+    assert "d-inloc" in (tmp_path / "report.md").read_text()
+
+
+def test_refine_basin_script(tiny_map, tiny_dataset, tmp_path):
+    _script("refine_basin").main(["--data", str(tiny_dataset), "--map", str(tiny_map), "--queries", "1",
+                                  "--meters", "0.1", "--degrees", "2", "--out", str(tmp_path)])
+    assert (tmp_path / "basin.png").stat().st_size > 1000 and (tmp_path / "basin.md").exists()
