@@ -258,6 +258,10 @@ function applyFilter(){const s=document.getElementById('status').value;const q=d
  for(const r of document.getElementById('qtable').tBodies[0].rows){const name=r.cells[0].textContent;
   const p=parseFloat(r.cells[1].dataset.v);const show=(s=='all'||r.dataset.status==s)&&name.includes(q)&&p>=maxp;
   r.style.display=show?'':'none';const sec=document.getElementById('q-'+name);if(sec)sec.style.display=show?'':'none';}}
+// index.html?only=NAME shows that query's section alone (a link to one query, or a screenshot of it)
+const only=new URLSearchParams(location.search).get('only');
+if(only){for(const e of document.body.children){if(e.id!=='q-'+only&&e.tagName!=='SCRIPT')e.style.display='none';}
+ const sec=document.getElementById('q-'+only);if(sec)sec.querySelectorAll('details').forEach(d=>d.open=true);}
 """
 
 
