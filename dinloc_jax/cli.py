@@ -1,4 +1,4 @@
-"""`dinloc` command line: generate datasets, build maps, localize, evaluate, report, demo.
+"""`dinloc` command line: generate or convert datasets, build maps, localize, evaluate, report, demo.
 Errors in the user's input end with a one-line message and exit code 2."""
 
 from __future__ import annotations
@@ -70,6 +70,23 @@ def _cmd_report(args) -> int:
     return 0
 
 
+def _cmd_convert(args) -> int:
+    from dinloc_jax.convert import convert_7scenes, convert_tum
+
+    rule = {"split_every": args.split_every, "query_blocks": args.query_blocks, "queries": args.queries}
+    if args.format == "tum":
+        camera = args.intrinsics if args.intrinsics else args.camera
+        s = convert_tum(args.src, args.out, camera=camera, max_time_diff=args.max_time_diff, force=args.force, **rule)
+    else:
+        if args.query_blocks is not None:
+            rule["query_blocks"] = int(args.query_blocks)
+        s = convert_7scenes(args.src, args.out, force=args.force, **rule)
+    print(f"{args.out}: {s['db']} database and {s['query']} query frames (split 'db' and 'query'); "
+          f"mean depth-hole fraction {s['depth_hole_fraction_mean']:.3f}"
+          + ("; lens distortion removed" if s["distortion_removed"] else ""))
+    return 0
+
+
 def _cmd_demo(args) -> int:
     from dinloc_jax.demo import run_demo
 
@@ -130,6 +147,23 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--seed", type=int, default=0, help="seed of the bootstrap intervals")
     e.set_defaults(func=_cmd_evaluate)
 
+    cv = sub.add_parser("convert", help="convert a TUM RGB-D or 7-Scenes folder into the dataset format")
+    cv.add_argument("format", choices=("tum", "7scenes"))
+    cv.add_argument("src", help="source folder (TUM: rgb/, depth/, associations.txt, groundtruth.txt; "
+                                "7-Scenes: frame-XXXXXX.{color,depth}.png, .pose.txt)")
+    cv.add_argument("--out", required=True, help="dataset folder to write (splits db and query)")
+    rule = cv.add_mutually_exclusive_group()
+    rule.add_argument("--split-every", type=int, default=None, help="every N-th frame is a query")
+    rule.add_argument("--query-blocks", type=float, default=None,
+                      help="alternate blocks between db (even) and query (odd): seconds (tum) or frames (7scenes)")
+    rule.add_argument("--queries", default=None, help="file listing the query frames (rgb timestamps or frame names)")
+    cv.add_argument("--camera", default="fr1", help="TUM camera by name: fr1 | fr2 | fr3 (intrinsics + distortion)")
+    cv.add_argument("--intrinsics", type=float, nargs="+", default=None, metavar="X",
+                    help="TUM camera by numbers: fx fy cx cy [d0 .. d4] (overrides --camera)")
+    cv.add_argument("--max-time-diff", type=float, default=0.02, help="TUM: largest rgb-to-ground-truth gap (s)")
+    cv.add_argument("--force", action="store_true", help="replace a non-empty --out")
+    cv.set_defaults(func=_cmd_convert)
+
     r = sub.add_parser("report", help="static HTML page of a results file: tables, curves, per-query images, 3D view")
     r.add_argument("results")
     r.add_argument("--map", required=True)
@@ -151,6 +185,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    from dinloc_jax.convert import ConvertError
     from dinloc_jax.dataset import DatasetError
     from dinloc_jax.evaluate import EvaluateError
     from dinloc_jax.features import FeatureError
@@ -160,7 +195,8 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         return args.func(args)
-    except (GenerateError, DatasetError, MapError, LocalizeError, EvaluateError, FeatureError, ValueError) as e:
+    except (GenerateError, ConvertError, DatasetError, MapError, LocalizeError, EvaluateError, FeatureError,
+            ValueError) as e:
         print(f"dinloc {args.command}: error: {e}", file=sys.stderr)
         return 2
 

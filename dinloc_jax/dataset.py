@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-SPLITS = ("db", "query_static", "query_dynamic")
+SPLITS = ("db", "query", "query_static", "query_dynamic")   # `query`: converted real data
 CATEGORY_NAMES = ("static", "dynamic", "unknown")
 
 
@@ -158,7 +158,8 @@ def load(root: str | Path, splits: tuple[str, ...] | None = None, check_files: b
             continue
         names, R, t = read_poses(d / "poses.txt")
         if check_files:
-            for sub in ("rgb", "depth", "instances"):
+            # instance masks are optional (real data has none: segment with a real segmenter)
+            for sub in ("rgb", "depth") + (("instances",) if (d / "instances").is_dir() else ()):
                 missing = [n for n in names if not (d / sub / f"{n}.png").exists()]
                 if missing:
                     raise DatasetError(f"missing image {d / sub / (missing[0] + '.png')} "

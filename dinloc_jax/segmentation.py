@@ -33,11 +33,30 @@ class OracleSegmenter:
     name = "oracle"
 
     def __call__(self, dataset, split, name, rgb):
+        folder = dataset[split].root / "instances"
+        if not folder.is_dir():
+            raise SegmentationError(f"{folder} does not exist: this dataset has no ground-truth masks (real data?); "
+                                    f"use --segmenter none, or a real segmenter ({', '.join(SEGMENTERS)})")
         return dataset.read_instances(split, name)
 
 
+class NoSegmenter:
+    """No masks at all: every pixel is background (static). For data without ground-truth masks
+    and the variants that do not use masks (`inloc`)."""
+    name = "none"
+
+    def __call__(self, dataset, split, name, rgb):
+        return np.zeros(rgb.shape[:2], np.int32), {}
+
+
 # Segmenters by name (`LocalizeConfig.segmenter`); a real segmenter registers a factory here.
-SEGMENTERS = {"oracle": OracleSegmenter}
+def _yolo():
+    from dinloc_jax.yolo import YoloSegmenter
+
+    return YoloSegmenter()
+
+
+SEGMENTERS = {"oracle": OracleSegmenter, "none": NoSegmenter, "yolo": _yolo}
 
 
 def make_segmenter(name: str) -> Segmenter:
@@ -78,5 +97,7 @@ def segment_compact(segmenter: Segmenter, dataset, split: str, name: str, rgb: n
     if inst.shape != rgb.shape[:2]:
         raise SegmentationError(f"{split}/{name}: instance mask size {inst.shape} differs from the image "
                                 f"{rgb.shape[:2]} (segmenter {segmenter.name!r})")
-    compact, category = compact_categories(inst, table, dataset.classes, num_instances)
+    # a segmenter with its own class vocabulary (COCO for yolo) brings its class -> category table
+    classes = {**dataset.classes, **getattr(segmenter, "categories", {})}
+    compact, category = compact_categories(inst, table, classes, num_instances)
     return compact.astype(np.uint8), category

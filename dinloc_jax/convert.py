@@ -1,0 +1,323 @@
+"""Converters from real RGB-D datasets to the library's dataset format (README, 'Dataset format').
+
+- `convert_tum(src, out, ...)`: a TUM RGB-D folder (`rgb/`, `depth/`, `associations.txt`,
+  `groundtruth.txt`); ground truth matched to each rgb frame by nearest timestamp (within
+  `max_time_diff` s); depth 16-bit with factor 5000 -> millimetres; images and depth undistorted
+  once here (fr1 / fr2 have radial-tangential distortion) onto the pinhole intrinsics written
+  to `intrinsics.json` (depth by nearest-neighbour remapping, so no value is invented at an edge).
+- `convert_7scenes(src, out, ...)`: the Microsoft 7-Scenes layout (`frame-XXXXXX.color.png|jpg`,
+  `frame-XXXXXX.depth.png` in mm with 0 or 65535 = none, `frame-XXXXXX.pose.txt` 4x4
+  camera-to-world); f = 585, principal point (320, 240) unless `camera-intrinsics.txt` says
+  otherwise. Its depth is not registered to the colour image; it is used as registered (the
+  common approximation, a few pixels at depth edges).
+
+Both write the splits `db` and `query` (`split_every` N: every N-th frame, counting from the
+first, is a query; `query_blocks`: alternate blocks (seconds for TUM, frames for 7-Scenes), even
+blocks `db`, odd blocks `query`; `queries`: the listed frames), poses world-to-camera, no
+instance masks (real data has no ground-truth masks: build the map with `--segmenter none`, or a
+real segmenter), an empty `classes.json` and a `summary.json` saying how the split was made.
+Bad input raises `ConvertError` naming the file.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+# TUM RGB-D colour cameras: fx, fy, cx, cy and the radial-tangential distortion d0..d4
+# (k1, k2, p1, p2, k3), from the benchmark's documentation.
+TUM_CAMERAS = {
+    "fr1": (517.3, 516.5, 318.6, 255.3, (0.2624, -0.9531, -0.0054, 0.0026, 1.1633)),
+    "fr2": (520.9, 521.0, 325.1, 249.7, (0.2312, -0.7849, -0.0033, -0.0001, 0.9172)),
+    "fr3": (535.4, 539.2, 320.1, 247.6, (0.0, 0.0, 0.0, 0.0, 0.0)),
+}
+TUM_DEPTH_FACTOR = 5000.0          # raw units per metre
+SEVENSCENES_K = (585.0, 585.0, 320.0, 240.0)
+
+
+class ConvertError(ValueError):
+    """The source folder cannot be converted (the message names the file)."""
+
+
+@dataclass(frozen=True)
+class Camera:
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    distortion: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0)
+
+    @property
+    def K(self) -> np.ndarray:
+        return np.array([[self.fx, 0, self.cx], [0, self.fy, self.cy], [0, 0, 1.0]])
+
+
+def tum_camera(name_or_numbers: str | list[float], width: int = 640, height: int = 480) -> Camera:
+    """`fr1` | `fr2` | `fr3`, or [fx, fy, cx, cy] with up to five distortion coefficients."""
+    if isinstance(name_or_numbers, str):
+        if name_or_numbers not in TUM_CAMERAS:
+            raise ConvertError(f"--camera {name_or_numbers!r}: choose one of {', '.join(TUM_CAMERAS)} or give numbers")
+        fx, fy, cx, cy, d = TUM_CAMERAS[name_or_numbers]
+        return Camera(width, height, fx, fy, cx, cy, d)
+    v = [float(x) for x in name_or_numbers]
+    if not 4 <= len(v) <= 9:
+        raise ConvertError("--intrinsics: fx fy cx cy [d0 .. d4]")
+    return Camera(width, height, *v[:4], tuple(v[4:] + [0.0] * (9 - len(v))))
+
+
+# ------------------------------------------------------------------------------------ readers
+def _read_image(path: Path, flags: int, dtype) -> np.ndarray:
+    import cv2
+
+    if not path.is_file():
+        raise ConvertError(f"missing image {path}")
+    img = cv2.imread(str(path), flags)
+    if img is None:
+        raise ConvertError(f"{path}: not a readable image (corrupt or not an image)")
+    if img.dtype != dtype:
+        raise ConvertError(f"{path}: expected {np.dtype(dtype).name} pixels, found {img.dtype}")
+    return img
+
+
+def _numeric_lines(path: Path, columns: int, what: str) -> list[list[str]]:
+    if not path.is_file():
+        raise ConvertError(f"missing file {path} ({what})")
+    rows = []
+    for i, line in enumerate(path.read_text().splitlines(), 1):
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        parts = line.split()
+        if len(parts) < columns:
+            raise ConvertError(f"{path}:{i}: expected {columns} columns ({what}), found {len(parts)}")
+        rows.append(parts)
+    if not rows:
+        raise ConvertError(f"{path}: no entries ({what})")
+    return rows
+
+
+def _quat_to_R(qx, qy, qz, qw) -> np.ndarray:
+    q = np.array([qw, qx, qy, qz], float)
+    n = np.linalg.norm(q)
+    if not np.isfinite(n) or n < 1e-6:
+        raise ValueError("zero quaternion")
+    w, x, y, z = q / n
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+
+
+@dataclass
+class Frame:
+    """One source frame: name, rgb and depth paths, camera-to-world R_cw (3, 3), C (3,), a time
+    (s) or frame number used by `query_blocks`."""
+    name: str
+    rgb: Path
+    depth: Path
+    R_cw: np.ndarray
+    C: np.ndarray
+    clock: float
+
+
+def tum_frames(src: Path, max_time_diff: float = 0.02) -> list[Frame]:
+    """Frames of a TUM folder, each with the ground-truth sample nearest its rgb timestamp."""
+    assoc = _numeric_lines(src / "associations.txt", 4, "rgb_timestamp rgb_file depth_timestamp depth_file")
+    gt = _numeric_lines(src / "groundtruth.txt", 8, "timestamp tx ty tz qx qy qz qw")
+    try:
+        gt_t = np.array([float(r[0]) for r in gt])
+        gt_v = np.array([[float(x) for x in r[1:8]] for r in gt])
+    except ValueError:
+        raise ConvertError(f"{src / 'groundtruth.txt'}: non-numeric entries") from None
+    order = np.argsort(gt_t)
+    gt_t, gt_v = gt_t[order], gt_v[order]
+    frames = []
+    for i, (ts, rgb, _, depth) in enumerate(r[:4] for r in assoc):
+        try:
+            t = float(ts)
+        except ValueError:
+            raise ConvertError(f"{src / 'associations.txt'}: line {i + 1}: timestamp {ts!r} is not a number") from None
+        j = int(np.clip(np.searchsorted(gt_t, t), 1, len(gt_t) - 1)) if len(gt_t) > 1 else 0
+        if len(gt_t) > 1 and abs(gt_t[j - 1] - t) < abs(gt_t[j] - t):
+            j -= 1
+        if abs(gt_t[j] - t) > max_time_diff:
+            raise ConvertError(f"{src / 'groundtruth.txt'}: no pose within {max_time_diff} s of rgb frame {ts} "
+                               f"(nearest {gt_t[j]:.4f}, {abs(gt_t[j] - t):.3f} s away)")
+        tx, ty, tz, qx, qy, qz, qw = gt_v[j]
+        try:
+            R = _quat_to_R(qx, qy, qz, qw)
+        except ValueError:
+            raise ConvertError(f"{src / 'groundtruth.txt'}: zero quaternion at {gt_t[j]}") from None
+        frames.append(Frame(ts, src / rgb, src / depth, R, np.array([tx, ty, tz]), t))
+    return frames
+
+
+_FRAME = re.compile(r"^(frame-(\d+))\.pose\.txt$")
+
+
+def sevenscenes_frames(src: Path) -> list[Frame]:
+    """Frames of a 7-Scenes sequence folder, ordered by frame number."""
+    if not src.is_dir():
+        raise ConvertError(f"source folder {src} does not exist")
+    found = sorted((int(m.group(2)), m.group(1)) for p in src.iterdir() if (m := _FRAME.match(p.name)))
+    if not found:
+        raise ConvertError(f"{src}: no frame-XXXXXX.pose.txt files (not a 7-Scenes sequence folder)")
+    frames = []
+    for number, name in found:
+        pose_path = src / f"{name}.pose.txt"
+        try:
+            M = np.array([[float(x) for x in line.split()] for line in pose_path.read_text().splitlines()
+                          if line.strip()])
+        except ValueError:
+            raise ConvertError(f"{pose_path}: not a 4x4 matrix of numbers") from None
+        if M.shape != (4, 4) or not np.all(np.isfinite(M)):
+            raise ConvertError(f"{pose_path}: expected a 4x4 camera-to-world matrix, found shape {M.shape}")
+        R = M[:3, :3]
+        if np.abs(R.T @ R - np.eye(3)).max() > 1e-3 or np.linalg.det(R) < 0:
+            raise ConvertError(f"{pose_path}: the 3x3 block is not a rotation")
+        U, _, Vt = np.linalg.svd(R)          # re-orthonormalise (7-Scenes poses carry ~1e-4 drift)
+        R = U @ Vt
+        colour = next((src / f"{name}.color.{ext}" for ext in ("png", "jpg") if (src / f"{name}.color.{ext}").exists()),
+                      src / f"{name}.color.png")
+        frames.append(Frame(name, colour, src / f"{name}.depth.png", R, M[:3, 3], float(number)))
+    return frames
+
+
+def sevenscenes_camera(src: Path) -> Camera:
+    path = src / "camera-intrinsics.txt"
+    fx, fy, cx, cy = SEVENSCENES_K
+    if path.exists():
+        try:
+            K = np.array([[float(x) for x in line.split()] for line in path.read_text().splitlines() if line.strip()])
+            fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+        except (ValueError, IndexError):
+            raise ConvertError(f"{path}: expected a 3x3 matrix") from None
+    return Camera(640, 480, fx, fy, cx, cy)
+
+
+# -------------------------------------------------------------------------------------- splits
+def assign_splits(frames: list[Frame], *, split_every: int | None = None, query_blocks: float | None = None,
+                  queries: Path | None = None) -> list[str]:
+    """'db' or 'query' per frame by exactly one of the rules (module docstring)."""
+    given = [x is not None for x in (split_every, query_blocks, queries)]
+    if sum(given) != 1:
+        raise ConvertError("give exactly one of --split-every, --query-blocks, --queries")
+    if split_every is not None:
+        if split_every < 2:
+            raise ConvertError(f"--split-every {split_every}: must be >= 2")
+        return ["query" if i % split_every == 0 else "db" for i in range(len(frames))]
+    if query_blocks is not None:
+        if query_blocks <= 0:
+            raise ConvertError(f"--query-blocks {query_blocks}: must be positive")
+        t0 = min(f.clock for f in frames)
+        return ["query" if int((f.clock - t0) // query_blocks) % 2 else "db" for f in frames]
+    listed = {line.split()[0] for line in _lines(queries) if line.strip() and not line.startswith("#")}
+    names = {f.name for f in frames}
+    unknown = sorted(listed - names)
+    if unknown:
+        raise ConvertError(f"{queries}: {len(unknown)} listed frames are not in the source (first: {unknown[0]})")
+    return ["query" if f.name in listed else "db" for f in frames]
+
+
+def _lines(path: Path) -> list[str]:
+    if not Path(path).is_file():
+        raise ConvertError(f"missing file {path} (--queries)")
+    return Path(path).read_text().splitlines()
+
+
+# ------------------------------------------------------------------------------------- writing
+def undistort_maps(cam: Camera):
+    """cv2 remap tables taking the distorted image to the pinhole one with the same K (None when
+    there is no distortion)."""
+    import cv2
+
+    if not any(cam.distortion):
+        return None
+    return cv2.initUndistortRectifyMap(cam.K, np.array(cam.distortion), None, cam.K, (cam.width, cam.height),
+                                       cv2.CV_32FC1)
+
+
+def _write(frames: list[Frame], splits: list[str], cam: Camera, out: Path, depth_to_mm, source: dict,
+           force: bool, progress: bool) -> dict:
+    import cv2
+    from tqdm import tqdm
+
+    from dinloc_jax.geometry import Pose, write_pose_file
+
+    if out.exists() and any(out.iterdir()):
+        if not force:
+            raise ConvertError(f"output folder {out} is not empty (use --force to replace it)")
+        shutil.rmtree(out)
+    if "db" not in splits or "query" not in splits:
+        raise ConvertError(f"the split rule leaves {'no query' if 'query' not in splits else 'no database'} frames "
+                           f"of {len(frames)}")
+    maps = undistort_maps(cam)
+    for s in ("db", "query"):
+        (out / s / "rgb").mkdir(parents=True, exist_ok=True)
+        (out / s / "depth").mkdir(parents=True, exist_ok=True)
+    poses = {"db": [], "query": []}
+    holes = []
+    for f, s in tqdm(list(zip(frames, splits)), desc="convert", unit="frame", disable=not progress):
+        bgr = _read_image(f.rgb, cv2.IMREAD_COLOR, np.uint8)
+        raw = _read_image(f.depth, cv2.IMREAD_UNCHANGED, np.uint16)
+        for path, img in ((f.rgb, bgr), (f.depth, raw)):
+            if img.shape[:2] != (cam.height, cam.width):
+                raise ConvertError(f"{path}: size {img.shape[1::-1]} differs from the camera's "
+                                   f"{(cam.width, cam.height)}")
+        depth = depth_to_mm(raw)
+        if maps is not None:
+            bgr = cv2.remap(bgr, *maps, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+            depth = cv2.remap(depth, *maps, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT)
+        holes.append(float(np.mean(depth == 0)))
+        cv2.imwrite(str(out / s / "rgb" / f"{f.name}.png"), bgr)
+        cv2.imwrite(str(out / s / "depth" / f"{f.name}.png"), depth)
+        R = f.R_cw.T
+        poses[s].append((f.name, Pose(R, -R @ f.C)))
+    for s in ("db", "query"):
+        write_pose_file(out / s / "poses.txt", poses[s])
+    (out / "intrinsics.json").write_text(json.dumps({"width": cam.width, "height": cam.height, "fx": cam.fx,
+                                                     "fy": cam.fy, "cx": cam.cx, "cy": cam.cy}, indent=1))
+    (out / "classes.json").write_text("{}\n")
+    summary = {"source": source, "db": splits.count("db"), "query": splits.count("query"),
+               "distortion_removed": list(cam.distortion) if maps is not None else None,
+               "depth_hole_fraction_mean": float(np.mean(holes))}
+    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    return summary
+
+
+def convert_tum(src: str | Path, out: str | Path, *, camera: str | list[float] = "fr1", split_every: int | None = None,
+                query_blocks: float | None = None, queries: str | Path | None = None, max_time_diff: float = 0.02,
+                force: bool = False, progress: bool = True) -> dict:
+    """TUM RGB-D folder -> dataset folder (module docstring); returns the summary."""
+    src, out = Path(src), Path(out)
+    if not src.is_dir():
+        raise ConvertError(f"source folder {src} does not exist")
+    frames = tum_frames(src, max_time_diff)
+    splits = assign_splits(frames, split_every=split_every, query_blocks=query_blocks,
+                           queries=Path(queries) if queries else None)
+    cam = tum_camera(camera)
+    rule = {"split_every": split_every, "query_blocks_s": query_blocks, "queries": str(queries) if queries else None}
+    return _write(frames, splits, cam, out, lambda raw: np.round(raw.astype(np.float64) * (1000.0 / TUM_DEPTH_FACTOR))
+                  .astype(np.uint16), {"format": "tum", "path": str(src.resolve()), "camera": camera, **rule},
+                  force, progress)
+
+
+def convert_7scenes(src: str | Path, out: str | Path, *, split_every: int | None = None,
+                    query_blocks: int | None = None, queries: str | Path | None = None, force: bool = False,
+                    progress: bool = True) -> dict:
+    """7-Scenes sequence folder -> dataset folder (module docstring); returns the summary."""
+    src, out = Path(src), Path(out)
+    frames = sevenscenes_frames(src)
+    splits = assign_splits(frames, split_every=split_every, query_blocks=query_blocks,
+                           queries=Path(queries) if queries else None)
+    cam = sevenscenes_camera(src)
+    rule = {"split_every": split_every, "query_blocks_frames": query_blocks,
+            "queries": str(queries) if queries else None}
+    return _write(frames, splits, cam, out, lambda raw: np.where(raw == 65535, 0, raw).astype(np.uint16),
+                  {"format": "7scenes", "path": str(src.resolve()), **rule}, force, progress)
