@@ -76,11 +76,12 @@ def _cmd_convert(args) -> int:
     rule = {"split_every": args.split_every, "query_blocks": args.query_blocks, "queries": args.queries}
     if args.format == "tum":
         camera = args.intrinsics if args.intrinsics else args.camera
-        s = convert_tum(args.src, args.out, camera=camera, max_time_diff=args.max_time_diff, force=args.force, **rule)
+        s = convert_tum(args.src, args.out, camera=camera, max_time_diff=args.max_time_diff, frames=args.frames,
+                        force=args.force, **rule)
     else:
         if args.query_blocks is not None:
             rule["query_blocks"] = int(args.query_blocks)
-        s = convert_7scenes(args.src, args.out, force=args.force, **rule)
+        s = convert_7scenes(args.src, args.out, frames=args.frames, force=args.force, **rule)
     print(f"{args.out}: {s['db']} database and {s['query']} query frames (split 'db' and 'query'); "
           f"mean depth-hole fraction {s['depth_hole_fraction_mean']:.3f}"
           + ("; lens distortion removed" if s["distortion_removed"] else ""))
@@ -161,6 +162,7 @@ def build_parser() -> argparse.ArgumentParser:
     cv.add_argument("--intrinsics", type=float, nargs="+", default=None, metavar="X",
                     help="TUM camera by numbers: fx fy cx cy [d0 .. d4] (overrides --camera)")
     cv.add_argument("--max-time-diff", type=float, default=0.02, help="TUM: largest rgb-to-ground-truth gap (s)")
+    cv.add_argument("--frames", type=int, default=None, help="convert the first N frames only")
     cv.add_argument("--force", action="store_true", help="replace a non-empty --out")
     cv.set_defaults(func=_cmd_convert)
 

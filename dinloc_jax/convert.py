@@ -13,7 +13,7 @@
 
 Both write the splits `db` and `query` (`split_every` N: every N-th frame, counting from the
 first, is a query; `query_blocks`: alternate blocks (seconds for TUM, frames for 7-Scenes), even
-blocks `db`, odd blocks `query`; `queries`: the listed frames), poses world-to-camera, no
+blocks `db`, odd blocks `query`, the default with 2 s / 10 frames; `queries`: the listed frames), poses world-to-camera, no
 instance masks (real data has no ground-truth masks: build the map with `--segmenter none`, or a
 real segmenter), an empty `classes.json` and a `summary.json` saying how the split was made.
 Bad input raises `ConvertError` naming the file.
@@ -38,6 +38,8 @@ TUM_CAMERAS = {
 }
 TUM_DEPTH_FACTOR = 5000.0          # raw units per metre
 SEVENSCENES_K = (585.0, 585.0, 320.0, 240.0)
+TUM_DEFAULT_BLOCK_S = 2.0          # default split: alternate 2-second blocks (queries seconds away from the map)
+SEVENSCENES_DEFAULT_BLOCK = 10     # frames
 
 
 class ConvertError(ValueError):
@@ -293,12 +295,16 @@ def _write(frames: list[Frame], splits: list[str], cam: Camera, out: Path, depth
 
 def convert_tum(src: str | Path, out: str | Path, *, camera: str | list[float] = "fr1", split_every: int | None = None,
                 query_blocks: float | None = None, queries: str | Path | None = None, max_time_diff: float = 0.02,
-                force: bool = False, progress: bool = True) -> dict:
-    """TUM RGB-D folder -> dataset folder (module docstring); returns the summary."""
+                frames: int | None = None, force: bool = False, progress: bool = True) -> dict:
+    """TUM RGB-D folder -> dataset folder (module docstring); `frames`: the first N only. Returns
+    the summary."""
     src, out = Path(src), Path(out)
     if not src.is_dir():
         raise ConvertError(f"source folder {src} does not exist")
-    frames = tum_frames(src, max_time_diff)
+    n_frames = frames
+    frames = tum_frames(src, max_time_diff)[:n_frames]
+    if split_every is None and query_blocks is None and queries is None:
+        query_blocks = TUM_DEFAULT_BLOCK_S
     splits = assign_splits(frames, split_every=split_every, query_blocks=query_blocks,
                            queries=Path(queries) if queries else None)
     cam = tum_camera(camera)
@@ -309,11 +315,15 @@ def convert_tum(src: str | Path, out: str | Path, *, camera: str | list[float] =
 
 
 def convert_7scenes(src: str | Path, out: str | Path, *, split_every: int | None = None,
-                    query_blocks: int | None = None, queries: str | Path | None = None, force: bool = False,
-                    progress: bool = True) -> dict:
-    """7-Scenes sequence folder -> dataset folder (module docstring); returns the summary."""
+                    query_blocks: int | None = None, queries: str | Path | None = None, frames: int | None = None,
+                    force: bool = False, progress: bool = True) -> dict:
+    """7-Scenes sequence folder -> dataset folder (module docstring); `frames`: the first N only.
+    Returns the summary."""
     src, out = Path(src), Path(out)
-    frames = sevenscenes_frames(src)
+    n_frames = frames
+    frames = sevenscenes_frames(src)[:n_frames]
+    if split_every is None and query_blocks is None and queries is None:
+        query_blocks = SEVENSCENES_DEFAULT_BLOCK
     splits = assign_splits(frames, split_every=split_every, query_blocks=query_blocks,
                            queries=Path(queries) if queries else None)
     cam = sevenscenes_camera(src)

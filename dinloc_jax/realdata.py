@@ -1,0 +1,156 @@
+"""Localization on converted real data (`dinloc convert`): the precise thresholds real RGB-D is
+judged at, a peer estimator on the very same matches, the split's difficulty, and a few failure
+pictures. Used by `experiments/tum_fr1_desk.py` and `experiments/sevenscenes.py`.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from dinloc_jax.evaluate import hits_at, pose_errors
+from dinloc_jax.statistics import bootstrap_ci
+
+REAL_THRESHOLDS = ((0.05, 2.0), (0.1, 5.0), (0.25, 10.0))
+
+
+def summarize_real(pos: np.ndarray, rot: np.ndarray, seed: int = 0) -> dict:
+    """Per threshold of REAL_THRESHOLDS the rate (%) with its 95 % interval, median errors."""
+    row = {}
+    for d, a in REAL_THRESHOLDS:
+        h = hits_at(pos, rot, d, a)
+        row[f"{d:g}m_{a:g}deg"] = {"recall": float(100 * h.mean()), "ci95": list(bootstrap_ci(h, seed=seed))}
+    row["median_position_m"] = float(np.median(pos))
+    row["median_rotation_deg"] = float(np.median(rot))
+    row["queries"], row["localized"] = int(len(pos)), int(np.isfinite(pos).sum())
+    return row
+
+
+def format_real(rows: dict[str, dict]) -> str:
+    head = " | ".join(f"{d:g} m, {a:g} deg [95 % CI]" for d, a in REAL_THRESHOLDS)
+    lines = [f"| method | queries | {head} | median pos. (cm) | median rot. (deg) |", "|" + "---|" * 7]
+    for name, r in rows.items():
+        cells = " | ".join(f"{r[f'{d:g}m_{a:g}deg']['recall']:.1f} [{r[f'{d:g}m_{a:g}deg']['ci95'][0]:.1f}, "
+                           f"{r[f'{d:g}m_{a:g}deg']['ci95'][1]:.1f}]" for d, a in REAL_THRESHOLDS)
+        lines.append(f"| {name} | {r['queries']} | {cells} | {100 * r['median_position_m']:.2f} | "
+                     f"{r['median_rotation_deg']:.2f} |")
+    return "\n".join(lines)
+
+
+def split_difficulty(ds, split: str = "query") -> dict:
+    """Distance (m) and viewing-direction angle (deg) from each query camera to its nearest
+    database camera (by distance): medians and maxima."""
+    q, db = ds[split], ds["db"]
+    d = np.linalg.norm(q.centers[:, None] - db.centers[None], axis=2)
+    j = d.argmin(1)
+    ang = np.degrees(np.arccos(np.clip(np.einsum("ni,ni->n", q.R[:, 2], db.R[j, 2]), -1, 1)))
+    dist = d[np.arange(len(j)), j]
+    return {"median_m": float(np.median(dist)), "max_m": float(dist.max()), "median_deg": float(np.median(ang)),
+            "max_deg": float(ang.max())}
+
+
+def peer_pose(corr, row: int, K: np.ndarray, size: tuple[int, int], threshold_px: float):
+    """PoseLib's LO-RANSAC + bundle adjustment on the correspondences of one retrieved image
+    (the same matches the pipeline's selected pose came from): (R, t) world-to-camera or None."""
+    import poselib
+
+    valid = corr.valid[row]
+    if valid.sum() < 4:
+        return None
+    cam = {"model": "PINHOLE", "width": int(size[0]), "height": int(size[1]),
+           "params": [float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])]}
+    pose, info = poselib.estimate_absolute_pose(corr.uv[row][valid].astype(np.float64),
+                                                corr.X[row][valid].astype(np.float64), cam,
+                                                {"max_reproj_error": float(threshold_px)}, {})
+    if info.get("num_inliers", 0) < 6:
+        return None
+    return pose.R, pose.t
+
+
+def run_real(map_root: Path, data: Path, out: Path, variants: list[str], *, segmenter: str = "none",
+             refine: bool = False, seed: int = 0, split: str = "query", progress: bool = True) -> dict:
+    """Localizes `split` with each variant (the map's segmenter for those with masks), plus the
+    peer estimator on the selected candidate's matches; writes out/<variant>.txt(.jsonl),
+    out/table.md, out/metrics.json, out/failures/*.jpg (the worst queries). Returns the rows."""
+    from tqdm import tqdm
+
+    from dinloc_jax.dataset import load
+    from dinloc_jax.geometry import Pose, write_pose_file
+    from dinloc_jax.mapping import load_map
+    from dinloc_jax.pipeline import LocalizeConfig, Localizer
+
+    out.mkdir(parents=True, exist_ok=True)
+    ds = load(data, splits=("db", split), check_files=False)
+    map_ = load_map(map_root)
+    sp = ds[split]
+    rows, timings = {}, {}
+    for variant in variants:
+        cfg = LocalizeConfig(variant=variant, seed=seed, segmenter=segmenter, refine=refine)
+        loc = Localizer(map_, ds, cfg, progress=False)
+        found, peer, recs = {}, {}, []
+        t0 = time.perf_counter()
+        for k, name in enumerate(tqdm(sp.names, desc=f"localize {variant}", unit="query", disable=not progress)):
+            rec = loc.localize_query(split, name, k)
+            recs.append(rec)
+            if rec.localized:
+                found[name] = (np.asarray(rec.R), np.asarray(rec.t))
+                chosen = rec.candidates[rec.selected].db
+                p = peer_pose(loc.last_correspondences, rec.retrieved.index(chosen), ds.intrinsics.K,
+                              (ds.intrinsics.width, ds.intrinsics.height), cfg.pnp_threshold_px)
+                if p is not None:
+                    peer[name] = p
+        timings[variant] = (time.perf_counter() - t0) / len(sp.names)
+        label = variant + (" + refine" if refine else "")
+        write_pose_file(out / f"{variant}.txt", [(n, Pose(*found[n])) for n in sp.names if n in found])
+        (out / f"{variant}.txt.jsonl").write_text("".join(r.to_json() + "\n" for r in recs))
+        pos, rot = pose_errors(found, sp.names, sp.R, sp.t)
+        rows[label] = summarize_real(pos, rot, seed)
+        ppos, prot = pose_errors(peer, sp.names, sp.R, sp.t)
+        rows[f"PoseLib on {variant}'s matches"] = summarize_real(ppos, prot, seed)
+        stage = {}
+        for r in recs:
+            for s, v in r.timings.items():
+                stage[s] = stage.get(s, 0.0) + v / len(recs)
+        rows[label]["seconds_per_query"] = timings[variant]
+        rows[label]["stage_seconds_per_query"] = stage
+        _failure_pictures(loc, ds, split, sp, pos, rot, out / "failures" / variant)
+    text = format_real(rows)
+    diff = split_difficulty(ds, split)
+    text += (f"\n\nNearest map camera to a query: median {diff['median_m']:.3f} m / {diff['median_deg']:.1f} deg "
+             f"(max {diff['max_m']:.3f} m / {diff['max_deg']:.1f} deg).\n")
+    for variant in variants:
+        label = variant + (" + refine" if refine else "")
+        st = rows[label]["stage_seconds_per_query"]
+        text += (f"\n{label}: {rows[label]['seconds_per_query']:.2f} s per query ("
+                 + ", ".join(f"{k} {v:.2f}" for k, v in st.items()) + ")")
+    (out / "table.md").write_text(text + "\n")
+    (out / "metrics.json").write_text(json.dumps({"rows": rows, "split": diff}, indent=1))
+    return {"rows": rows, "split": diff, "text": text}
+
+
+def _failure_pictures(loc, ds, split, sp, pos, rot, folder: Path, worst: int = 4) -> None:
+    """The query and the render at its estimated pose, side by side, for the `worst` queries
+    outside (5 cm, 2 deg)."""
+    import cv2
+
+    bad = [i for i in np.argsort(-np.nan_to_num(pos, posinf=1e9)) if not (pos[i] <= 0.05 and rot[i] <= 2.0)][:worst]
+    if not bad:
+        return
+    folder.mkdir(parents=True, exist_ok=True)
+    from dinloc_jax.evaluate import read_results
+
+    poses = read_results(folder.parent.parent / f"{folder.name}.txt")
+    for i in bad:
+        name = sp.names[i]
+        photo = ds.read_rgb(split, name)
+        panels = [photo]
+        if name in poses:
+            rgb, _, _ = loc.renderer.render_views(ds.intrinsics.K, [poses[name]], photo.shape[1], photo.shape[0])
+            panels.append(rgb[0])
+        img = np.concatenate(panels, 1)
+        label = f"{name}: {pos[i]:.3f} m, {rot[i]:.2f} deg" if np.isfinite(pos[i]) else f"{name}: not localized"
+        cv2.putText(img, label, (8, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.7, (255, 255, 0), 2)
+        cv2.imwrite(str(folder / f"{name}.jpg"), img[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, 85])

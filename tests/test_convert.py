@@ -1,0 +1,147 @@
+"""TUM RGB-D and 7-Scenes conversion on the shared real frames: poses, depth units, undistortion,
+split rules, and bad input naming the file."""
+
+from __future__ import annotations
+
+import shutil
+
+import cv2
+import numpy as np
+import pytest
+
+from dinloc_jax.convert import ConvertError, convert_7scenes, convert_tum, tum_camera, undistort_maps
+from dinloc_jax.dataset import load
+
+from conftest import SHARED
+
+TUM = SHARED / "data" / "tum_fr1_desk"
+SEVEN = SHARED / "data" / "sevenscenes_redkitchen_sample"
+
+
+@pytest.fixture(scope="module")
+def tum(tmp_path_factory):
+    out = tmp_path_factory.mktemp("tum") / "fr1"
+    summary = convert_tum(TUM, out, camera="fr1", split_every=4, frames=12, progress=False)
+    return out, summary
+
+
+def test_tum_layout_poses_and_depth(tum):
+    out, summary = tum
+    ds = load(out)                                        # the library's reader accepts it (no instance masks)
+    assert summary["db"] == 9 and summary["query"] == 3 and len(ds["query"]) == 3
+    first = TUM.joinpath("associations.txt").read_text().split("\n")[1].split()
+    assert ds["query"].names[0] == first[0]               # every 4th frame from the first
+    # camera-to-world ground truth -> world-to-camera: the centre is the file's translation
+    gt = [line.split() for line in TUM.joinpath("groundtruth.txt").read_text().splitlines() if line[0] != "#"]
+    t_gt = min(gt, key=lambda r: abs(float(r[0]) - float(first[0])))
+    assert np.allclose(ds["query"].centers[0], [float(x) for x in t_gt[1:4]], atol=1e-6)
+    R = ds["query"].R[0]
+    assert np.allclose(R @ R.T, np.eye(3), atol=1e-6)
+    # depth: 5000 units a metre -> millimetres, holes stay 0 (on the undistorted grid)
+    raw = cv2.imread(str(TUM / first[3]), cv2.IMREAD_UNCHANGED)
+    mm = cv2.imread(str(out / "query" / "depth" / f"{first[0]}.png"), cv2.IMREAD_UNCHANGED)
+    cam = tum_camera("fr1")
+    mx, my = undistort_maps(cam)
+    ref = cv2.remap(np.round(raw / 5.0).astype(np.uint16), mx, my, cv2.INTER_NEAREST)
+    assert np.array_equal(mm, ref)
+    assert (mm == 0).mean() > 0.01 and np.median(mm[mm > 0]) > 300      # real holes, metres of depth
+    assert summary["distortion_removed"] == list(cam.distortion)
+
+
+def test_undistortion_reprojects_a_known_point(seed):
+    """A 3D point projected through the fr1 lens model (cv2.projectPoints) lands, after our
+    undistortion of an image with a dot there, where the pinhole model puts it."""
+    rng = np.random.default_rng(seed)
+    cam = tum_camera("fr1")
+    z = rng.uniform(1.5, 3.0)          # towards a corner, where the lens moves points by pixels
+    X = np.array([[rng.choice([-1, 1]) * rng.uniform(0.25, 0.45) * z, rng.choice([-1, 1]) * rng.uniform(0.2, 0.32) * z,
+                   z]])
+    distorted, _ = cv2.projectPoints(X, np.zeros(3), np.zeros(3), cam.K, np.array(cam.distortion))
+    u, v = distorted[0, 0]
+    img = np.zeros((cam.height, cam.width), np.float32)
+    yy, xx = np.mgrid[0:cam.height, 0:cam.width]
+    img += np.exp(-((xx - u) ** 2 + (yy - v) ** 2) / (2 * 1.5 ** 2))       # a blob at the distorted pixel
+    und = cv2.remap(img, *undistort_maps(cam), cv2.INTER_LINEAR)
+    w = und / und.sum()
+    found = np.array([(w * xx).sum(), (w * yy).sum()])
+    pinhole = (cam.K @ X[0])[:2] / X[0, 2]
+    assert np.linalg.norm(found - pinhole) < 0.3, (found, pinhole)
+    assert np.linalg.norm(np.array([u, v]) - pinhole) > 2.0            # the lens did move it
+
+
+def test_tum_query_blocks_and_list(tmp_path):
+    s = convert_tum(TUM, tmp_path / "b", query_blocks=1.0, frames=20, progress=False)
+    ds = load(tmp_path / "b")
+    t0 = min(float(n) for n in ds["db"].names + ds["query"].names)
+    assert all(int((float(n) - t0) // 1.0) % 2 == 1 for n in ds["query"].names)
+    assert all(int((float(n) - t0) // 1.0) % 2 == 0 for n in ds["db"].names)
+    assert s["db"] + s["query"] == 20
+    names = ds["db"].names[:2]
+    (tmp_path / "q.txt").write_text("\n".join(f"{n} rgb/{n}.png" for n in names) + "\n")
+    convert_tum(TUM, tmp_path / "l", queries=tmp_path / "q.txt", frames=20, progress=False)
+    assert load(tmp_path / "l")["query"].names == names
+
+
+def test_sevenscenes(tmp_path):
+    s = convert_7scenes(SEVEN, tmp_path / "7s", query_blocks=10, progress=False)
+    ds = load(tmp_path / "7s")
+    assert s["query"] == 20 and s["db"] == 30
+    assert ds["query"].names[0] == "frame-000160"           # frames 160-169 are the second block
+    M = np.loadtxt(SEVEN / "frame-000160.pose.txt")
+    assert np.allclose(ds["query"].centers[0], M[:3, 3], atol=1e-6)
+    assert np.allclose(ds["query"].R[0].T, M[:3, :3], atol=1e-3)
+    raw = cv2.imread(str(SEVEN / "frame-000160.depth.png"), cv2.IMREAD_UNCHANGED)
+    mm = cv2.imread(str(tmp_path / "7s" / "query" / "depth" / "frame-000160.png"), cv2.IMREAD_UNCHANGED)
+    assert np.array_equal(mm, np.where(raw == 65535, 0, raw))
+    intr = ds.intrinsics
+    assert (intr.fx, intr.cx, intr.cy) == (585.0, 320.0, 240.0)
+
+
+def _copy(src, dst, n=None):
+    shutil.copytree(src, dst)
+    return dst
+
+
+def test_bad_input_names_the_file(tmp_path):
+    with pytest.raises(ConvertError, match="does not exist"):
+        convert_tum(tmp_path / "nope", tmp_path / "o")
+    bad = _copy(TUM, tmp_path / "tum")
+    (bad / "associations.txt").unlink()
+    with pytest.raises(ConvertError, match="associations.txt"):
+        convert_tum(bad, tmp_path / "o")
+    bad = _copy(TUM, tmp_path / "tum2")
+    lines = (bad / "groundtruth.txt").read_text().splitlines()
+    (bad / "groundtruth.txt").write_text("\n".join(lines[:1] + lines[3:]) + "\n")   # frames 1-2 lose their pose
+    with pytest.raises(ConvertError, match="groundtruth.txt: no pose within"):
+        convert_tum(bad, tmp_path / "o")
+    bad = _copy(TUM, tmp_path / "tum3")
+    first = (bad / "associations.txt").read_text().split("\n")[1].split()
+    (bad / first[1]).write_bytes(b"not a png")
+    with pytest.raises(ConvertError, match=first[1].split("/")[-1] + ": not a readable image"):
+        convert_tum(bad, tmp_path / "o", frames=3, split_every=2)
+    seven = _copy(SEVEN, tmp_path / "7s")
+    (seven / "frame-000155.pose.txt").write_text("1 0 0\n0 1 0\n")
+    with pytest.raises(ConvertError, match="frame-000155.pose.txt: expected a 4x4"):
+        convert_7scenes(seven, tmp_path / "o7")
+    (seven / "frame-000155.pose.txt").write_text("a b c d\n" * 4)
+    with pytest.raises(ConvertError, match="frame-000155.pose.txt: not a 4x4 matrix"):
+        convert_7scenes(seven, tmp_path / "o7")
+    seven2 = _copy(SEVEN, tmp_path / "7s2")
+    (seven2 / "frame-000151.depth.png").unlink()
+    with pytest.raises(ConvertError, match="missing image .*frame-000151.depth.png"):
+        convert_7scenes(seven2, tmp_path / "o8")
+    with pytest.raises(ConvertError, match="exactly one"):
+        convert_7scenes(SEVEN, tmp_path / "o9", split_every=2, query_blocks=5)
+    out = tmp_path / "full"
+    convert_7scenes(SEVEN, out, frames=12, progress=False)
+    with pytest.raises(ConvertError, match="not empty"):
+        convert_7scenes(SEVEN, out, frames=12, progress=False)
+
+
+def test_cli_convert(tmp_path, capsys):
+    from dinloc_jax.cli import main
+
+    assert main(["convert", "7scenes", str(SEVEN), "--out", str(tmp_path / "c"), "--frames", "20"]) == 0
+    assert "database" in capsys.readouterr().out
+    assert main(["convert", "tum", str(tmp_path / "missing"), "--out", str(tmp_path / "d")]) == 2
+    assert "missing" in capsys.readouterr().err
