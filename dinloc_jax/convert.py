@@ -13,9 +13,10 @@
 
 Both write the splits `db` and `query` (`split_every` N: every N-th frame, counting from the
 first, is a query; `query_blocks`: alternate blocks (seconds for TUM, frames for 7-Scenes), even
-blocks `db`, odd blocks `query`, the default with 2 s / 10 frames; `queries`: the listed frames), poses world-to-camera, no
-instance masks (real data has no ground-truth masks: build the map with `--segmenter none`, or a
-real segmenter), an empty `classes.json` and a `summary.json` saying how the split was made.
+blocks `db`, odd blocks `query`, the default with 2 s / 10 frames; `queries`: the listed
+frames), poses world-to-camera, no instance masks (real data has no ground-truth masks: build
+the map with `--segmenter none`, or a real segmenter), an empty `classes.json` and a
+`summary.json` saying how the split was made.
 Bad input raises `ConvertError` naming the file.
 """
 
