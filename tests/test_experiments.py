@@ -20,7 +20,8 @@ def _script(name: str):
 
 def test_every_script_is_covered():
     assert {p.stem for p in EXPERIMENTS.glob("*.py")} == {"ablation", "benchmark", "curves", "mask_accuracy",
-                                                           "occupancy", "refine_basin"}
+                                                           "occupancy", "refine_basin", "tum_fr1_desk",
+                                                           "sevenscenes"}
 
 
 @pytest.fixture(scope="module")
@@ -94,3 +95,20 @@ def test_refine_basin_script(tiny_map, tiny_dataset, tmp_path):
     _script("refine_basin").main(["--data", str(tiny_dataset), "--map", str(tiny_map), "--queries", "1",
                                   "--meters", "0.1", "--degrees", "2", "--out", str(tmp_path)])
     assert (tmp_path / "basin.png").stat().st_size > 1000 and (tmp_path / "basin.md").exists()
+
+
+def test_sevenscenes_script(tmp_path):
+    """On the shared real sample (first 20 frames: 10 map, 10 queries): the whole path, real data."""
+    assert _script("sevenscenes").main(["--out", str(tmp_path), "--frames", "20"]) == 0
+    metrics = json.loads((tmp_path / "results" / "metrics.json").read_text())
+    row = metrics["rows"]["inloc"]
+    assert row["queries"] == 10 and row["localized"] >= 9
+    assert row["0.25m_10deg"]["recall"] >= 80.0                  # consecutive frames: easy
+    assert "PoseLib on inloc's matches" in metrics["rows"]
+
+
+def test_tum_fr1_desk_script(tmp_path):
+    assert _script("tum_fr1_desk").main(["--out", str(tmp_path), "--frames", "24", "--query-blocks", "1"]) == 0
+    metrics = json.loads((tmp_path / "results" / "metrics.json").read_text())
+    assert metrics["rows"]["inloc"]["queries"] > 0 and metrics["split"]["median_m"] > 0
+    assert (tmp_path / "results" / "table.md").read_text().count("|") > 20
