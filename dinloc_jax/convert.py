@@ -127,6 +127,8 @@ class Frame:
     R_cw: np.ndarray
     C: np.ndarray
     clock: float
+    depth_pose: tuple[np.ndarray, np.ndarray] | None = None   # (R_cw, C) when the depth was taken
+
 
 
 def tum_frames(src: Path, max_time_diff: float = 0.02) -> list[Frame]:
@@ -141,7 +143,8 @@ def tum_frames(src: Path, max_time_diff: float = 0.02) -> list[Frame]:
     order = np.argsort(gt_t)
     gt_t, gt_v = gt_t[order], gt_v[order]
     frames = []
-    for i, (ts, rgb, _, depth) in enumerate(r[:4] for r in assoc):
+    interpolate = _pose_interpolator(gt_t, gt_v)
+    for i, (ts, rgb, ts_depth, depth) in enumerate(r[:4] for r in assoc):
         try:
             t = float(ts)
         except ValueError:
@@ -157,8 +160,57 @@ def tum_frames(src: Path, max_time_diff: float = 0.02) -> list[Frame]:
             R = _quat_to_R(qx, qy, qz, qw)
         except ValueError:
             raise ConvertError(f"{src / 'groundtruth.txt'}: zero quaternion at {gt_t[j]}") from None
-        frames.append(Frame(ts, src / rgb, src / depth, R, np.array([tx, ty, tz]), t))
+        try:
+            depth_pose = interpolate(float(ts_depth))
+        except ValueError:
+            raise ConvertError(f"{src / 'associations.txt'}: line {i + 1}: depth timestamp {ts_depth!r} is not a "
+                               f"number") from None
+        frames.append(Frame(ts, src / rgb, src / depth, R, np.array([tx, ty, tz]), t, depth_pose))
     return frames
+
+
+def _pose_interpolator(times: np.ndarray, values: np.ndarray):
+    """t -> (R_cw, C) interpolated between the ground-truth samples around t (rotation by slerp,
+    centre linearly); None outside the samples' time range (then the rgb pose is used)."""
+    from scipy.spatial.transform import Rotation, Slerp
+
+    if len(times) < 2:
+        return lambda t: None
+    slerp = Slerp(times, Rotation.from_quat(values[:, 3:7]))
+
+    def at(t: float):
+        if not times[0] <= t <= times[-1]:
+            return None
+        return slerp([t]).as_matrix()[0], np.array([np.interp(t, times, values[:, k]) for k in range(3)])
+
+    return at
+
+
+def register_depth_in_time(depth_mm: np.ndarray, K: np.ndarray, depth_pose, rgb_pose) -> np.ndarray:
+    """Depth (H, W) uint16 mm taken at the camera pose `depth_pose` (R_cw, C), moved to where the
+    colour image was taken (`rgb_pose`): every pixel back-projected, carried to the rgb camera and
+    splatted to the 2 x 2 nearest pixels with a z-buffer. TUM's depth and colour frames are up to
+    ~20 ms apart and the fr1 camera turns at a median 26 deg/s: about half a degree of
+    misregistration that the map's 3D points would otherwise carry."""
+    H, W = depth_mm.shape
+    v, u = np.nonzero(depth_mm)
+    z = depth_mm[v, u].astype(np.float64) / 1000.0
+    x_d = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], 1)
+    (R_d, C_d), (R_r, C_r) = depth_pose, rgb_pose
+    x_r = (x_d @ R_d.T + C_d - C_r) @ R_r                    # world, then the rgb camera (R_cw^T (X - C))
+    front = x_r[:, 2] > 0.05
+    x_r = x_r[front]
+    pu = K[0, 0] * x_r[:, 0] / x_r[:, 2] + K[0, 2]
+    pv = K[1, 1] * x_r[:, 1] / x_r[:, 2] + K[1, 2]
+    zmm = np.round(x_r[:, 2] * 1000.0)
+    out = np.full(H * W, np.inf)
+    for du in (0, 1):
+        for dv in (0, 1):
+            iu, iv = np.floor(pu).astype(int) + du, np.floor(pv).astype(int) + dv
+            ok = (iu >= 0) & (iu < W) & (iv >= 0) & (iv < H)
+            np.minimum.at(out, iv[ok] * W + iu[ok], zmm[ok])
+    out = np.where(np.isfinite(out), out, 0).reshape(H, W)
+    return np.clip(out, 0, 65535).astype(np.uint16)
 
 
 _FRAME = re.compile(r"^(frame-(\d+))\.pose\.txt$")
@@ -247,7 +299,7 @@ def undistort_maps(cam: Camera):
 
 
 def _write(frames: list[Frame], splits: list[str], cam: Camera, out: Path, depth_to_mm, source: dict,
-           force: bool, progress: bool) -> dict:
+           force: bool, progress: bool, register_in_time: bool = False) -> dict:
     import cv2
     from tqdm import tqdm
 
@@ -277,6 +329,8 @@ def _write(frames: list[Frame], splits: list[str], cam: Camera, out: Path, depth
         if maps is not None:
             bgr = cv2.remap(bgr, *maps, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
             depth = cv2.remap(depth, *maps, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT)
+        if register_in_time and f.depth_pose is not None:
+            depth = register_depth_in_time(depth, cam.K, f.depth_pose, (f.R_cw, f.C))
         holes.append(float(np.mean(depth == 0)))
         cv2.imwrite(str(out / s / "rgb" / f"{f.name}.png"), bgr)
         cv2.imwrite(str(out / s / "depth" / f"{f.name}.png"), depth)
@@ -296,9 +350,11 @@ def _write(frames: list[Frame], splits: list[str], cam: Camera, out: Path, depth
 
 def convert_tum(src: str | Path, out: str | Path, *, camera: str | list[float] = "fr1", split_every: int | None = None,
                 query_blocks: float | None = None, queries: str | Path | None = None, max_time_diff: float = 0.02,
-                frames: int | None = None, force: bool = False, progress: bool = True) -> dict:
-    """TUM RGB-D folder -> dataset folder (module docstring); `frames`: the first N only. Returns
-    the summary."""
+                frames: int | None = None, register_depth_time: bool = True, force: bool = False,
+                progress: bool = True) -> dict:
+    """TUM RGB-D folder -> dataset folder (module docstring); `frames`: the first N only;
+    `register_depth_time`: move each depth image to its colour frame's time
+    (`register_depth_in_time`, poses interpolated from the ground truth). Returns the summary."""
     src, out = Path(src), Path(out)
     if not src.is_dir():
         raise ConvertError(f"source folder {src} does not exist")
@@ -309,10 +365,11 @@ def convert_tum(src: str | Path, out: str | Path, *, camera: str | list[float] =
     splits = assign_splits(frames, split_every=split_every, query_blocks=query_blocks,
                            queries=Path(queries) if queries else None)
     cam = tum_camera(camera)
-    rule = {"split_every": split_every, "query_blocks_s": query_blocks, "queries": str(queries) if queries else None}
+    rule = {"split_every": split_every, "query_blocks_s": query_blocks, "queries": str(queries) if queries else None,
+            "register_depth_time": register_depth_time}
     return _write(frames, splits, cam, out, lambda raw: np.round(raw.astype(np.float64) * (1000.0 / TUM_DEPTH_FACTOR))
                   .astype(np.uint16), {"format": "tum", "path": str(src.resolve()), "camera": camera, **rule},
-                  force, progress)
+                  force, progress, register_in_time=register_depth_time)
 
 
 def convert_7scenes(src: str | Path, out: str | Path, *, split_every: int | None = None,

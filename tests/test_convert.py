@@ -21,7 +21,9 @@ SEVEN = SHARED / "data" / "sevenscenes_redkitchen_sample"
 @pytest.fixture(scope="module")
 def tum(tmp_path_factory):
     out = tmp_path_factory.mktemp("tum") / "fr1"
-    summary = convert_tum(TUM, out, camera="fr1", split_every=4, frames=12, progress=False)
+    # depth kept at its own time here, so that it can be compared pixel for pixel (re-timing: below)
+    summary = convert_tum(TUM, out, camera="fr1", split_every=4, frames=12, register_depth_time=False,
+                          progress=False)
     return out, summary
 
 
@@ -145,3 +147,23 @@ def test_cli_convert(tmp_path, capsys):
     assert "database" in capsys.readouterr().out
     assert main(["convert", "tum", str(tmp_path / "missing"), "--out", str(tmp_path / "d")]) == 2
     assert "missing" in capsys.readouterr().err
+
+
+def test_depth_moved_to_the_colour_time(seed):
+    """A fronto-parallel plane at 2 m: an unchanged pose leaves the depth as it is; a sideways move of
+    the camera by dx shifts it by fx dx / z pixels, depth unchanged."""
+    from dinloc_jax.convert import register_depth_in_time
+
+    rng = np.random.default_rng(seed)
+    cam = tum_camera("fr3")
+    depth = np.full((cam.height, cam.width), 2000, np.uint16)
+    depth[:, :40] = 0                                          # a hole stays a hole
+    R = np.eye(3)
+    same = register_depth_in_time(depth, cam.K, (R, np.zeros(3)), (R, np.zeros(3)))
+    assert np.array_equal(same[:, 41:], depth[:, 41:]) and (same[:, :40] == 0).all()
+    dx = rng.uniform(0.02, 0.05)
+    moved = register_depth_in_time(depth, cam.K, (R, np.zeros(3)), (R, np.array([dx, 0.0, 0.0])))
+    shift = cam.fx * dx / 2.0                                  # px to the left in the new camera
+    cols = np.nonzero(moved[240] > 0)[0]
+    assert abs(cols.min() - (40 - shift)) <= 1.5, (cols.min(), 40 - shift)
+    assert set(np.unique(moved[moved > 0])) == {2000}
