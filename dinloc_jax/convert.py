@@ -30,6 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
+from dinloc_jax.dataset import Intrinsics
+
 # TUM RGB-D colour cameras: fx, fy, cx, cy and the radial-tangential distortion d0..d4
 # (k1, k2, p1, p2, k3), from the benchmark's documentation.
 TUM_CAMERAS = {
@@ -48,18 +50,10 @@ class ConvertError(ValueError):
 
 
 @dataclass(frozen=True)
-class Camera:
-    width: int
-    height: int
-    fx: float
-    fy: float
-    cx: float
-    cy: float
+class Camera(Intrinsics):
+    """The source camera: the pinhole intrinsics written to `intrinsics.json` and the lens
+    distortion (k1, k2, p1, p2, k3) removed at conversion."""
     distortion: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0)
-
-    @property
-    def K(self) -> np.ndarray:
-        return np.array([[self.fx, 0, self.cx], [0, self.fy, self.cy], [0, 0, 1.0]])
 
 
 def tum_camera(name_or_numbers: str | list[float], width: int = 640, height: int = 480) -> Camera:
