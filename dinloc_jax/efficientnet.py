@@ -101,12 +101,17 @@ def _relu6(x):
     return jnp.clip(x, 0.0, 6.0)
 
 
-def encode(spec: Lite0Spec, params: dict, x: Float[Array, "N H W 3"], upto: int | None = None
-           ) -> Float[Array, "N h w C"]:
+def encode(spec: Lite0Spec, params: dict, x: Float[Array, "N H W 3"], upto: int | None = None,
+           start: int = 0) -> Float[Array, "N h w C"]:
     """Feature map of normalised images x (N, H, W, 3): after the head (1280 channels, 1/32
-    resolution), or after block `upto` (0-based) when given."""
-    x = _relu6(_conv(x, params["stem"], spec.stem.stride, spec.stem.padding))
+    resolution), or after block `upto` (0-based) when given. With `start` = k > 0, x is the
+    output of block k - 1 (the stem is skipped): `encode(.., start=k)` continues
+    `encode(.., upto=k - 1)`, so frozen early blocks can be computed once and cached."""
+    if start == 0:
+        x = _relu6(_conv(x, params["stem"], spec.stem.stride, spec.stem.padding))
     for i, (bs, p) in enumerate(zip(spec.blocks, params["blocks"])):
+        if i < start:
+            continue
         y = _relu6(_conv(x, p["expand"])) if bs.expand else x
         y = _relu6(_conv(y, p["dw"], bs.depthwise.stride, bs.depthwise.padding, bs.depthwise.groups))
         y = _conv(y, p["project"])

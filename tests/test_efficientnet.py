@@ -43,22 +43,27 @@ def test_matches_torch(nets, seed, size):
     assert np.abs(out - ref).max() < 1e-4, np.abs(out - ref).max()
     out5 = np.asarray(encode(spec, params, jnp.asarray(x.transpose(0, 2, 3, 1)), upto=5)).transpose(0, 3, 1, 2)
     assert np.abs(out5 - mid).max() < 1e-4
+    rest = np.asarray(encode(spec, params, jnp.asarray(out5.transpose(0, 2, 3, 1)), start=6)).transpose(0, 3, 1, 2)
+    assert np.abs(rest - ref).max() < 1e-4                     # frozen prefix + trainable suffix = the network
 
 
 def test_gradient_matches_finite_differences(nets, seed):
+    """Checked in float64 (central differences in float32 through ReLU6 are too noisy to judge)."""
     _, (spec, params) = nets
     rng = np.random.default_rng(seed)
-    x = jnp.asarray(rng.uniform(-1, 1, (1, 64, 64, 3)), jnp.float32)
-    direction = jnp.asarray(rng.normal(size=(1, 2, 2, 1280)), jnp.float32)
+    with jax.enable_x64(True):
+        p64 = jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float64), params)
+        x = jnp.asarray(rng.uniform(-1, 1, (1, 32, 32, 3)), jnp.float64)
+        direction = jnp.asarray(rng.normal(size=(1, 1, 1, 1280)), jnp.float64)
 
-    def loss(v):
-        return jnp.sum(encode(spec, params, v) * direction)
+        def loss(v):
+            return jnp.sum(encode(spec, p64, v) * direction)
 
-    g = jax.grad(loss)(x)
-    assert np.isfinite(np.asarray(g)).all()
-    for _ in range(3):
-        i = tuple(int(rng.integers(s)) for s in x.shape)
-        h = 1e-2
-        e = jnp.zeros_like(x).at[i].set(h)
-        fd = (loss(x + e) - loss(x - e)) / (2 * h)
-        assert abs(float(fd) - float(g[i])) <= 0.05 * abs(float(fd)) + 0.02, (fd, g[i])
+        g = jax.grad(loss)(x)
+        assert np.isfinite(np.asarray(g)).all()
+        for _ in range(4):
+            i = tuple(int(rng.integers(s)) for s in x.shape)
+            h = 1e-5
+            e = jnp.zeros_like(x).at[i].set(h)
+            fd = (loss(x + e) - loss(x - e)) / (2 * h)
+            assert abs(float(fd) - float(g[i])) <= 1e-4 * abs(float(fd)) + 1e-6, (fd, g[i])
