@@ -1,0 +1,113 @@
+"""The learned scorer: batched over candidates, differentiable, dynamic pixels ignored, checkpoints."""
+
+from __future__ import annotations
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dinloc_jax.learned import (
+    CheckpointError,
+    ScorerConfig,
+    init_params,
+    load_checkpoint,
+    save_checkpoint,
+    score,
+    target_error,
+)
+
+jax.config.update("jax_default_matmul_precision", "highest")
+SMALL = dict(width=96, height=64)          # a small input keeps the tests fast
+
+
+@pytest.fixture(scope="module", params=["global", "spatial"])
+def scorer(request):
+    cfg = ScorerConfig(head=request.param, **SMALL)
+    return cfg, init_params(jax.random.PRNGKey(1), cfg)
+
+
+def _images(rng, c=3):
+    q = rng.uniform(0, 255, (60, 90, 3)).astype(np.float32)
+    s = np.clip(q[None] + rng.normal(0, 30, (c, 60, 90, 3)), 0, 255).astype(np.float32)
+    return jnp.asarray(q), jnp.asarray(s)
+
+
+def test_vmap_over_candidates_equals_one_by_one(scorer, seed):
+    cfg, params = scorer
+    q, s = _images(np.random.default_rng(seed))
+    batched = jax.jit(jax.vmap(lambda syn: score(cfg, params, q, syn)))(s)
+    assert batched.shape == (3,) and np.all(np.isfinite(batched)) and np.all(np.asarray(batched) >= 0)
+    single = [float(score(cfg, params, q, s[i])) for i in range(3)]
+    assert np.allclose(np.asarray(batched), single, rtol=1e-4, atol=1e-6)
+
+
+def test_dynamic_pixels_are_ignored(scorer, seed):
+    cfg, params = scorer
+    rng = np.random.default_rng(seed)
+    q, s = _images(rng, 1)
+    keep = np.ones((60, 90), bool)
+    keep[10:40, 20:60] = False
+    q2 = np.asarray(q).copy()
+    q2[~keep] = rng.uniform(0, 255, (int((~keep).sum()), 3))     # what a person would change
+    a = score(cfg, params, q, s[0], jnp.asarray(keep))
+    b = score(cfg, params, jnp.asarray(q2), s[0], jnp.asarray(keep))
+    assert float(a) == pytest.approx(float(b), rel=1e-6)
+    assert float(score(cfg, params, jnp.asarray(q2), s[0])) != pytest.approx(float(a), rel=1e-6)
+
+
+def test_gradients_finite_and_match_finite_differences(scorer, seed):
+    """d score / d render and d score / d head bias against central differences (float64), and
+    a finite gradient for every encoder weight (float32)."""
+    cfg, params = scorer
+    rng = np.random.default_rng(seed)
+    with jax.enable_x64(True):
+        p64 = jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float64), params)
+        q, s = (jnp.asarray(a, jnp.float64) for a in _images(rng, 1))
+
+        def f(syn, b):
+            return score(cfg, {**p64, "head": {**p64["head"], "b": b}}, q, syn)
+
+        f_jit = jax.jit(f)
+        g_img, g_b = jax.jit(jax.grad(f, argnums=(0, 1)))(s[0], p64["head"]["b"])
+        assert np.isfinite(np.asarray(g_img)).all() and np.abs(np.asarray(g_img)).max() > 0
+        b0 = p64["head"]["b"]
+        for _ in range(2):
+            i = tuple(int(rng.integers(n)) for n in s[0].shape)
+            e = jnp.zeros_like(s[0]).at[i].set(1e-3)
+            fd = (f_jit(s[0] + e, b0) - f_jit(s[0] - e, b0)) / 2e-3
+            assert abs(float(fd) - float(g_img[i])) <= 1e-3 * abs(float(fd)) + 1e-8, (fd, g_img[i])
+        fd_b = (f_jit(s[0], b0 + 1e-5) - f_jit(s[0], b0 - 1e-5)) / 2e-5
+        assert float(g_b) == pytest.approx(float(fd_b), rel=1e-4, abs=1e-8)
+    q, s = _images(rng, 1)
+    genc = jax.jit(jax.grad(lambda enc: score(cfg, {**params, "encoder": enc}, q, s[0])))(params["encoder"])
+    assert all(np.isfinite(np.asarray(v)).all() for v in jax.tree_util.tree_leaves(genc))
+
+
+def test_target():
+    assert float(target_error(10.0, 1.0)) == pytest.approx(0.4)
+    assert float(target_error(90.0, 3.0)) == 1.0
+
+
+def test_checkpoint_roundtrip_and_refusals(scorer, tmp_path, seed):
+    cfg, params = scorer
+    q, s = _images(np.random.default_rng(seed), 1)
+    params = {**params, "head": jax.tree_util.tree_map(lambda a: a + 0.5, params["head"])}   # "trained"
+    path = save_checkpoint(tmp_path / "scorer", cfg, params, {"seeds": [100, 101]})
+    cfg2, params2, prov = load_checkpoint(path, cfg)
+    assert cfg2 == cfg and prov == {"seeds": [100, 101]}
+    assert float(score(cfg, params, q, s[0])) == float(score(cfg2, params2, q, s[0]))
+    other = ScorerConfig(head="global" if cfg.head == "spatial" else "spatial", **SMALL)
+    with pytest.raises(CheckpointError, match="scorer.json: made for"):
+        load_checkpoint(path, other)
+    meta = json.loads((tmp_path / "scorer.json").read_text())
+    meta["config"]["spatial_channels"] = 8                          # shapes no longer fit
+    (tmp_path / "bad.json").write_text(json.dumps(meta))
+    (tmp_path / "bad.npz").write_bytes((tmp_path / "scorer.npz").read_bytes())
+    if cfg.head == "spatial":
+        with pytest.raises(CheckpointError, match="bad.npz: .* has shape"):
+            load_checkpoint(tmp_path / "bad.npz")
+    with pytest.raises(CheckpointError, match="does not exist"):
+        load_checkpoint(tmp_path / "nothing.npz")
