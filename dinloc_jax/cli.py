@@ -88,6 +88,22 @@ def _cmd_convert(args) -> int:
     return 0
 
 
+def _cmd_train_scorer(args) -> int:
+    from dinloc_jax.jax_setup import enable_compilation_cache
+    from dinloc_jax.learned import ScorerConfig
+    from dinloc_jax.train_scorer import train_scorer
+
+    enable_compilation_cache()
+    cfg = ScorerConfig(head=args.head, width=args.width, height=args.height)
+    r = train_scorer(args.dataset, args.map, args.out, cfg, split=args.split, limit=args.limit, epochs=args.epochs,
+                     lr=args.lr, batch=args.batch, seed=args.seed)
+    print(f"held out ({r['test_pairs']} pairs, places {', '.join(r['test_places'])}): MSE {r['mse']:.4f}, "
+          f"MAE {r['mae']:.4f}, Spearman {r['spearman']:.3f}")
+    print("time " + ", ".join(f"{k} {v:.1f} s" for k, v in r["seconds"].items()))
+    print(f"wrote {args.out} (.npz + .json)")
+    return 0
+
+
 def _cmd_demo(args) -> int:
     from dinloc_jax.demo import run_demo
 
@@ -166,6 +182,21 @@ def build_parser() -> argparse.ArgumentParser:
     cv.add_argument("--force", action="store_true", help="replace a non-empty --out")
     cv.set_defaults(func=_cmd_convert)
 
+    ts = sub.add_parser("train-scorer", help="train the learned pose scorer on pairs rendered from a map")
+    ts.add_argument("dataset", help="a training-seed dataset (never one you evaluate on)")
+    ts.add_argument("--map", required=True, help="its map (the renders come from its mesh)")
+    ts.add_argument("--out", required=True, help="checkpoint path (writes .npz + .json)")
+    ts.add_argument("--split", default="db", help="images used as training queries")
+    ts.add_argument("--head", default="spatial", help="spatial | global")
+    ts.add_argument("--width", type=int, default=448)
+    ts.add_argument("--height", type=int, default=252)
+    ts.add_argument("--epochs", type=int, default=10)
+    ts.add_argument("--lr", type=float, default=1e-4)
+    ts.add_argument("--batch", type=int, default=16)
+    ts.add_argument("--limit", type=int, default=None, help="first N images only")
+    ts.add_argument("--seed", type=int, default=0)
+    ts.set_defaults(func=_cmd_train_scorer)
+
     r = sub.add_parser("report", help="static HTML page of a results file: tables, curves, per-query images, 3D view")
     r.add_argument("results")
     r.add_argument("--map", required=True)
@@ -191,14 +222,15 @@ def main(argv: list[str] | None = None) -> int:
     from dinloc_jax.dataset import DatasetError
     from dinloc_jax.evaluate import EvaluateError
     from dinloc_jax.features import FeatureError
+    from dinloc_jax.learned import CheckpointError
     from dinloc_jax.mapping import MapError
     from dinloc_jax.pipeline import LocalizeError
     from render.generate import GenerateError
 
     try:
         return args.func(args)
-    except (GenerateError, ConvertError, DatasetError, MapError, LocalizeError, EvaluateError, FeatureError,
-            ValueError) as e:
+    except (GenerateError, ConvertError, CheckpointError, DatasetError, MapError, LocalizeError, EvaluateError,
+            FeatureError, ValueError) as e:
         print(f"dinloc {args.command}: error: {e}", file=sys.stderr)
         return 2
 

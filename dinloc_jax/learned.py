@@ -100,7 +100,11 @@ def score(cfg: ScorerConfig, params: dict, query: Float[Array, "H W 3"], synth: 
     spec = encoder_spec()
     x = jnp.stack([prepare(query, query_keep, cfg), prepare(synth, None, cfg)])
     f = encode(spec, params["encoder"], x)                                 # (2, h, w, 1280)
-    h = params["head"]
+    return apply_head(cfg, params["head"], f)
+
+
+def apply_head(cfg: ScorerConfig, h: dict, f: Float[Array, "2 h w C"]) -> Float[Array, ""]:
+    """The head on the encoded query and render f (2, h, w, 1280)."""
     if cfg.head == "global":
         v = jnp.concatenate([f[0].mean((0, 1)), f[1].mean((0, 1))])
         return jnp.abs(v @ h["w"] + h["b"])

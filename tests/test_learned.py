@@ -111,3 +111,30 @@ def test_checkpoint_roundtrip_and_refusals(scorer, tmp_path, seed):
             load_checkpoint(tmp_path / "bad.npz")
     with pytest.raises(CheckpointError, match="does not exist"):
         load_checkpoint(tmp_path / "nothing.npz")
+
+
+def test_train_scorer_end_to_end(tiny_dataset, tiny_map, tmp_path, capsys):
+    """Pairs from tiny's map, one short epoch at a small size, held-out metrics by place, a
+    checkpoint that reloads to the same predictions."""
+    from dinloc_jax.cli import main
+    from dinloc_jax.dataset import load
+    from dinloc_jax.train_scorer import perturbations, split_by_place
+
+    rng = np.random.default_rng(0)
+    p = perturbations(rng)
+    assert len(p) == 15 and np.allclose(p[0][0], 0) and np.allclose(p[0][1], 0)
+    axes = np.array([r / np.linalg.norm(r) for r, _ in p[1:]])
+    assert (axes < 0).any()                                       # not only the positive octant
+    names = load(tiny_dataset, splits=("db",), check_files=False)["db"].names
+    limit = next(i for i, n in enumerate(names) if not n.startswith(names[0].split("_")[0])) + 4   # two places
+    out = tmp_path / "scorer"
+    assert main(["train-scorer", str(tiny_dataset), "--map", str(tiny_map), "--out", str(out), "--width", "96",
+                 "--height", "64", "--epochs", "1", "--limit", str(limit)]) == 0
+    printed = capsys.readouterr().out
+    assert "Spearman" in printed and "frozen_features" in printed
+    cfg, params, prov = load_checkpoint(out.with_suffix(".npz"), ScorerConfig(width=96, height=64))
+    assert prov["test_pairs"] > 0 and prov["train_pairs"] > 0 and len(prov["pairs_sha1"]) == 40
+    places = np.array([n.split("_")[0] for n in names[:limit]])
+    train, test = split_by_place(places)
+    assert train.any() and test.any()
+    assert not set(places[train]) & set(places[test])               # split by place, never by pair
