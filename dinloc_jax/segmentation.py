@@ -51,8 +51,9 @@ class NoSegmenter:
 
 # Segmenters by name (`LocalizeConfig.segmenter`); a real segmenter registers a factory here.
 def _yolo():
-    from dinloc_jax.yolo import YoloSegmenter
+    from dinloc_jax.yolo import YoloSegmenter, checkpoint_path
 
+    checkpoint_path()          # fails now, with how to install the extra, rather than at the first image
     return YoloSegmenter()
 
 

@@ -41,7 +41,7 @@ COCO_NAMES = (
     "hair drier", "toothbrush")   # the 80 COCO classes in the order of the checkpoint's outputs
 
 
-class YoloUnavailable(RuntimeError):
+class YoloUnavailable(ValueError):
     """The optional extra is not installed (the message says how to install it)."""
 
 
