@@ -206,8 +206,12 @@ def run_query_grid(loc, q: QueryInputs, rgb: np.ndarray, index: int, settings: l
     raw = q.raw
     k = raw.uv.shape[0]
     n_pad = stages.correspondence_padding(raw, settings[0].max_correspondences)
-    # 1. filter settings, one vmap
-    fkeys = list(dict.fromkeys((s.gamma, s.delta, s.min_track_length) if use_masks else (0, 0.0, 0) for s in settings))
+    # 1. filter settings, one vmap (without masks in matching they all filter alike)
+    def filter_key(s):
+        return (s.gamma, s.delta, s.min_track_length) if use_masks else (0, 0.0, 0)
+
+    fkeys = list(dict.fromkeys(filter_key(s) for s in settings))
+    fidx = {f: i for i, f in enumerate(fkeys)}
     if use_masks:
         q_inst, q_cat = jnp.asarray(q.instances, jnp.int32), jnp.asarray(q.category, jnp.int32)
         q_sizes = masks.mask_sizes(q_inst, q_cat.shape[0])
@@ -235,38 +239,32 @@ def run_query_grid(loc, q: QueryInputs, rgb: np.ndarray, index: int, settings: l
     #    problems (the pipeline's batch shape, so the compiled kernels are the pipeline's).
     base_key = jax.random.fold_in(jax.random.PRNGKey(settings[0].seed), index)
     image_keys = np.asarray(jax.random.split(base_key, k))
-    results: dict[tuple[int, float], tuple[np.ndarray, ...]] = {}
+    thresholds = list(dict.fromkeys(s.pnp_threshold_px for s in settings))
+    results: dict[tuple[int, float], stages.PoseCandidates] = {}
     for hyps in dict.fromkeys(s.pnp_hypotheses for s in settings):
-        R_all = {thr: np.zeros((P, 3, 3)) for thr in dict.fromkeys(s.pnp_threshold_px for s in settings)}
-        t_all = {thr: np.zeros((P, 3)) for thr in R_all}
-        inl_all = {thr: np.zeros(P, np.int64) for thr in R_all}
-        ok_all = {thr: np.zeros(P, bool) for thr in R_all}
+        parts: dict[float, list] = {thr: [] for thr in thresholds}
         for c0 in range(0, P, k):
-            chunk = list(range(c0, min(P, c0 + k)))
-            idx = chunk + [chunk[-1]] * (k - len(chunk))
-            fs, rs = zip(*(first[p] for p in idx))
-            fs, rs = np.array(fs), np.array(rs)
+            n = min(P, c0 + k) - c0
+            idx = list(range(c0, c0 + n)) + [c0 + n - 1] * (k - n)      # padded to the pipeline's k
+            fs, rs = (np.array(v) for v in zip(*(first[p] for p in idx)))
             cuv, cX, cv = jnp.asarray(uv[fs, rs]), jnp.asarray(X[fs, rs]), jnp.asarray(valid[fs, rs])
             hyp = stages.pnp_hypotheses_kernel(jnp.asarray(image_keys[rs]), cuv, cX, cv, Kj, num_hypotheses=int(hyps))
-            for thr in R_all:
+            for thr in thresholds:
                 res = stages.pnp_finish_kernel(hyp, cuv, cX, cv, Kj, jnp.float32(thr))
-                n = len(chunk)
-                succ = np.asarray(res.success)[:n]
-                R_all[thr][c0:c0 + n] = np.asarray(res.R, np.float64)[:n]
-                t_all[thr][c0:c0 + n] = np.asarray(res.t, np.float64)[:n]
-                inl_all[thr][c0:c0 + n] = np.where(succ, np.asarray(res.num_inliers)[:n], 0)
-                ok_all[thr][c0:c0 + n] = succ
-        for thr in R_all:
-            results[(hyps, thr)] = (R_all[thr], t_all[thr], inl_all[thr], ok_all[thr])
+                parts[thr].append(jax.tree_util.tree_map(lambda v: np.asarray(v)[:n], res))
+        for thr, chunks in parts.items():
+            succ = np.concatenate([c.success for c in chunks])
+            results[(hyps, thr)] = stages.PoseCandidates(
+                np.concatenate([c.R for c in chunks]).astype(np.float64),
+                np.concatenate([c.t for c in chunks]).astype(np.float64),
+                np.where(succ, np.concatenate([c.num_inliers for c in chunks]), 0).astype(np.int64), succ)
     # 4. shortlist per setting; render and score the distinct candidate poses
     per_setting = []
     wanted: dict[bytes, int] = {}
     wanted_poses: list[tuple[np.ndarray, np.ndarray]] = []
     for s in settings:
-        f = fkeys.index((s.gamma, s.delta, s.min_track_length) if use_masks else (0, 0.0, 0))
-        R_p, t_p, inl_p, ok_p = results[(s.pnp_hypotheses, s.pnp_threshold_px)]
-        prob = problem_of[f]
-        poses = stages.PoseCandidates(R_p[prob], t_p[prob], inl_p[prob], ok_p[prob])
+        prob = problem_of[fidx[filter_key(s)]]
+        poses = stages.PoseCandidates(*(v[prob] for v in results[(s.pnp_hypotheses, s.pnp_threshold_px)]))
         if not poses.success.any():
             per_setting.append(None)
             continue

@@ -266,7 +266,7 @@ def match_2d3d(extractor, query: Features, retrieved: Retrieved, db_features: li
     k = len(retrieved.indices)
     all_matches = match_many(extractor, query, db_features, image_size)
     count = np.array([min(len(m), N) for m in all_matches], np.int64)
-    m_pad = min(N, max(256, 1 << (max(int(count.max(initial=1)), 1) - 1).bit_length()))   # few shapes to compile
+    m_pad = _bucket(int(count.max(initial=1)), N)                    # few shapes to compile
     uv = np.zeros((k, m_pad, 2), np.float32)
     X = np.zeros((k, m_pad, 3), np.float32)
     has_point = np.zeros((k, m_pad), bool)
@@ -295,8 +295,12 @@ def correspondence_padding(raw: RawMatches, max_correspondences: int) -> int:
     """The padded size of each PnP problem: the power-of-two bucket (>= 256, <= max) of the most
     matches with a 3D point in one image, before the mask filter (so every setting of the
     filter gives problems of the same shape)."""
-    most = int(raw.has_point.sum(1).max(initial=1))
-    return min(max_correspondences, max(256, 1 << (max(most, 1) - 1).bit_length()))
+    return _bucket(int(raw.has_point.sum(1).max(initial=1)), max_correspondences)
+
+
+def _bucket(n: int, cap: int) -> int:
+    """The power of two >= n, at least 256 and at most `cap` (padded sizes: few compilations)."""
+    return min(cap, max(256, 1 << (max(n, 1) - 1).bit_length()))
 
 
 def correspondences_from_matches(raw: RawMatches, query_masks: QueryMasks | None, *, max_correspondences: int,
