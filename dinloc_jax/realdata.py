@@ -116,7 +116,7 @@ def run_real(map_root: Path, data: Path, out: Path, variants: list[str], *, segm
                 stage[s] = stage.get(s, 0.0) + v / len(recs)
         rows[label]["seconds_per_query"] = timings[variant]
         rows[label]["stage_seconds_per_query"] = stage
-        _failure_pictures(loc, ds, split, sp, pos, rot, out / "failures" / variant)
+        _failure_pictures(loc, ds, split, sp, found, pos, rot, out / "failures" / variant)
     text = format_real(rows)
     diff = split_difficulty(ds, split)
     text += (f"\n\nNearest map camera to a query: median {diff['median_m']:.3f} m / {diff['median_deg']:.1f} deg "
@@ -131,18 +131,15 @@ def run_real(map_root: Path, data: Path, out: Path, variants: list[str], *, segm
     return {"rows": rows, "split": diff, "text": text}
 
 
-def _failure_pictures(loc, ds, split, sp, pos, rot, folder: Path, worst: int = 4) -> None:
-    """The query and the render at its estimated pose, side by side, for the `worst` queries
-    outside (5 cm, 2 deg)."""
+def _failure_pictures(loc, ds, split, sp, poses: dict, pos, rot, folder: Path, worst: int = 4) -> None:
+    """The query and the render at its estimated pose (`poses`: {name: (R, t)}), side by side, for
+    the `worst` queries outside (5 cm, 2 deg)."""
     import cv2
 
     bad = [i for i in np.argsort(-np.nan_to_num(pos, posinf=1e9)) if not (pos[i] <= 0.05 and rot[i] <= 2.0)][:worst]
     if not bad:
         return
     folder.mkdir(parents=True, exist_ok=True)
-    from dinloc_jax.evaluate import read_results
-
-    poses = read_results(folder.parent.parent / f"{folder.name}.txt")
     for i in bad:
         name = sp.names[i]
         photo = ds.read_rgb(split, name)
@@ -154,3 +151,36 @@ def _failure_pictures(loc, ds, split, sp, pos, rot, folder: Path, worst: int = 4
         label = f"{name}: {pos[i]:.3f} m, {rot[i]:.2f} deg" if np.isfinite(pos[i]) else f"{name}: not localized"
         cv2.putText(img, label, (8, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.7, (255, 255, 0), 2)
         cv2.imwrite(str(folder / f"{name}.jpg"), img[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, 85])
+
+
+def add_experiment_arguments(ap, default_out: str, block_help: str) -> None:
+    """The command-line options the real-data experiment scripts share."""
+    ap.add_argument("--out", type=Path, default=Path(default_out))
+    rule = ap.add_mutually_exclusive_group()
+    rule.add_argument("--query-blocks", type=float, default=None, help=block_help)
+    rule.add_argument("--split-every", type=int, default=None, help="every N-th frame is a query")
+    ap.add_argument("--frames", type=int, default=None, help="the first N frames only")
+    ap.add_argument("--variants", nargs="+", default=["inloc"],
+                    help="variants with masks need a real segmenter (--segmenter yolo)")
+    ap.add_argument("--segmenter", default="none", help="none | yolo (the optional extra)")
+    ap.add_argument("--refine", action="store_true")
+
+
+def run_experiment(args, convert) -> int:
+    """convert(data folder, split rule) if needed, build (or reuse) the map, `run_real`, print."""
+    from dinloc_jax.jax_setup import enable_compilation_cache
+    from dinloc_jax.mapping import MapConfig, MapError, build_map, load_map
+
+    enable_compilation_cache()
+    data, map_dir = args.out / "data", args.out / "map"
+    convert(data, {"split_every": args.split_every, "query_blocks": args.query_blocks})
+    config = MapConfig(segmenter=args.segmenter)
+    try:
+        m = load_map(map_dir)
+        if m.config != config or Path(m.info["dataset"]).resolve() != data.resolve():
+            raise MapError("settings changed")
+    except MapError:
+        build_map(data, map_dir, config, force=True)
+    res = run_real(map_dir, data, args.out / "results", args.variants, segmenter=args.segmenter, refine=args.refine)
+    print(res["text"])
+    return 0

@@ -36,6 +36,7 @@ def build_report(results: str | Path, map_root: str | Path, dataset_root: str | 
 
     from dinloc_jax.dataset import load
     from dinloc_jax.evaluate import EvaluateError, evaluate, pose_errors, read_results
+    from dinloc_jax.geometry import scale_intrinsics
     from dinloc_jax.mapping import load_map
     from dinloc_jax.records import read_records
     from dinloc_jax.rendering import ColoredMeshRenderer
@@ -59,16 +60,15 @@ def build_report(results: str | Path, map_root: str | Path, dataset_root: str | 
     W, H = ds.intrinsics.width, ds.intrinsics.height
     w = min(REPORT_WIDTH, W // 2)
     h = int(round(H * w / W))
-    from dinloc_jax.geometry import scale_intrinsics
-
     K_s = scale_intrinsics(ds.intrinsics.K, (W, H), (w, h))
     seg = OracleSegmenter()
     queries = []
     for i, name in enumerate(tqdm(sp.names, desc="report", unit="query", disable=not progress)):
         rec = records.get(name)
-        photo = cv2.resize(ds.read_rgb(split, name), (w, h), interpolation=cv2.INTER_AREA)
+        full = ds.read_rgb(split, name)
+        photo = cv2.resize(full, (w, h), interpolation=cv2.INTER_AREA)
         try:
-            inst, cat = segment_compact(seg, ds, split, name, ds.read_rgb(split, name), masks.NUM_INSTANCES)
+            inst, cat = segment_compact(seg, ds, split, name, full, masks.NUM_INSTANCES)
             overlay = _mask_overlay(photo, cv2.resize(inst, (w, h), interpolation=cv2.INTER_NEAREST), cat)
         except SegmentationError:
             overlay = photo

@@ -133,33 +133,31 @@ class _RestrictedUnpickler(pickle.Unpickler):
     """Resolves only an allow-list of globals (module docstring)."""
 
     def __init__(self, file, layers, storages):
-        super().__init__(file)
-        self.layers, self.storages = layers, storages
-
-    def find_class(self, module, name):
         import collections
 
         import torch
         from torch import _utils, nn
 
-        allowed = {("collections", "OrderedDict"): collections.OrderedDict, ("__builtin__", "set"): set,
-                   ("builtins", "set"): set,
-                   ("torch._utils", "_rebuild_tensor_v2"): _utils._rebuild_tensor_v2,
-                   ("torch._utils", "_rebuild_parameter"): _utils._rebuild_parameter,
-                   ("torch.nn.modules.activation", "SiLU"): nn.SiLU,
-                   ("torch.nn.modules.batchnorm", "BatchNorm2d"): nn.BatchNorm2d,
-                   ("torch.nn.modules.container", "ModuleList"): nn.ModuleList,
-                   ("torch.nn.modules.container", "Sequential"): nn.Sequential,
-                   ("torch.nn.modules.conv", "Conv2d"): nn.Conv2d,
-                   ("torch.nn.modules.pooling", "MaxPool2d"): nn.MaxPool2d,
-                   ("torch.nn.modules.upsampling", "Upsample"): nn.Upsample}
-        allowed.update({("torch", n): getattr(torch, n) for n in ("FloatStorage", "HalfStorage", "LongStorage")})
-        if (module, name) in self.layers:
-            return self.layers[(module, name)]
-        if (module, name) in (("__builtin__", "getattr"), ("builtins", "getattr")):
-            return self._getattr
-        if (module, name) in allowed:
-            return allowed[(module, name)]
+        super().__init__(file)
+        self.layers, self.storages = layers, storages
+        self.allowed = {("collections", "OrderedDict"): collections.OrderedDict, ("__builtin__", "set"): set,
+                        ("builtins", "set"): set, ("__builtin__", "getattr"): self._getattr,
+                        ("builtins", "getattr"): self._getattr,
+                        ("torch._utils", "_rebuild_tensor_v2"): _utils._rebuild_tensor_v2,
+                        ("torch._utils", "_rebuild_parameter"): _utils._rebuild_parameter,
+                        ("torch.nn.modules.activation", "SiLU"): nn.SiLU,
+                        ("torch.nn.modules.batchnorm", "BatchNorm2d"): nn.BatchNorm2d,
+                        ("torch.nn.modules.container", "ModuleList"): nn.ModuleList,
+                        ("torch.nn.modules.container", "Sequential"): nn.Sequential,
+                        ("torch.nn.modules.conv", "Conv2d"): nn.Conv2d,
+                        ("torch.nn.modules.pooling", "MaxPool2d"): nn.MaxPool2d,
+                        ("torch.nn.modules.upsampling", "Upsample"): nn.Upsample,
+                        **{("torch", n): getattr(torch, n) for n in ("FloatStorage", "HalfStorage", "LongStorage")},
+                        **layers}
+
+    def find_class(self, module, name):
+        if (module, name) in self.allowed:
+            return self.allowed[(module, name)]
         raise pickle.UnpicklingError(f"{module}.{name} is not allowed in the YOLO checkpoint")
 
     def _getattr(self, obj, attr):

@@ -10,22 +10,19 @@ variant and print the same table as `tum_fr1_desk.py` (rates at (5 cm, 2 deg), (
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import sys
 from pathlib import Path
 
 from dinloc_jax.convert import convert_7scenes
+from dinloc_jax.realdata import add_experiment_arguments, run_experiment
 
 HERE = Path(__file__).resolve().parent
-_spec = importlib.util.spec_from_file_location("tum_fr1_desk", HERE / "tum_fr1_desk.py")
-_tum = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(_tum)
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--src", type=Path, default=HERE.parents[1] / "shared" / "data" / "sevenscenes_redkitchen_sample")
-    _tum.add_common(ap, "out/sevenscenes", "alternate blocks of N frames between map and queries (default 10)")
+    add_experiment_arguments(ap, "out/sevenscenes", "alternate blocks of N frames between map and queries (default 10)")
     args = ap.parse_args(argv)
     if args.split_every is None and args.query_blocks is None:
         args.query_blocks = 10
@@ -36,7 +33,7 @@ def main(argv: list[str] | None = None) -> int:
         if not (data / "summary.json").exists():
             print(convert_7scenes(args.src, data, frames=args.frames, force=True, **rule))
 
-    return _tum.run(args, convert)
+    return run_experiment(args, convert)
 
 
 if __name__ == "__main__":
