@@ -37,7 +37,7 @@ def _cmd_localize(args) -> int:
 
     enable_compilation_cache()
     cfg = LocalizeConfig(variant=args.variant, retrieval_k=args.k, candidates=args.candidates, seed=args.seed,
-                         segmenter=args.segmenter, refine=args.refine)
+                         segmenter=args.segmenter, refine=args.refine, scorer_checkpoint=args.scorer_checkpoint)
     summary = localize(args.map, args.dataset, args.split, args.out, cfg, limit=args.limit)
     print(f"{args.out}: {summary['localized']} of {summary['queries']} queries localized")
     for name, reason in list(summary["failed"].items())[:10]:
@@ -91,16 +91,21 @@ def _cmd_convert(args) -> int:
 def _cmd_train_scorer(args) -> int:
     from dinloc_jax.jax_setup import enable_compilation_cache
     from dinloc_jax.learned import ScorerConfig
-    from dinloc_jax.train_scorer import train_scorer
+    from dinloc_jax.train_scorer import sources_from_arguments, train_scorer
 
     enable_compilation_cache()
-    cfg = ScorerConfig(head=args.head, width=args.width, height=args.height)
-    r = train_scorer(args.dataset, args.map, args.out, cfg, split=args.split, limit=args.limit, epochs=args.epochs,
-                     lr=args.lr, batch=args.batch, seed=args.seed)
-    print(f"held out ({r['test_pairs']} pairs, places {', '.join(r['test_places'])}): MSE {r['mse']:.4f}, "
-          f"MAE {r['mae']:.4f}, Spearman {r['spearman']:.3f}")
+    cfg = ScorerConfig(head=args.head, width=args.width, height=args.height, frozen_blocks=args.frozen_blocks)
+    sources = sources_from_arguments(args.dataset, args.map, args.splits, args.hard_negatives or [])
+    r = train_scorer(sources, args.out, cfg, limit=args.limit, epochs=args.epochs, lr=args.lr, batch=args.batch,
+                     seed=args.seed)
+    print(f"pairs: {r['pairs']['images']} images, {r['pairs']['pairs']} pairs ({r['pairs']['hard']} hard negatives)")
+    print(f"held out ({r['test_pairs']} pairs, {len(r['test_places'])} places): MSE {r['mse']:.4f}, "
+          f"MAE {r['mae']:.4f}, Spearman {r['spearman']:.3f}; gate threshold {r['gate_threshold']:.3f}")
+    if r.get("hard_negatives"):
+        h = r["hard_negatives"]
+        print(f"held-out hard negatives: MSE {h['mse']:.4f}, MAE {h['mae']:.4f}, Spearman {h['spearman']:.3f}")
     print("time " + ", ".join(f"{k} {v:.1f} s" for k, v in r["seconds"].items()))
-    print(f"wrote {args.out} (.npz + .json)")
+    print(f"wrote {Path(args.out).with_suffix('.npz')} (+ .json)")
     return 0
 
 
@@ -151,6 +156,9 @@ def build_parser() -> argparse.ArgumentParser:
     lo.add_argument("--refine", action="store_true",
                     help="refine the best candidates featuremetrically against renders of the map (dinloc_jax.refine)")
     lo.add_argument("--limit", type=int, default=None, help="only the first N queries")
+    lo.add_argument("--scorer-checkpoint", default=None,
+                    help="learned scorer (.npz of `dinloc train-scorer`) for inloc++ / d-inloc++ "
+                         "(default: the shipped one)")
     lo.set_defaults(func=_cmd_localize)
 
     e = sub.add_parser("evaluate", help="accuracy table and curves of result files")
@@ -182,18 +190,24 @@ def build_parser() -> argparse.ArgumentParser:
     cv.add_argument("--force", action="store_true", help="replace a non-empty --out")
     cv.set_defaults(func=_cmd_convert)
 
-    ts = sub.add_parser("train-scorer", help="train the learned pose scorer on pairs rendered from a map")
-    ts.add_argument("dataset", help="a training-seed dataset (never one you evaluate on)")
-    ts.add_argument("--map", required=True, help="its map (the renders come from its mesh)")
-    ts.add_argument("--out", required=True, help="checkpoint path (writes .npz + .json)")
-    ts.add_argument("--split", default="db", help="images used as training queries")
+    ts = sub.add_parser("train-scorer", help="train the learned pose scorer on pairs rendered from maps")
+    ts.add_argument("dataset", nargs="+", help="training-seed datasets (never ones you evaluate on)")
+    ts.add_argument("--map", nargs="+", required=True,
+                    help="their maps, in the same order (renders come from the mesh)")
+    ts.add_argument("--out", required=True,
+                    help="checkpoint path (writes .npz + .json; pairs cached in OUT's folder, scorer_pairs/)")
+    ts.add_argument("--splits", nargs="+", default=["db"], help="splits whose images are training queries")
+    ts.add_argument("--hard-negatives", nargs="*", default=None,
+                    help="`dinloc localize` results files of training-seed query splits: their verified "
+                         "candidates become hard negatives (matched to dataset and split by their config)")
     ts.add_argument("--head", default="spatial", help="spatial | global")
     ts.add_argument("--width", type=int, default=448)
     ts.add_argument("--height", type=int, default=252)
+    ts.add_argument("--frozen-blocks", type=int, default=16, help="encoder blocks kept at their ImageNet weights")
     ts.add_argument("--epochs", type=int, default=10)
     ts.add_argument("--lr", type=float, default=1e-4)
     ts.add_argument("--batch", type=int, default=16)
-    ts.add_argument("--limit", type=int, default=None, help="first N images only")
+    ts.add_argument("--limit", type=int, default=None, help="first N images of each split only")
     ts.add_argument("--seed", type=int, default=0)
     ts.set_defaults(func=_cmd_train_scorer)
 

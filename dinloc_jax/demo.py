@@ -8,7 +8,7 @@ import json
 import time
 from pathlib import Path
 
-DEMO_VARIANTS = ("inloc", "d-inloc-alg1", "d-inloc")
+DEMO_VARIANTS = ("inloc", "d-inloc-alg1", "d-inloc", "inloc++", "d-inloc++")
 DEMO_SPLITS = ("query_static", "query_dynamic")
 
 
@@ -56,7 +56,8 @@ def run_demo(out: Path, seed: int = 0, preset: str = "small", progress: bool = T
             files.append(path)
             results[f"{variant} {split}"] = {"localized": summary["localized"], "queries": summary["queries"]}
         ev = evaluate(files, data, split, out / "eval" / split, labels=list(DEMO_VARIANTS), seed=seed,
-                      comparisons=[("inloc", "d-inloc"), ("inloc", "d-inloc-alg1")])
+                      comparisons=[("inloc", "d-inloc"), ("inloc", "d-inloc-alg1"), ("inloc", "inloc++"),
+                                   ("d-inloc", "d-inloc++")])
         tables[split] = ev["text"]
         print(f"\n{split}\n" + ev["text"])
     total = sum(timings.values())

@@ -91,10 +91,30 @@ def load_lite0() -> tuple[Lite0Spec, dict]:
     return from_torch(net)
 
 
-def _conv(x, p, stride: int = 1, padding=((0, 0), (0, 0)), groups: int = 1):
-    y = jax.lax.conv_general_dilated(x, p["w"], (stride, stride), padding, dimension_numbers=("NHWC", "HWIO", "NHWC"),
-                                     feature_group_count=groups)
+def _conv(x, p, stride: int = 1, padding=((0, 0), (0, 0))):
+    """Full convolution (the stem)."""
+    y = jax.lax.conv_general_dilated(x, p["w"], (stride, stride), padding, dimension_numbers=("NHWC", "HWIO", "NHWC"))
     return y + p["b"]
+
+
+def _pointwise(x, p):
+    """1 x 1 convolution as a matmul over channels."""
+    return jnp.einsum("nhwc,cd->nhwd", x, p["w"][0, 0]) + p["b"]
+
+
+def _depthwise(x, p, stride: int, padding):
+    """k x k depthwise convolution as a sum of k^2 shifted, strided slices times per-channel
+    weights: XLA on the CPU fuses this ~5x faster than a grouped `conv_general_dilated`
+    (measured: the whole encoder at 448 x 252, 273 -> 56 ms an image on 2 cores)."""
+    w = p["w"]                                                            # (kh, kw, 1, C)
+    kh, kw = w.shape[:2]
+    x = jnp.pad(x, ((0, 0), padding[0], padding[1], (0, 0)))
+    h, wd = (x.shape[1] - kh) // stride + 1, (x.shape[2] - kw) // stride + 1
+    out = 0.0
+    for i in range(kh):
+        for j in range(kw):
+            out = out + x[:, i:i + stride * (h - 1) + 1:stride, j:j + stride * (wd - 1) + 1:stride, :] * w[i, j, 0]
+    return out + p["b"]
 
 
 def _relu6(x):
@@ -112,13 +132,13 @@ def encode(spec: Lite0Spec, params: dict, x: Float[Array, "N H W 3"], upto: int 
     for i, (bs, p) in enumerate(zip(spec.blocks, params["blocks"])):
         if i < start:
             continue
-        y = _relu6(_conv(x, p["expand"])) if bs.expand else x
-        y = _relu6(_conv(y, p["dw"], bs.depthwise.stride, bs.depthwise.padding, bs.depthwise.groups))
-        y = _conv(y, p["project"])
+        y = _relu6(_pointwise(x, p["expand"])) if bs.expand else x
+        y = _relu6(_depthwise(y, p["dw"], bs.depthwise.stride, bs.depthwise.padding))
+        y = _pointwise(y, p["project"])
         x = x + y if bs.skip else y
         if upto is not None and i == upto:
             return x
-    return _relu6(_conv(x, params["head"]))
+    return _relu6(_pointwise(x, params["head"]))
 
 
 def normalise(rgb: Float[Array, "N H W 3"]) -> Float[Array, "N H W 3"]:

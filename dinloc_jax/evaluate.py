@@ -12,7 +12,9 @@ candidate) and, for each miss, where it was lost: `failed` (no pose: the record'
 `retrieval` (no retrieved database image within 2 m and 45 deg of the truth and no verified
 candidate within the threshold), `pose` (a retrieved image near the truth, but no verified
 candidate within the threshold) or `selection` (a verified candidate within the threshold, not
-chosen).
+chosen). The selection ceiling: `picked_best`, how often the chosen candidate is the best of the
+l verified ones by true error (rot_deg + 10 pos_m, the learned scorer's target), over the queries
+with candidates.
 """
 
 from __future__ import annotations
@@ -101,8 +103,10 @@ def miss_analysis(records: dict, names: list[str], pos: np.ndarray, rot: np.ndar
                   t_gt: np.ndarray, db_poses: dict[str, tuple[np.ndarray, np.ndarray]], seed: int = 0) -> dict:
     """From the per-query records {name: QueryRecord} and the chosen poses' errors pos, rot (Q,):
     per threshold the oracle-among-candidates ceiling {"recall", "ci95"} and the misses counted by
-    cause (MISS_CAUSES, see the module docstring). db_poses: {db name: (R, t)}."""
+    cause (MISS_CAUSES, see the module docstring), and "picked_best" {"rate", "ci95", "queries"}.
+    db_poses: {db name: (R, t)}."""
     q = len(names)
+    picked: list[bool] = []
     failed = np.zeros(q, bool)
     near = np.zeros(q, bool)
     candidate_errors: list[tuple[np.ndarray, np.ndarray]] = []
@@ -113,6 +117,10 @@ def miss_analysis(records: dict, names: list[str], pos: np.ndarray, rot: np.ndar
         candidate_errors.append(pose_errors({j: (np.asarray(c.R), np.asarray(c.t)) for j, c in enumerate(cands)},
                                             list(range(len(cands))), np.repeat(R_gt[i][None], len(cands), 0),
                                             np.repeat(t_gt[i][None], len(cands), 0)))
+        if cands and r.selected is not None and r.localized:
+            cp, cr = candidate_errors[-1]
+            combined = cr + 10.0 * cp
+            picked.append(bool(combined[r.selected] <= combined.min() + 1e-9))
         C_q, axis_q = -R_gt[i].T @ t_gt[i], R_gt[i][2]
         for db in (r.retrieved if r is not None else []):
             if db in db_poses:
@@ -131,18 +139,25 @@ def miss_analysis(records: dict, names: list[str], pos: np.ndarray, rot: np.ndar
                        "retrieval": int(np.sum(miss & ~failed & ~good & ~near)),
                        "pose": int(np.sum(miss & ~failed & ~good & near)),
                        "selection": int(np.sum(miss & ~failed & good))}}
+    picked_arr = np.array(picked, bool)
+    out["picked_best"] = {"rate": float(100 * picked_arr.mean()) if len(picked_arr) else 0.0,
+                          "ci95": list(bootstrap_ci(picked_arr, seed=seed)) if len(picked_arr) else [0.0, 0.0],
+                          "queries": int(len(picked_arr))}
     return out
 
 
 def format_analysis(analysis: dict[str, dict]) -> str:
     """Markdown table: per method and threshold the ceiling and the misses by cause."""
-    head = "| method | threshold | ceiling [95 % CI] | " + " | ".join(f"lost: {c}" for c in MISS_CAUSES) + " |"
-    lines = [head, "|" + "---|" * (3 + len(MISS_CAUSES))]
+    head = ("| method | threshold | ceiling [95 % CI] | " + " | ".join(f"lost: {c}" for c in MISS_CAUSES)
+            + " | picked the best candidate [95 % CI] |")
+    lines = [head, "|" + "---|" * (4 + len(MISS_CAUSES))]
     for name, per in analysis.items():
+        pb = per.get("picked_best")
+        best = f"{_cell({'recall': pb['rate'], 'ci95': pb['ci95']})} of {pb['queries']}" if pb else "-"
         for d, a in THRESHOLDS:
             v = per[threshold_key(d, a)]
             lines.append(f"| {name} | {d:g} m, {a:g} deg | {_cell(v['ceiling'])} | "
-                         + " | ".join(str(v["misses"][c]) for c in MISS_CAUSES) + " |")
+                         + " | ".join(str(v["misses"][c]) for c in MISS_CAUSES) + f" | {best} |")
     return "\n".join(lines)
 
 
@@ -183,7 +198,9 @@ def evaluate(results: list[str | Path], dataset_root: str | Path, split: str, ou
         if jsonl.exists():
             analysis[label] = miss_analysis(read_records(jsonl), sp.names, pos, rot, sp.R, sp.t, db_poses, seed)
             for key, v in analysis[label].items():
-                rows[label][key].update(v)
+                if key in rows[label]:
+                    rows[label][key].update(v)
+            rows[label]["picked_best"] = analysis[label]["picked_best"]
         if busy.any():
             rows[f"{label} (occupancy > {100 * occupancy_threshold:.0f}%)"] = summarize(pos[busy], rot[busy], seed)
     paired = {}

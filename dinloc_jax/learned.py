@@ -44,7 +44,8 @@ class ScorerConfig:
     head: str = "spatial"
     width: int = 448                # input size of both images (the authors: 1/3 of 1344 x 756)
     height: int = 252
-    frozen_blocks: int = 10         # blocks 0..k-1 (and the stem) keep their ImageNet weights
+    frozen_blocks: int = 16         # blocks 0..k-1 (and the stem) keep their ImageNet weights (16 = all;
+                                    # the 1x1 head conv and the scorer head are trained)
     spatial_channels: int = 16
 
     def __post_init__(self):
@@ -103,19 +104,41 @@ def score(cfg: ScorerConfig, params: dict, query: Float[Array, "H W 3"], synth: 
     return apply_head(cfg, params["head"], f)
 
 
+def score_many(cfg: ScorerConfig, params: dict, query: Float[Array, "H W 3"], synths: Float[Array, "C H W 3"],
+               query_keep: Bool[Array, "H W"] | None = None) -> Float[Array, "C"]:
+    """Predicted pose errors (C,) of C rendered candidates: the query encoded once (0-255 inputs)."""
+    spec = encoder_spec()
+    fq = encode(spec, params["encoder"], prepare(query, query_keep, cfg)[None])[0]
+    fs = encode(spec, params["encoder"], jax.vmap(lambda s: prepare(s, None, cfg))(synths))
+    return jax.vmap(lambda f: apply_head(cfg, params["head"], jnp.stack([fq, f])))(fs)
+
+
 def apply_head(cfg: ScorerConfig, h: dict, f: Float[Array, "2 h w C"]) -> Float[Array, ""]:
     """The head on the encoded query and render f (2, h, w, 1280)."""
     if cfg.head == "global":
         v = jnp.concatenate([f[0].mean((0, 1)), f[1].mean((0, 1))])
         return jnp.abs(v @ h["w"] + h["b"])
     fq, fs = f[0], f[1]
-    cos = jnp.sum(fq * fs, -1) / (jnp.linalg.norm(fq, axis=-1) * jnp.linalg.norm(fs, axis=-1) + 1e-6)
+    # cosine per cell; the norms as sqrt(sum + eps): ReLU6 cells can be all zero, where a norm's gradient is NaN
+    cos = jnp.sum(fq * fs, -1) / jnp.sqrt((jnp.sum(fq * fq, -1) + 1e-6) * (jnp.sum(fs * fs, -1) + 1e-6))
     prod = jax.nn.relu((fq * fs) @ h["proj"])                              # (h, w, C)
     cells = jnp.concatenate([cos[..., None], prod], -1).mean((0, 1))
     return jnp.abs(cells @ h["w"] + h["b"])
 
 
 # --------------------------------------------------------------------------------- checkpoints
+DEFAULT_CHECKPOINT = Path(__file__).parent / "weights" / "scorer_lite0.npz"
+
+
+def load_default_or(path: str | Path | None) -> tuple[ScorerConfig, dict, dict]:
+    """`load_checkpoint(path)`, or of the checkpoint shipped with the package when path is None."""
+    if path is None and not DEFAULT_CHECKPOINT.is_file():
+        raise CheckpointError(f"no scorer checkpoint shipped at {DEFAULT_CHECKPOINT}; train one with "
+                              "`dinloc train-scorer DATASET --map MAP --out scorer` and pass --scorer-checkpoint "
+                              "scorer.npz")
+    return load_checkpoint(DEFAULT_CHECKPOINT if path is None else path)
+
+
 def _flatten(tree) -> dict[str, np.ndarray]:
     leaves = jax.tree_util.tree_flatten_with_path(tree)[0]
     return {jax.tree_util.keystr(path): np.asarray(v) for path, v in leaves}

@@ -40,6 +40,7 @@ class LocalizeConfig:
     max_correspondences: int = 2048  # padded size of each PnP problem
     verification_scale: float = 1 / 3
     segmenter: str = "oracle"
+    scorer_checkpoint: str | None = None   # the learned scorers' checkpoint (None: the one shipped)
     refine: bool = False             # featuremetric refinement of the best candidates (dinloc_jax.refine)
     refine_top: int = 3              # candidates refined, by verification error
     seed: int = 0
@@ -85,7 +86,7 @@ class Localizer:
         self.describer = GlobalDescriptor(mcfg.retrieval_width)
         self.segmenter = make_segmenter(config.segmenter)
         self.renderer = ColoredMeshRenderer(map_.mesh_vertices, map_.mesh_faces, map_.mesh_colors)
-        self.scorer = make_scorer(self.variant.scorer)
+        self.scorer = make_scorer(self.variant.scorer, config.scorer_checkpoint)
         self.db_names = [str(n) for n in map_.db_names]
         self._db_features: dict[int, object] = {}
 
@@ -154,7 +155,7 @@ class Localizer:
         tick("pnp")
         order = stages.shortlist(poses, cfg.candidates)
         renders = stages.render_candidates(self.renderer, poses, order, self.K, self.size, cfg.verification_scale,
-                                           cfg.candidates)
+                                           cfg.candidates, self.scorer.size)
         tick("render")
         errors = stages.score_candidates(self.scorer, rgb, masks.dynamic if var.masks_in_verification else None,
                                          renders)
@@ -185,7 +186,7 @@ class Localizer:
                                        RefineConfig())
         refined = stages.PoseCandidates(ref.R, ref.t, poses.num_inliers[js], ref.success)
         renders = stages.render_candidates(self.renderer, refined, np.arange(len(js)), self.K, self.size,
-                                           cfg.verification_scale, cfg.candidates)
+                                           cfg.verification_scale, cfg.candidates, self.scorer.size)
         new_errors = stages.score_candidates(self.scorer, rgb, dynamic, renders)
         R, t, errs = poses.R.copy(), poses.t.copy(), np.array(errors, np.float64)
         for n, (i, j) in enumerate(zip(top, js)):

@@ -1,26 +1,90 @@
 """Candidate scoring: the stage that ranks the rendered candidate views of a query.
 
-`make_scorer(name)` returns a pure function (query (h, w), query_keep (h, w) bool,
-synths (C, h, w), synth_valid (C, h, w) bool) -> errors (C,), lower = better, +inf for a
-candidate with nothing to compare. Images arrive already at the verification resolution.
-The learned scorer of InLoc++ / D-InLoc++ registers here under its own name.
+`make_scorer(name)` returns a `Scorer`: `fn(query, query_keep, synths, synth_valid) -> errors
+(C,)`, lower = better, +inf for a candidate with nothing to compare. A grey scorer receives
+query (h, w) and synths (C, h, w) in [0, 1]; a colour scorer (h, w, 3) and (C, h, w, 3) in
+[0, 1]. `size` (w, h), when set, is the resolution the candidates are rendered at for this
+scorer (the learned scorer's input size); otherwise the pipeline's verification scale decides.
+
+Registered:
+- `dsift`: dense RootSIFT median distance (InLoc's DensePV; D-InLoc passes query_keep = not dynamic);
+- `learned`: the learned scorer's predicted pose error (`dinloc_jax.learned`, InLoc++ / D-InLoc++);
+- `learned+dsift`: the authors' gate: candidates whose predicted error exceeds the checkpoint's
+  calibrated threshold are dropped and the rest ranked by dense RootSIFT; when every candidate is
+  gated out, dense RootSIFT ranks them all (their code fell back to index 0).
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+
 from dinloc_jax import dsift
 
 
+@dataclass(frozen=True)
+class Scorer:
+    name: str
+    fn: Callable
+    colour: bool = False
+    size: tuple[int, int] | None = None
+
+
+@jax.jit
 def dsift_scorer(query, query_keep, synths, synth_valid):
     """Dense RootSIFT median distance (InLoc's DensePV; D-InLoc passes query_keep = not dynamic)."""
     return dsift.batched_verification_error(query, query_keep, synths, synth_valid, scale=1.0)
 
 
-SCORERS = {"dsift": dsift_scorer}
+def _grey(rgb):
+    """(.., 3) RGB in [0, 1] -> grey with OpenCV's weights (RGB2GRAY)."""
+    return rgb @ jnp.array([0.299, 0.587, 0.114], rgb.dtype)
 
 
-def make_scorer(name: str):
-    """The scoring function registered as `name` (a variant's `scorer`)."""
+@jax.jit
+def gated_errors(predicted, dsift_errors, threshold):
+    """The authors' gate: dense RootSIFT errors of the candidates predicted within `threshold`,
+    +inf for the others; when none passes, the dense RootSIFT errors of all (C,)."""
+    passed = predicted <= threshold
+    return jnp.where(passed.any(), jnp.where(passed, dsift_errors, jnp.inf), dsift_errors)
+
+
+def _learned(name: str, checkpoint: str | Path | None) -> Scorer:
+    from dinloc_jax.learned import load_default_or, score_many
+
+    cfg, params, prov = load_default_or(checkpoint)
+    threshold = jnp.float32(prov.get("gate_threshold", 0.18))
+
+    @jax.jit
+    def kernel(p, query, keep, synths, valid):
+        pred = score_many(cfg, p, query * 255.0, synths * 255.0, keep)
+        return jnp.where(valid.any((1, 2)), pred, jnp.inf)        # padded (empty) views never pass the gate
+
+    def learned(query, query_keep, synths, synth_valid):
+        return kernel(params, query, query_keep, synths, synth_valid)
+
+    def learned_dsift(query, query_keep, synths, synth_valid):
+        pred = kernel(params, query, query_keep, synths, synth_valid)
+        d = dsift_scorer(_grey(query), query_keep, _grey(synths), synth_valid)
+        return gated_errors(pred, d, threshold)
+
+    return Scorer(name, learned if name == "learned" else learned_dsift, colour=True, size=(cfg.width, cfg.height))
+
+
+SCORERS: dict[str, Callable[[str | Path | None], Scorer]] = {
+    "dsift": lambda checkpoint=None: Scorer("dsift", dsift_scorer),
+    "learned": lambda checkpoint=None: _learned("learned", checkpoint),
+    "learned+dsift": lambda checkpoint=None: _learned("learned+dsift", checkpoint),
+}
+
+
+def make_scorer(name: str, checkpoint: str | Path | None = None) -> Scorer:
+    """The scorer registered as `name` (a variant's `scorer`); `checkpoint` for the learned ones
+    (default: the checkpoint shipped with the package)."""
     if name not in SCORERS:
         raise ValueError(f"scorer {name!r} is not available (have {', '.join(SCORERS)})")
-    return SCORERS[name]
+    return SCORERS[name](checkpoint)

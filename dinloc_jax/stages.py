@@ -93,11 +93,12 @@ class PoseCandidates(NamedTuple):
 class Renders(NamedTuple):
     """Candidate views at the verification resolution (h, w): grey (l, h, w) float32 in [0, 1],
     valid (l, h, w) bool (geometry hit), zero-padded to the static count l; count = real views;
-    K (3, 3) their intrinsics."""
+    K (3, 3) their intrinsics; rgb (l, h, w, 3) uint8 (0 on padding)."""
     grey: np.ndarray
     valid: np.ndarray
     count: int
     K: np.ndarray
+    rgb: np.ndarray
 
 
 class RefinedPoses(NamedTuple):
@@ -193,11 +194,6 @@ def _refine_kernel(cfg):
     return jax.jit(jax.vmap(lambda R, t, K, q, keep, g, d, K_r, R_r, t_r: refine_pose(R, t, K, q, keep, g, d, K_r,
                                                                                         R_r, t_r, cfg),
                             in_axes=(0, 0, None, None, None, 0, 0, None, 0, 0)))
-
-
-@lru_cache(maxsize=None)
-def _score_kernel(scorer):
-    return jax.jit(scorer)
 
 
 # ------------------------------------------------------------------------------------ stages
@@ -364,35 +360,41 @@ def shortlist(poses: PoseCandidates, l: int) -> np.ndarray:
 
 
 def render_candidates(renderer, poses: PoseCandidates, order: np.ndarray, K: np.ndarray, size: tuple[int, int],
-                      scale: float, pad_to: int) -> Renders:
-    """Renders the shortlisted poses from the map mesh at `scale` x the query size (line 34),
-    grey in [0, 1], zero-padded to `pad_to` views so the scorer compiles once."""
+                      scale: float, pad_to: int, out_size: tuple[int, int] | None = None) -> Renders:
+    """Renders the shortlisted poses from the map mesh at `scale` x the query size (line 34), or
+    at `out_size` (w, h) when given (a scorer's own input size), zero-padded to `pad_to` views so
+    the scorer compiles once."""
     import cv2
 
     W, H = size
-    w_s, h_s = max(32, int(round(W * scale))), max(32, int(round(H * scale)))
+    w_s, h_s = out_size or (max(32, int(round(W * scale))), max(32, int(round(H * scale))))
     K_s = scale_intrinsics(K, (W, H), (w_s, h_s))
     rgb, _, valid = renderer.render_views(K_s, [(poses.R[j], poses.t[j]) for j in order], w_s, h_s)
     greys = np.stack([cv2.cvtColor(c, cv2.COLOR_RGB2GRAY) for c in rgb]).astype(np.float32) / 255.0
     pad = pad_to - len(order)
     greys = np.concatenate([greys, np.zeros((pad, h_s, w_s), np.float32)])
     valid = np.concatenate([valid, np.zeros((pad, h_s, w_s), bool)])
-    return Renders(greys, valid, len(order), K_s)
+    rgb = np.concatenate([np.asarray(rgb, np.uint8).reshape(-1, h_s, w_s, 3), np.zeros((pad, h_s, w_s, 3), np.uint8)])
+    return Renders(greys, valid, len(order), K_s, rgb)
 
 
 def score_candidates(scorer, rgb: np.ndarray, dynamic: np.ndarray | None, renders: Renders) -> np.ndarray:
     """Errors (count,) of the rendered candidates against the query, lower = better, +inf when
     nothing could be compared (line 35). `dynamic` (H, W) bool: query pixels left out
-    (D-InLoc); None compares every pixel. `scorer` is an entry of `scoring.SCORERS`."""
+    (D-InLoc); None compares every pixel. `scorer`: a `scoring.Scorer` (`make_scorer`)."""
     import cv2
 
     h_s, w_s = renders.grey.shape[1:]
-    q_grey = cv2.resize(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY), (w_s, h_s), interpolation=cv2.INTER_AREA)
     keep = np.ones((h_s, w_s), bool)
     if dynamic is not None:
         keep = cv2.resize(dynamic.astype(np.float32), (w_s, h_s), interpolation=cv2.INTER_AREA) == 0
-    errors = _score_kernel(scorer)(jnp.asarray(q_grey.astype(np.float32) / 255.0), jnp.asarray(keep),
-                                   jnp.asarray(renders.grey), jnp.asarray(renders.valid))
+    if scorer.colour:
+        q = cv2.resize(rgb, (w_s, h_s), interpolation=cv2.INTER_AREA).astype(np.float32) / 255.0
+        synths = renders.rgb.astype(np.float32) / 255.0
+    else:
+        q = cv2.resize(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY), (w_s, h_s), interpolation=cv2.INTER_AREA)
+        q, synths = q.astype(np.float32) / 255.0, renders.grey
+    errors = scorer.fn(jnp.asarray(q), jnp.asarray(keep), jnp.asarray(synths), jnp.asarray(renders.valid))
     return np.asarray(errors)[:renders.count]
 
 

@@ -1,22 +1,31 @@
 """Training the learned scorer (`dinloc_jax.learned`) on pairs rendered from a map.
 
-Pairs (`make_pairs`): each training image (a split of a training-seed dataset, true pose known)
-against renders of the map mesh at its true pose and at perturbed poses. The perturbation
-schedule is the authors' (t_max m, theta_max deg, count): 4 x (0.3, 15), 1 x (0.3, 30),
-3 x (0.5, 15), 1 x (0.5, 30), 2 x (1, 15), 1 x (1, 30), 2 x (2, 180), magnitudes uniform in
-[0, max]; unlike their code, translation directions and rotation axes are uniform on the sphere.
-The target is `learned.target_error`. Pairs are split by place (the sweep of the image, the
-`s<sweep>_` name prefix), never by pair.
+Pairs (`make_pairs`): each training image (database cutouts and query images of a training-seed
+dataset, true pose known) against renders of the map mesh at its true pose and at perturbed poses,
+plus, for query images, hard negatives: the candidate poses the pipeline itself verified for that
+query (a `dinloc localize` results file of the training seed: the distribution the scorer meets at
+inference). The perturbation schedule is the authors' (t_max m, theta_max deg, count):
+4 x (0.3, 15), 1 x (0.3, 30), 3 x (0.5, 15), 1 x (0.5, 30), 2 x (1, 15), 1 x (1, 30),
+2 x (2, 180), magnitudes uniform in [0, max]; unlike their code, translation directions and
+rotation axes are uniform on the sphere. The target is `learned.target_error`.
 
-Training (`train`): the stem and the first `frozen_blocks` blocks keep their ImageNet weights and
-their outputs are computed once per image and cached; the remaining blocks and the head are
-fine-tuned with Adam on the MSE, the best held-out MAE kept. Reports held-out MSE, MAE and
-Spearman rank correlation with the target, and the time of each phase.
+Pairs are split by place, never by pair: the place of an image is the 3 m floor cell of its
+camera centre (and its dataset), so a held-out place's database cutouts and queries are all
+held out.
+
+Practical on 2 CPU cores: the stem and the first `frozen_blocks` blocks keep their ImageNet
+weights, so their output is computed once per image right after rendering and only that is kept
+(float16; the renders are not stored); the remaining blocks, the 1x1 head conv and the scorer head
+are fine-tuned with Adam on the MSE, the best held-out MAE kept. Query images are encoded twice,
+as they are and with their dynamic pixels painted white (the D-InLoc++ input), and each training
+step draws one of the two. Reports held-out MSE, MAE and Spearman rank correlation with the
+target, the gate threshold calibrated on the held-out pairs, and the time of each phase.
 """
 
 from __future__ import annotations
 
-import re
+import hashlib
+import json
 import time
 from dataclasses import asdict
 from pathlib import Path
@@ -29,6 +38,9 @@ from dinloc_jax.learned import ScorerConfig, apply_head, encoder_spec, init_para
 
 SCHEDULE = ((0.3, 15.0, 4), (0.3, 30.0, 1), (0.5, 15.0, 3), (0.5, 30.0, 1), (1.0, 15.0, 2), (1.0, 30.0, 1),
             (2.0, 180.0, 2))
+PLACE_CELL_M = 3.0
+GATE_CORRECT = (0.25, 10.0)       # (m, deg): held-out pairs this close define the gate threshold
+GATE_RECALL = 0.95                # share of those that pass the gate
 
 
 def perturbations(rng: np.random.Generator, schedule=SCHEDULE) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -43,60 +55,128 @@ def perturbations(rng: np.random.Generator, schedule=SCHEDULE) -> list[tuple[np.
     return out
 
 
-def place_of(name: str) -> str:
-    m = re.match(r"^(s\d+)_", name)
-    return m.group(1) if m else name
+def place_of(centre: np.ndarray, tag: str = "") -> str:
+    """The place of a camera centre (3,) m: its PLACE_CELL_M floor cell (x, y), prefixed by `tag`."""
+    cx, cy = np.floor(np.asarray(centre)[:2] / PLACE_CELL_M).astype(int)
+    return f"{tag}{cx}_{cy}"
 
 
-def make_pairs(dataset_root: str | Path, map_root: str | Path, cfg: ScorerConfig, *, split: str = "db",
-               limit: int | None = None, seed: int = 0, progress: bool = True) -> dict:
-    """{"query" (Q, h, w, 3) uint8, "synth" (Q, P, h, w, 3) uint8, "target" (Q, P), "pos" / "rot"
-    (Q, P) the perturbations' errors (m, deg), "place" (Q,) str} at the scorer's input size."""
+def pose_errors(R_est: np.ndarray, t_est: np.ndarray, R: np.ndarray, t: np.ndarray) -> tuple[float, float]:
+    """(position error m, rotation error deg) of a world-to-camera estimate against the truth."""
+    dpos = np.linalg.norm(-R_est.T @ t_est + R.T @ t)
+    cos = np.clip((np.trace(R_est @ R.T) - 1) / 2, -1, 1)
+    return float(dpos), float(np.degrees(np.arccos(cos)))
+
+
+def _hard_negatives(results: list[str | Path]) -> dict[str, list[tuple[np.ndarray, np.ndarray]]]:
+    from dinloc_jax.records import read_records
+
+    out: dict[str, list] = {}
+    for path in results:
+        for name, rec in read_records(Path(str(path) + ".jsonl")).items():
+            out.setdefault(name, []).extend((np.array(c.R), np.array(c.t)) for c in rec.candidates)
+    return out
+
+
+def make_pairs(dataset_root: str | Path, map_root: str | Path, cfg: ScorerConfig, *,
+               splits: tuple[str, ...] = ("db",), hard_negatives: dict[str, list[str | Path]] | None = None,
+               max_hard: int = 25, limit: int | None = None, seed: int = 0, progress: bool = True) -> dict:
+    """Encoded pairs of one dataset: {"q_feat" (Q, h, w, C) float16 frozen-prefix features of the
+    queries, "q_painted" (Q, h, w, C) the same with dynamic pixels painted white, "s_feat"
+    (Q, P, h, w, C) of the renders, "valid" (Q, P) bool (P = 15 + max_hard, hard negatives
+    padded), "hard" (Q, P) bool, "pos" / "rot" (Q, P) errors (m, deg), "target" (Q, P),
+    "place" (Q,) str}. `hard_negatives` {split: [results files]} of `dinloc localize` runs."""
     import cv2
     from scipy.spatial.transform import Rotation
     from tqdm import tqdm
 
     from dinloc_jax.dataset import load
+    from dinloc_jax.efficientnet import encode
     from dinloc_jax.geometry import scale_intrinsics
     from dinloc_jax.mapping import load_map
+    from dinloc_jax.pipeline import LocalizeConfig
     from dinloc_jax.rendering import ColoredMeshRenderer
+    from dinloc_jax.segmentation import NoSegmenter, OracleSegmenter
+    from dinloc_jax.stages import StageFailure, segment_query
 
-    ds = load(dataset_root, splits=(split,), check_files=False)
+    ds = load(dataset_root, splits=splits, check_files=False)
     m = load_map(map_root)
     renderer = ColoredMeshRenderer(m.mesh_vertices, m.mesh_faces, m.mesh_colors)
-    sp = ds[split]
     W, H = ds.intrinsics.width, ds.intrinsics.height
     K = scale_intrinsics(ds.intrinsics.K, (W, H), (cfg.width, cfg.height))
+    spec, enc = encoder_spec(), init_params(jax.random.PRNGKey(0), cfg)["encoder"]
+    k = cfg.frozen_blocks
+    prefix = jax.jit(lambda x: encode(spec, enc, jax.vmap(lambda im: prepare(im, None, cfg))(x), upto=k - 1))
     rng = np.random.default_rng(seed)
-    names = sp.names[:limit] if limit else sp.names
-    queries, synths, pos, rot = [], [], [], []
-    for name in tqdm(names, desc="scorer pairs", unit="image", disable=not progress):
-        i = sp.index(name)
-        R, t = sp.R[i], sp.t[i]
-        C = -R.T @ t
-        poses, p, r = [], [], []
-        for rv, dt in perturbations(rng):
-            R_p = Rotation.from_rotvec(rv).as_matrix() @ R
-            C_p = C + dt
-            poses.append((R_p, -R_p @ C_p))
-            p.append(np.linalg.norm(dt))
-            r.append(np.degrees(np.linalg.norm(rv)))
-        rgb, _, _ = renderer.render_views(K, poses, cfg.width, cfg.height)
-        queries.append(cv2.resize(ds.read_rgb(split, name), (cfg.width, cfg.height), interpolation=cv2.INTER_AREA))
-        synths.append(rgb)
-        pos.append(p)
-        rot.append(r)
-    pos, rot = np.array(pos), np.array(rot)
-    return {"query": np.stack(queries), "synth": np.stack(synths), "pos": pos, "rot": rot,
-            "target": np.asarray(target_error(rot, pos)), "place": np.array([place_of(n) for n in names])}
+    tag = f"{Path(dataset_root).name}/"
+    P = 1 + sum(n for *_, n in SCHEDULE) + max_hard
+    out = {key: [] for key in ("q_feat", "q_painted", "s_feat", "valid", "hard", "pos", "rot", "place")}
+    gamma = LocalizeConfig().gamma
+    for split in splits:
+        hard = _hard_negatives((hard_negatives or {}).get(split, []))
+        sp = ds[split]
+        names = sp.names[:limit] if limit else sp.names
+        segmenter = OracleSegmenter() if (sp.root / "instances").is_dir() else NoSegmenter()
+        for name in tqdm(names, desc=f"scorer pairs {split}", unit="image", disable=not progress):
+            i = sp.index(name)
+            R, t = sp.R[i], sp.t[i]
+            C = -R.T @ t
+            poses, kinds = [], []
+            for rv, dt in perturbations(rng):
+                R_p = Rotation.from_rotvec(rv).as_matrix() @ R
+                poses.append((R_p, -R_p @ (C + dt)))
+                kinds.append(False)
+            for R_h, t_h in hard.get(name, [])[:max_hard]:
+                poses.append((R_h, t_h))
+                kinds.append(True)
+            errs = np.array([pose_errors(R_p, t_p, R, t) for R_p, t_p in poses])
+            rgb_full = ds.read_rgb(split, name)
+            try:
+                dynamic = segment_query(segmenter, ds, split, name, rgb_full, gamma).dynamic
+            except StageFailure:
+                dynamic = np.zeros(rgb_full.shape[:2], bool)
+            q = cv2.resize(rgb_full, (cfg.width, cfg.height), interpolation=cv2.INTER_AREA)
+            painted = np.where(cv2.resize(dynamic.astype(np.uint8), (cfg.width, cfg.height),
+                                          interpolation=cv2.INTER_NEAREST)[..., None] > 0, 255, q)
+            renders, _, _ = renderer.render_views(K, poses, cfg.width, cfg.height)
+            feats = [np.asarray(prefix(jnp.asarray(np.stack(chunk), jnp.float32)), np.float16)
+                     for chunk in np.array_split(np.concatenate([[q, painted], renders]), -(-(len(poses) + 2) // 8))]
+            feats = np.concatenate(feats)
+            n = len(poses)
+            s_feat = np.zeros((P,) + feats.shape[1:], np.float16)
+            s_feat[:n] = feats[2:]
+            pad = np.zeros(P - n)
+            out["q_feat"].append(feats[0])
+            out["q_painted"].append(feats[1])
+            out["s_feat"].append(s_feat)
+            out["valid"].append(np.arange(P) < n)
+            out["hard"].append(np.concatenate([kinds, pad]).astype(bool))
+            out["pos"].append(np.concatenate([errs[:, 0], pad]))
+            out["rot"].append(np.concatenate([errs[:, 1], pad]))
+            out["place"].append(place_of(C, tag))
+    pairs = {key: np.stack(v) for key, v in out.items()}
+    pairs["target"] = np.asarray(target_error(pairs["rot"], pairs["pos"]), np.float32)
+    return pairs
 
 
-def split_by_place(places: np.ndarray, held_out: float = 0.2, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """Boolean (Q,) train / test masks: whole places held out (at least one each side when possible)."""
+def concatenate_pairs(parts: list[dict]) -> dict:
+    return {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
+
+
+def split_by_place(places: np.ndarray, held_out: float = 0.2, seed: int = 0,
+                   must_hold: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Boolean (Q,) train / test masks: whole places held out (at least one each side when
+    possible). `must_hold` (Q,) bool: when given, at least one held-out place has such an image
+    (the query images with hard negatives, so that the gate is calibrated on them too)."""
     uniq = np.unique(places)
     rng = np.random.default_rng(seed)
     n_test = min(max(1, int(round(held_out * len(uniq)))), max(len(uniq) - 1, 1))
-    test_places = set(rng.permutation(uniq)[:n_test].tolist())
+    order = rng.permutation(uniq)
+    if must_hold is not None and must_hold.any():
+        wanted = set(np.unique(places[must_hold]).tolist())
+        first = next(p for p in order if p in wanted)
+        order = np.array([first] + [p for p in order if p != first])
+    test_places = set(order[:n_test].tolist())
     test = np.array([p in test_places for p in places])
     return ~test, test
 
@@ -111,10 +191,18 @@ def _adam(grads, state, lr, b1=0.9, b2=0.999, eps=1e-8):
     return upd, (m, v, step)
 
 
+def calibrate_gate(pred: np.ndarray, pos: np.ndarray, rot: np.ndarray) -> float:
+    """The gate threshold: the GATE_RECALL quantile of the predictions of the held-out pairs within
+    GATE_CORRECT, so that share of good candidates passes (the authors fixed it at 0.18)."""
+    good = (pos <= GATE_CORRECT[0]) & (rot <= GATE_CORRECT[1])
+    return float(np.quantile(pred[good], GATE_RECALL)) if good.any() else 0.18
+
+
 def train(pairs: dict, cfg: ScorerConfig, *, epochs: int = 10, lr: float = 1e-4, batch: int = 16, seed: int = 0,
           progress: bool = True) -> tuple[dict, dict]:
     """Fine-tunes the scorer on `make_pairs` output; returns (params, report) with held-out
-    "mse", "mae", "spearman", the split sizes and "seconds" per phase."""
+    "mse", "mae", "spearman" (all pairs and the hard negatives alone), "gate_threshold", the split
+    sizes and "seconds"."""
     from scipy.stats import spearmanr
     from tqdm import tqdm
 
@@ -123,26 +211,13 @@ def train(pairs: dict, cfg: ScorerConfig, *, epochs: int = 10, lr: float = 1e-4,
     spec = encoder_spec()
     k = cfg.frozen_blocks
     params = init_params(jax.random.PRNGKey(seed), cfg)
-    seconds = {}
-    t0 = time.perf_counter()
-    prefix = jax.jit(lambda enc, x: encode(spec, enc, x, upto=k - 1))
-    prep = jax.jit(jax.vmap(lambda im: prepare(im, None, cfg)))
-    Q, P = pairs["synth"].shape[:2]
-    q_feat = np.concatenate([np.asarray(prefix(params["encoder"], prep(jnp.asarray(pairs["query"][i:i + 8],
-                                                                                     jnp.float32))))
-                             for i in range(0, Q, 8)])
-    flat = pairs["synth"].reshape((Q * P,) + pairs["synth"].shape[2:])
-    s_feat = np.concatenate([np.asarray(prefix(params["encoder"], prep(jnp.asarray(flat[i:i + 8], jnp.float32))))
-                             for i in range(0, len(flat), 8)]).reshape((Q, P) + q_feat.shape[1:])
-    seconds["frozen_features"] = time.perf_counter() - t0
-
     trainable = {"blocks": params["encoder"]["blocks"][k:], "head": params["encoder"]["head"],
                  "scorer_head": params["head"]}
 
     def predict(tp, fq, fs):
         enc = {**params["encoder"], "blocks": params["encoder"]["blocks"][:k] + list(tp["blocks"]),
                "head": tp["head"]}
-        f = encode(spec, enc, jnp.stack([fq, fs]), start=k)
+        f = encode(spec, enc, jnp.stack([fq, fs]).astype(jnp.float32), start=k)
         return apply_head(cfg, tp["scorer_head"], f)
 
     batched = jax.vmap(predict, in_axes=(None, 0, 0))
@@ -156,19 +231,23 @@ def train(pairs: dict, cfg: ScorerConfig, *, epochs: int = 10, lr: float = 1e-4,
         upd, state = _adam(g, state, lr)
         return jax.tree_util.tree_map(jnp.add, tp, upd), state, val
 
-    train_q, test_q = split_by_place(pairs["place"], seed=seed)
+    train_q, test_q = split_by_place(pairs["place"], seed=seed, must_hold=pairs["hard"].any(1))
     if not test_q.any() or not train_q.any():
         raise ValueError("need images from at least two places to hold some out")
-    idx_train = np.array([(i, j) for i in np.nonzero(train_q)[0] for j in range(P)])
-    idx_test = np.array([(i, j) for i in np.nonzero(test_q)[0] for j in range(P)])
+    valid = pairs["valid"]
+    idx_train = np.argwhere(valid & train_q[:, None])
+    idx_test = np.argwhere(valid & test_q[:, None])
     evaluate = jax.jit(batched)
+    q_all = np.stack([pairs["q_feat"], pairs["q_painted"]])        # (2, Q, h, w, C)
 
-    def held_out(tp):
-        pred = np.concatenate([np.asarray(evaluate(tp, q_feat[idx_test[c:c + 32, 0]], s_feat[idx_test[c:c + 32, 0],
-                                                                                           idx_test[c:c + 32, 1]]))
-                               for c in range(0, len(idx_test), 32)])
-        y = pairs["target"][idx_test[:, 0], idx_test[:, 1]]
-        rho = spearmanr(pred, y).statistic if np.ptp(y) > 0 and np.ptp(pred) > 0 else float("nan")
+    def predictions(tp, idx, painted):
+        return np.concatenate([np.asarray(evaluate(tp, q_all[painted, idx[c:c + 32, 0]],
+                                                   pairs["s_feat"][idx[c:c + 32, 0], idx[c:c + 32, 1]]))
+                               for c in range(0, len(idx), 32)])
+
+    def metrics(pred, idx):
+        y = pairs["target"][idx[:, 0], idx[:, 1]]
+        rho = spearmanr(pred, y).statistic if len(y) > 1 and np.ptp(y) > 0 and np.ptp(pred) > 0 else float("nan")
         return {"mse": float(np.mean((pred - y) ** 2)), "mae": float(np.mean(np.abs(pred - y))),
                 "spearman": float(rho)}
 
@@ -177,59 +256,106 @@ def train(pairs: dict, cfg: ScorerConfig, *, epochs: int = 10, lr: float = 1e-4,
     rng = np.random.default_rng(seed)
     best, best_tp, history = None, trainable, []
     t0 = time.perf_counter()
-    for epoch in tqdm(range(epochs), desc="train scorer", unit="epoch", disable=not progress):
+    bar = tqdm(total=epochs * (-(-len(idx_train) // batch)), desc="train scorer", unit="step", disable=not progress)
+    for epoch in range(epochs):
         order = rng.permutation(len(idx_train))
         for c in range(0, len(order), batch):
             b = idx_train[order[c:c + batch]]
-            trainable, state, _ = step(trainable, state, q_feat[b[:, 0]], s_feat[b[:, 0], b[:, 1]],
-                                       jnp.asarray(pairs["target"][b[:, 0], b[:, 1]], jnp.float32))
-        metrics = held_out(trainable)
-        history.append(metrics)
-        if best is None or metrics["mae"] < best["mae"]:
-            best, best_tp = metrics, trainable
-    seconds["training"] = time.perf_counter() - t0
+            painted = rng.integers(0, 2, len(b))
+            trainable, state, val = step(trainable, state, q_all[painted, b[:, 0]], pairs["s_feat"][b[:, 0], b[:, 1]],
+                                         jnp.asarray(pairs["target"][b[:, 0], b[:, 1]], jnp.float32))
+            bar.update(1)
+        m = metrics(predictions(trainable, idx_test, 0), idx_test)
+        history.append(m)
+        bar.set_postfix(epoch=epoch, mae=f"{m['mae']:.4f}", rho=f"{m['spearman']:.3f}")
+        if best is None or m["mae"] < best["mae"]:
+            best, best_tp = m, trainable
+    bar.close()
+    seconds = {"training": time.perf_counter() - t0}
+    pred = predictions(best_tp, idx_test, 0)
+    hard = pairs["hard"][idx_test[:, 0], idx_test[:, 1]]
+    gate = calibrate_gate(pred, pairs["pos"][idx_test[:, 0], idx_test[:, 1]],
+                          pairs["rot"][idx_test[:, 0], idx_test[:, 1]])
     params = {"encoder": {**params["encoder"], "blocks": params["encoder"]["blocks"][:k] + list(best_tp["blocks"]),
                           "head": best_tp["head"]}, "head": best_tp["scorer_head"]}
-    report = {**best, "history": history, "train_pairs": int(len(idx_train)), "test_pairs": int(len(idx_test)),
-              "test_places": sorted(set(pairs["place"][test_q].tolist())), "seconds": seconds,
-              "config": asdict(cfg), "epochs": epochs, "lr": lr, "batch": batch, "seed": seed}
+    report = {**best, "hard_negatives": metrics(pred[hard], idx_test[hard]) if hard.sum() > 1 else None,
+              "gate_threshold": gate, "history": history, "train_pairs": int(len(idx_train)),
+              "test_pairs": int(len(idx_test)), "test_places": sorted(set(pairs["place"][test_q].tolist())),
+              "seconds": seconds, "config": asdict(cfg), "epochs": epochs, "lr": lr, "batch": batch, "seed": seed}
     return params, report
 
 
-def train_scorer(dataset_root: str | Path, map_root: str | Path, out: str | Path, cfg: ScorerConfig = ScorerConfig(),
-                 *, split: str = "db", limit: int | None = None, epochs: int = 10, lr: float = 1e-4, batch: int = 16,
-                 seed: int = 0, progress: bool = True) -> dict:
-    """Builds (or reuses, `out`.pairs.npz) the pairs, trains, writes the checkpoint `out`.npz +
-    `out`.json (config, shapes, the training dataset, its seed and a hash of the pairs, the
-    held-out metrics) and returns the report."""
-    import hashlib
-    import json
-
-    from dinloc_jax.learned import save_checkpoint
-
-    out = Path(out).with_suffix("")
-    cache = out.with_name(out.name + ".pairs.npz")
-    key = json.dumps({"dataset": str(Path(dataset_root).resolve()), "map": str(Path(map_root).resolve()),
-                      "split": split, "limit": limit, "seed": seed, "width": cfg.width, "height": cfg.height})
-    t0 = time.perf_counter()
-    pairs = None
+def _pairs_cached(source: dict, cfg: ScorerConfig, cache_dir: Path, seed: int, limit: int | None,
+                  progress: bool) -> dict:
+    """`make_pairs` of one source {"dataset", "map", "splits", "hard_negatives"}, cached on disk
+    under a key of everything it depends on."""
+    key = json.dumps({"dataset": str(Path(source["dataset"]).resolve()), "map": str(Path(source["map"]).resolve()),
+                      "splits": list(source.get("splits", ("db",))),
+                      "hard": {s: [str(Path(p).resolve()) for p in v]
+                               for s, v in sorted(source.get("hard_negatives", {}).items())},
+                      "limit": limit, "seed": seed, "width": cfg.width, "height": cfg.height,
+                      "frozen_blocks": cfg.frozen_blocks}, sort_keys=True)
+    cache = cache_dir / f"pairs_{hashlib.sha1(key.encode()).hexdigest()[:12]}.npz"
     if cache.exists():
         with np.load(cache, allow_pickle=False) as z:
             if str(z["key"]) == key:
-                pairs = {k: z[k] for k in z.files if k != "key"}
-    if pairs is None:
-        pairs = make_pairs(dataset_root, map_root, cfg, split=split, limit=limit, seed=seed, progress=progress)
-        cache.parent.mkdir(parents=True, exist_ok=True)
-        tmp = cache.with_name(cache.name + ".tmp.npz")
-        np.savez(tmp, key=np.array(key), **pairs)
-        tmp.replace(cache)
+                return {k: z[k] for k in z.files if k != "key"}
+    pairs = make_pairs(source["dataset"], source["map"], cfg, splits=tuple(source.get("splits", ("db",))),
+                       hard_negatives=source.get("hard_negatives"), limit=limit, seed=seed, progress=progress)
+    cache_dir.mkdir(parents=True, exist_ok=True)
+    tmp = cache.with_name(cache.name + ".tmp.npz")
+    np.savez(tmp, key=np.array(key), **pairs)
+    tmp.replace(cache)
+    return pairs
+
+
+def sources_from_arguments(datasets: list[str], maps: list[str], splits: list[str],
+                           hard_negatives: list[str]) -> list[dict]:
+    """Training sources of the command line: datasets and maps pair up in order; each hard-negative
+    results file goes to the dataset and split its `.config.json` names."""
+    if len(datasets) != len(maps):
+        raise ValueError(f"--map: {len(maps)} maps for {len(datasets)} datasets (give one map per dataset)")
+    sources = [{"dataset": d, "map": m, "splits": list(splits), "hard_negatives": {}} for d, m in zip(datasets, maps)]
+    by_root = {str(Path(d).resolve()): s for d, s in zip(datasets, sources)}
+    for r in hard_negatives:
+        cfg_file = Path(str(r) + ".config.json")
+        if not cfg_file.is_file():
+            raise ValueError(f"--hard-negatives {r}: {cfg_file} does not exist (not a `dinloc localize` results file)")
+        meta = json.loads(cfg_file.read_text())
+        src = by_root.get(str(Path(meta["dataset"]).resolve()))
+        if src is None:
+            raise ValueError(f"--hard-negatives {r}: localized dataset {meta['dataset']} is not one of the training "
+                             f"datasets")
+        if meta["split"] not in src["splits"]:
+            src["splits"].append(meta["split"])
+        src["hard_negatives"].setdefault(meta["split"], []).append(str(r))
+    return sources
+
+
+def train_scorer(sources: list[dict], out: str | Path, cfg: ScorerConfig = ScorerConfig(), *,
+                 limit: int | None = None, epochs: int = 10, lr: float = 1e-4, batch: int = 16, seed: int = 0,
+                 progress: bool = True) -> dict:
+    """Builds (or reuses, next to `out`) the pairs of each source {"dataset", "map", "splits",
+    "hard_negatives": {split: [results files]}}, trains, writes the checkpoint `out`.npz +
+    `out`.json (config, shapes, the training datasets, their seeds and a hash of the pairs, the
+    held-out metrics, the gate threshold) and returns the report."""
+    from dinloc_jax.learned import save_checkpoint
+
+    out = Path(out).with_suffix("")
+    t0 = time.perf_counter()
+    parts = [_pairs_cached(s, cfg, out.parent / "scorer_pairs", seed, limit, progress) for s in sources]
+    pairs = concatenate_pairs(parts)
     pair_seconds = time.perf_counter() - t0
     params, report = train(pairs, cfg, epochs=epochs, lr=lr, batch=batch, seed=seed, progress=progress)
-    report["seconds"] = {"pairs": pair_seconds, **report["seconds"]}
-    summary = Path(dataset_root) / "summary.json"
-    data_seed = json.loads(summary.read_text()).get("seed") if summary.exists() else None
-    digest = hashlib.sha1(pairs["query"].tobytes() + pairs["synth"].tobytes()).hexdigest()
-    save_checkpoint(out, cfg, params, {"dataset": str(Path(dataset_root).resolve()), "dataset_seed": data_seed,
-                                       "split": split, "pairs_sha1": digest,
+    report["seconds"] = {"pairs_and_frozen_features": pair_seconds, **report["seconds"]}
+    datasets = []
+    for s in sources:
+        summary = Path(s["dataset"]) / "summary.json"
+        datasets.append({"dataset": str(Path(s["dataset"]).resolve()), "splits": list(s.get("splits", ("db",))),
+                         "seed": json.loads(summary.read_text()).get("seed") if summary.exists() else None})
+    digest = hashlib.sha1(pairs["q_feat"].tobytes() + pairs["s_feat"].tobytes()).hexdigest()
+    report["pairs"] = {"images": int(len(pairs["place"])), "pairs": int(pairs["valid"].sum()),
+                       "hard": int(pairs["hard"].sum())}
+    save_checkpoint(out, cfg, params, {"datasets": datasets, "pairs_sha1": digest,
                                        **{k: v for k, v in report.items() if k != "config"}})
     return report

@@ -36,6 +36,10 @@ VARIANTS = {
     "d-inloc": Variant("d-inloc", masks_in_matching=True, masks_in_verification=True, masks_in_retrieval=True),
     # Exactly the paper's Algorithm 1 (retrieval without masks), for the ablation.
     "d-inloc-alg1": Variant("d-inloc-alg1", masks_in_matching=True, masks_in_verification=True),
+    # The learned scorer's gate in front of dense RootSIFT (paper section 4; `scoring`, `learned`).
+    "inloc++": Variant("inloc++", masks_in_matching=False, masks_in_verification=False, scorer="learned+dsift"),
+    "d-inloc++": Variant("d-inloc++", masks_in_matching=True, masks_in_verification=True, masks_in_retrieval=True,
+                         scorer="learned+dsift"),
 }
 
 

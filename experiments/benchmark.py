@@ -7,6 +7,11 @@ curves plot of the pooled errors.
 
     python experiments/benchmark.py [--presets medium] [--seeds 0 1] [--variants inloc d-inloc-alg1 d-inloc]
                                     [--splits query_static query_dynamic] [--occupancy 0.2] [--out out/benchmark]
+                                    [--compare d-inloc d-inloc++] [--k 10] [--candidates 10]
+                                    [--scorer-checkpoint CKPT]
+
+Every variant is compared (paired) with the first; `--compare A B` adds B against A (repeatable).
+With --k / --candidates other than 10 the files carry a `_k<k>_l<l>` tag.
 
 Layout under --out: <preset>_s<seed>/data, .../map, .../results/<variant>_<split>.txt(.jsonl),
 .../eval/<split>/ (table.md, metrics.json, comparisons.json, curves.png); <preset>_pooled/<split>/
@@ -65,16 +70,20 @@ def run_seed(preset: str, seed: int, args, log: list[str]) -> dict:
                f"map: {m.info['num_images']} images, built in {map_seconds:.0f} s\n```")
     print(log[-1])
     errors: dict = {}
+    tag = "" if (args.k, args.candidates) == (10, 10) else f"_k{args.k}_l{args.candidates}"
     for split in args.splits:
         files = []
         for variant in args.variants:
-            path = root / "results" / f"{variant}_{split}.txt"
-            localize(map_dir, data, split, path, LocalizeConfig(variant=variant, seed=seed), limit=args.limit)
+            path = root / "results" / f"{variant}{tag}_{split}.txt"
+            localize(map_dir, data, split, path,
+                     LocalizeConfig(variant=variant, seed=seed, retrieval_k=args.k, candidates=args.candidates,
+                                    scorer_checkpoint=args.scorer_checkpoint), limit=args.limit)
             files.append(path)
-        comparisons = [(args.variants[0], v) for v in args.variants[1:]]
-        ev = evaluate(files, data, split, root / "eval" / split, labels=list(args.variants), seed=seed,
+        comparisons = [(args.variants[0], v) for v in args.variants[1:]] + [tuple(c) for c in args.compare or []]
+        ev = evaluate(files, data, split, root / f"eval{tag}" / split, labels=list(args.variants), seed=seed,
                       comparisons=comparisons)
-        log.append(f"## {preset}, seed {seed}, {split}\n\n{ev['text']}\n![curves]({root.name}/eval/{split}/curves.png)")
+        log.append(f"## {preset}, seed {seed}, {split}{tag.replace('_', ' ')}\n\n{ev['text']}\n"
+                   f"![curves]({root.name}/eval{tag}/{split}/curves.png)")
         print(log[-1])
         sp = load(data, splits=(split,), check_files=False)[split]
         errors[split] = {v: pose_errors(read_results(f), sp.names, sp.R, sp.t) for v, f in zip(args.variants, files)}
@@ -88,9 +97,10 @@ def pooled(preset: str, per_seed: list[dict], args, log: list[str]) -> None:
         out.mkdir(parents=True, exist_ok=True)
         err = {v: tuple(np.concatenate([e[split][v][j] for e in per_seed]) for j in range(2)) for v in args.variants}
         rows = {v: summarize(*err[v], seed=0) for v in args.variants}
-        paired = {f"{v} vs {args.variants[0]}": {
-            threshold_key(d, a): paired_comparison(hits_at(*err[args.variants[0]], d, a), hits_at(*err[v], d, a))
-            for d, a in THRESHOLDS} for v in args.variants[1:]}
+        pairs = [(args.variants[0], v) for v in args.variants[1:]] + [tuple(c) for c in args.compare or []]
+        paired = {f"{b} vs {a}": {threshold_key(d, ang): paired_comparison(hits_at(*err[a], d, ang),
+                                                                           hits_at(*err[b], d, ang))
+                                  for d, ang in THRESHOLDS} for a, b in pairs}
         text = format_table(rows) + "\n"
         if paired:
             text += ("\nPaired comparisons (percentage points, paired bootstrap 95 % CI):\n\n"
@@ -116,7 +126,16 @@ def main(argv: list[str] | None = None):
     ap.add_argument("--occupancy", type=float, default=0.20)
     ap.add_argument("--out", type=Path, default=Path("out/benchmark"))
     ap.add_argument("--limit", type=int, default=None, help="first N queries of each split only (a smoke test)")
+    ap.add_argument("--compare", nargs=2, action="append", metavar=("A", "B"),
+                    help="also compare variant B against A (paired); repeatable")
+    ap.add_argument("--k", type=int, default=10, help="retrieved database images per query")
+    ap.add_argument("--candidates", type=int, default=10, help="poses verified by rendering (l)")
+    ap.add_argument("--scorer-checkpoint", default=None, help="learned scorer for the ++ variants (default: shipped)")
     args = ap.parse_args(argv)
+    for a, b in args.compare or []:
+        for v in (a, b):
+            if v not in args.variants:
+                ap.error(f"--compare {a} {b}: {v} is not one of --variants")
     enable_compilation_cache()
     args.out.mkdir(parents=True, exist_ok=True)
     log: list[str] = []

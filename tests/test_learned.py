@@ -114,27 +114,96 @@ def test_checkpoint_roundtrip_and_refusals(scorer, tmp_path, seed):
 
 
 def test_train_scorer_end_to_end(tiny_dataset, tiny_map, tmp_path, capsys):
-    """Pairs from tiny's map, one short epoch at a small size, held-out metrics by place, a
-    checkpoint that reloads to the same predictions."""
+    """Pairs from tiny's map (database cutouts, and a query split with the pipeline's candidates as
+    hard negatives), one short epoch at a small size, held-out metrics by place, a checkpoint that
+    reloads, and the checkpoint used by `localize --variant d-inloc++`."""
     from dinloc_jax.cli import main
     from dinloc_jax.dataset import load
-    from dinloc_jax.train_scorer import perturbations, split_by_place
+    from dinloc_jax.records import read_records
+    from dinloc_jax.train_scorer import perturbations, place_of, split_by_place
 
     rng = np.random.default_rng(0)
     p = perturbations(rng)
     assert len(p) == 15 and np.allclose(p[0][0], 0) and np.allclose(p[0][1], 0)
     axes = np.array([r / np.linalg.norm(r) for r, _ in p[1:]])
     assert (axes < 0).any()                                       # not only the positive octant
-    names = load(tiny_dataset, splits=("db",), check_files=False)["db"].names
-    limit = next(i for i, n in enumerate(names) if not n.startswith(names[0].split("_")[0])) + 4   # two places
+    hard = tmp_path / "hard.txt"
+    assert main(["localize", str(tiny_map), str(tiny_dataset), "--split", "query_dynamic", "--variant", "inloc",
+                 "--out", str(hard), "--limit", "3"]) == 0
+    db = load(tiny_dataset, splits=("db",), check_files=False)["db"]
+    places = np.array([place_of(-R.T @ t) for R, t in zip(db.R, db.t)])
+    limit = int(np.argmax(places != places[0])) + 2                # two places of database images
     out = tmp_path / "scorer"
     assert main(["train-scorer", str(tiny_dataset), "--map", str(tiny_map), "--out", str(out), "--width", "96",
-                 "--height", "64", "--epochs", "1", "--limit", str(limit)]) == 0
+                 "--height", "64", "--epochs", "1", "--limit", str(limit), "--hard-negatives", str(hard)]) == 0
     printed = capsys.readouterr().out
-    assert "Spearman" in printed and "frozen_features" in printed
+    assert "Spearman" in printed and "frozen_features" in printed and "gate threshold" in printed
     cfg, params, prov = load_checkpoint(out.with_suffix(".npz"), ScorerConfig(width=96, height=64))
+    n_hard = sum(len(r.candidates) for r in read_records(str(hard) + ".jsonl").values())
+    assert prov["pairs"]["hard"] == n_hard > 0 and prov["pairs"]["images"] == limit + 3
     assert prov["test_pairs"] > 0 and prov["train_pairs"] > 0 and len(prov["pairs_sha1"]) == 40
-    places = np.array([n.split("_")[0] for n in names[:limit]])
-    train, test = split_by_place(places)
+    assert np.isfinite(prov["gate_threshold"])
+    train, test = split_by_place(places[:limit])
     assert train.any() and test.any()
-    assert not set(places[train]) & set(places[test])               # split by place, never by pair
+    assert not set(places[:limit][train]) & set(places[:limit][test])      # split by place, never by pair
+    res = tmp_path / "dpp.txt"
+    assert main(["localize", str(tiny_map), str(tiny_dataset), "--split", "query_dynamic", "--variant", "d-inloc++",
+                 "--out", str(res), "--limit", "2", "--scorer-checkpoint", str(out.with_suffix(".npz"))]) == 0
+    recs = read_records(str(res) + ".jsonl")
+    assert len(recs) == 2 and all(r.localized for r in recs.values())
+
+
+def test_score_many_equals_score_per_candidate(scorer, seed):
+    from dinloc_jax.learned import score_many
+
+    cfg, params = scorer
+    rng = np.random.default_rng(seed)
+    q, s = _images(rng)
+    keep = jnp.asarray(rng.uniform(size=(60, 90)) > 0.2)
+    many = jax.jit(lambda q, s, k: score_many(cfg, params, q, s, k))(q, s, keep)
+    single = [float(score(cfg, params, q, s[i], keep)) for i in range(3)]
+    assert np.allclose(np.asarray(many), single, rtol=1e-4, atol=1e-6)
+
+
+def test_gate_keeps_passing_candidates_and_falls_back_to_dsift_over_all(seed):
+    from dinloc_jax.scoring import gated_errors
+
+    rng = np.random.default_rng(seed)
+    d = jnp.asarray(rng.uniform(0, 1, 6), jnp.float32)
+    pred = jnp.asarray(rng.uniform(0.5, 1, 6), jnp.float32)
+    assert np.array_equal(np.asarray(gated_errors(pred, d, 0.2)), np.asarray(d))       # all gated: dsift over all
+    pred = pred.at[jnp.array([1, 4])].set(0.1)
+    g = np.asarray(gated_errors(pred, d, 0.2))
+    assert np.array_equal(np.isfinite(g), np.isin(np.arange(6), [1, 4]))
+    assert np.array_equal(g[[1, 4]], np.asarray(d)[[1, 4]])
+    assert int(np.argmin(g)) == [1, 4][int(np.argmin(np.asarray(d)[[1, 4]]))]
+
+
+def test_learned_scorer_in_the_scoring_stage(tmp_path, seed):
+    """make_scorer('learned') from a checkpoint: colour inputs at the scorer's own size, the stage's
+    output equal to score_many, padded views never chosen; a missing checkpoint named in the error."""
+    from dinloc_jax import stages
+    from dinloc_jax.learned import score_many
+    from dinloc_jax.scoring import make_scorer
+
+    cfg = ScorerConfig(head="spatial", **SMALL)
+    params = init_params(jax.random.PRNGKey(2), cfg)
+    path = save_checkpoint(tmp_path / "ck", cfg, params, {"gate_threshold": 0.3})
+    sc = make_scorer("learned", path)
+    assert sc.colour and sc.size == (96, 64)
+    rng = np.random.default_rng(seed)
+    rgb = rng.integers(0, 256, (64, 96, 3), dtype=np.uint8)
+    synth = np.clip(rgb[None].astype(int) + rng.integers(-40, 40, (2, 64, 96, 3)), 0, 255).astype(np.uint8)
+    valid = np.ones((4, 64, 96), bool)
+    valid[2:] = False
+    renders = stages.Renders(np.zeros((4, 64, 96), np.float32), valid, 2, np.eye(3),
+                             np.concatenate([synth, np.zeros((2, 64, 96, 3), np.uint8)]))
+    dyn = np.zeros((64, 96), bool)
+    dyn[:20, :30] = True
+    errors = stages.score_candidates(sc, rgb, dyn, renders)
+    ref = score_many(cfg, params, jnp.asarray(rgb, jnp.float32), jnp.asarray(synth, jnp.float32), jnp.asarray(~dyn))
+    assert errors.shape == (2,) and np.allclose(errors, np.asarray(ref), rtol=1e-4, atol=1e-6)
+    gate = make_scorer("learned+dsift", path)
+    assert np.isfinite(stages.score_candidates(gate, rgb, dyn, renders)).any()
+    with pytest.raises(CheckpointError, match="nothing.npz does not exist"):
+        make_scorer("learned", tmp_path / "nothing.npz")

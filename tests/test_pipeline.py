@@ -112,7 +112,7 @@ def test_dinloc_demo_on_tiny(tiny_dataset, tmp_path):
     shutil.copytree(tiny_dataset, tmp_path / "tiny")
     assert main(["demo", "--out", str(tmp_path), "--preset", "tiny"]) == 0
     report = (tmp_path / "report.md").read_text()
-    assert "query_dynamic" in report and "d-inloc" in report
+    assert "query_dynamic" in report and "d-inloc" in report and "d-inloc++ vs d-inloc" in report
     for split in ("query_static", "query_dynamic"):
         assert (tmp_path / "eval" / split / "curves.png").exists()
     assert main(["localize", str(tmp_path / "nope"), str(tiny_dataset), "--split", "query_static",
