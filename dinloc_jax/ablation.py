@@ -298,9 +298,9 @@ def _score_poses(loc, rgb, dynamic, poses: list, batch: int) -> np.ndarray:
         chunk = poses[c0:c0 + batch]
         cand = stages.PoseCandidates(np.stack([p[0] for p in chunk]), np.stack([p[1] for p in chunk]),
                                      np.zeros(len(chunk), np.int64), np.ones(len(chunk), bool))
-        renders = stages.render_candidates(loc.renderer, cand, np.arange(len(chunk)), loc.K, loc.size,
-                                           cfg.verification_scale, batch, loc.scorer.size)
-        errs.append(stages.score_candidates(loc.scorer, rgb, dynamic, renders))
+        renders, gate_renders = stages.render_for_scorer(loc.renderer, loc.scorer, cand, np.arange(len(chunk)), loc.K,
+                                                         loc.size, cfg.verification_scale, batch)
+        errs.append(stages.score_candidates(loc.scorer, rgb, dynamic, renders, gate_renders))
     return np.concatenate(errs) if errs else np.zeros(0)
 
 
@@ -326,9 +326,10 @@ def run_query_loop(loc, q: QueryInputs, rgb: np.ndarray, index: int, settings: l
             out.append(SettingResult(None, None, e.code, 0))
             continue
         order = stages.shortlist(poses, s.candidates)
-        renders = stages.render_candidates(loc.renderer, poses, order, loc.K, loc.size, s.verification_scale,
-                                           s.candidates, loc.scorer.size)
-        errors = stages.score_candidates(loc.scorer, rgb, q.dynamic if var.masks_in_verification else None, renders)
+        renders, gate_renders = stages.render_for_scorer(loc.renderer, loc.scorer, poses, order, loc.K, loc.size,
+                                                         s.verification_scale, s.candidates)
+        errors = stages.score_candidates(loc.scorer, rgb, q.dynamic if var.masks_in_verification else None, renders,
+                                         gate_renders)
         best = stages.select_pose(poses, order, errors)
         out.append(SettingResult(best.R, best.t, "", best.num_inliers))
     return out

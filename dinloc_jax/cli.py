@@ -11,7 +11,8 @@ from pathlib import Path
 def _cmd_generate(args) -> int:
     from render.generate import format_summary, generate
 
-    summary = generate(args.preset, args.seed, args.out, args.occupancy, force=args.force)
+    summary = generate(args.preset, args.seed, args.out, args.occupancy, force=args.force, workers=args.workers,
+                       ray_address=args.ray_address)
     print(format_summary(summary))
     return 0
 
@@ -22,7 +23,8 @@ def _cmd_build_map(args) -> int:
 
     enable_compilation_cache()
     m = build_map(args.dataset, args.out, MapConfig(features=args.features, pairs_per_image=args.pairs,
-                                                    segmenter=args.segmenter), force=args.force)
+                                                    segmenter=args.segmenter), force=args.force,
+                  workers=args.workers, ray_address=args.ray_address)
     info = m.info
     print(f"map {args.out}: {info['num_images']} images, {info['num_keypoints']} keypoints, {info['num_pairs']} pairs, "
           f"{info['num_verified_matches']} verified matches, {info['num_tracks']} tracks "
@@ -38,7 +40,8 @@ def _cmd_localize(args) -> int:
     enable_compilation_cache()
     cfg = LocalizeConfig(variant=args.variant, retrieval_k=args.k, candidates=args.candidates, seed=args.seed,
                          segmenter=args.segmenter, refine=args.refine, scorer_checkpoint=args.scorer_checkpoint)
-    summary = localize(args.map, args.dataset, args.split, args.out, cfg, limit=args.limit)
+    summary = localize(args.map, args.dataset, args.split, args.out, cfg, limit=args.limit, workers=args.workers,
+                       ray_address=args.ray_address)
     print(f"{args.out}: {summary['localized']} of {summary['queries']} queries localized")
     for name, reason in list(summary["failed"].items())[:10]:
         print(f"  failed {name} [{summary['failure_codes'][name]}]: {reason}")
@@ -116,6 +119,13 @@ def _cmd_demo(args) -> int:
     return 0
 
 
+def _add_ray_arguments(p) -> None:
+    p.add_argument("--workers", type=int, default=1,
+                   help="Ray workers on this machine (default 1: in this process, Ray not started)")
+    p.add_argument("--ray-address", default=None,
+                   help="join an existing Ray cluster (`ray start --head` prints the address), e.g. 10.0.0.5:6379")
+
+
 def build_parser() -> argparse.ArgumentParser:
     from dinloc_jax.segmentation import SEGMENTERS
     from dinloc_jax.variants import VARIANTS
@@ -130,6 +140,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--occupancy", type=float, default=0.20,
                    help="target mean dynamic occupancy of query_dynamic images, in (0, 0.9)")
     g.add_argument("--force", action="store_true", help="replace an existing non-empty --out")
+    _add_ray_arguments(g)
     g.set_defaults(func=_cmd_generate)
 
     b = sub.add_parser("build-map", help="build the offline map of a dataset's db split")
@@ -141,6 +152,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--segmenter", default="oracle", help="instance segmenter of the database images: "
                    + " | ".join(SEGMENTERS))
     b.add_argument("--force", action="store_true", help="rebuild an existing map")
+    _add_ray_arguments(b)
     b.set_defaults(func=_cmd_build_map)
 
     lo = sub.add_parser("localize", help="localize the queries of a split against a map")
@@ -159,6 +171,7 @@ def build_parser() -> argparse.ArgumentParser:
     lo.add_argument("--scorer-checkpoint", default=None,
                     help="learned scorer (.npz of `dinloc train-scorer`) for inloc++ / d-inloc++ "
                          "(default: the shipped one)")
+    _add_ray_arguments(lo)
     lo.set_defaults(func=_cmd_localize)
 
     e = sub.add_parser("evaluate", help="accuracy table and curves of result files")

@@ -263,8 +263,11 @@ class FeatureCache:
     A file that cannot be read is moved aside (`.corrupt`) and rebuilt; a damaged entry is
     re-extracted."""
 
-    def __init__(self, directory: str | Path, backend: str):
+    def __init__(self, directory: str | Path, backend: str, writable: bool = True):
+        """`writable` False: only read (a Ray worker beside the process that writes the file)."""
         self.path = Path(directory) / f"features-{backend.replace('+', '_')}.h5"
+        if not writable:
+            return
         self.path.parent.mkdir(parents=True, exist_ok=True)
         try:
             with h5py.File(self.path, "a"):

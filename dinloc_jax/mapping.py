@@ -9,6 +9,7 @@ Map folder: `map.json` (config, source dataset, intrinsics, counts), `map.npz` (
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -182,16 +183,115 @@ def _keypoint_xyz(kp: np.ndarray, depth: np.ndarray, K: np.ndarray, R: np.ndarra
     return X.astype(np.float32)
 
 
+TSDF_SHARD_IMAGES = 144      # images fused into one partial volume; fixed, so the sums do not depend on workers
+TSDF_BATCH = 36
+
+
+def _fuse_shard(grid: tuple, job: tuple) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One TSDF shard: its images fused, in batches of TSDF_BATCH, into an empty volume of the
+    map's grid (origin, voxel size, dims, K); returns its (tsdf_sum, weight, color_sum)."""
+    from dinloc_jax.tsdf import Volume, integrate
+
+    origin, voxel, dims, K_s = grid
+    R, t, depths, rgbs = job
+    vol = Volume(origin, voxel, np.zeros(dims, np.float32), np.zeros(dims, np.float32),
+                 np.zeros((*dims, 3), np.float32))
+    for b in range(0, len(R), TSDF_BATCH):
+        sl = slice(b, b + TSDF_BATCH)
+        vol = integrate(vol, K_s, R[sl], t[sl], depths[sl], rgbs[sl])
+    return vol.tsdf_sum, vol.weight, vol.color_sum
+
+
+def _same(x):
+    return x
+
+
+def _dataset_worker(kind: str, root: str, features: str, max_keypoints: int, retrieval_width: int):
+    from dinloc_jax.dataset import load
+    from dinloc_jax.features import Extractor
+    from dinloc_jax.retrieval import GlobalDescriptor
+
+    ds = load(root, splits=("db",), check_files=False)
+    model = Extractor(features, max_keypoints) if kind == "features" else GlobalDescriptor(retrieval_width)
+    return ds, model
+
+
+def _describe_chunk(state, names: list[str]) -> dict:
+    ds, model = state
+    return {n: (model.extract if hasattr(model, "extract") else model)(ds.read_rgb("db", n)) for n in names}
+
+
+def _matcher(features: str, max_keypoints: int, feats: dict, size: tuple[int, int]):
+    from dinloc_jax.features import Extractor
+
+    return Extractor(features, max_keypoints), feats, size
+
+
+def _match_chunk(state, pairs: list[tuple[str, str]]) -> list:
+    extractor, feats, size = state
+    return [extractor.match(feats[a], feats[b], size) for a, b in pairs]
+
+
+def _chunks(items: list, size: int) -> list[list]:
+    return [items[i:i + size] for i in range(0, len(items), size)]
+
+
+def _prefill_caches_on_ray(ds, names: list[str], config: MapConfig, cdir: Path, workers: int, address: str | None,
+                           progress: bool) -> None:
+    """Features and global descriptors of the database images missing from the caches, computed
+    by Ray workers (16 images an item) and written by this process."""
+    import h5py
+
+    from dinloc_jax import distributed
+    from dinloc_jax.features import FeatureCache
+
+    cache = FeatureCache(cdir, config.features)
+    todo = [n for n in names if cache.get(f"db/{n}") is None]
+    args = (str(ds.root), config.features, config.max_keypoints, config.retrieval_width)
+    for _, got in distributed.run_pool(_dataset_worker, ("features", *args), _describe_chunk, _chunks(todo, 16),
+                                       workers=workers, address=address, desc="features db", unit="img",
+                                       progress=progress, weights=[len(c) for c in _chunks(todo, 16)]):
+        cache.put_many({f"db/{k}": v for k, v in got.items()})
+    gpath = cdir / "global-efficientnet_lite0.h5"
+    gpath.parent.mkdir(parents=True, exist_ok=True)
+    with h5py.File(gpath, "a") as f:
+        todo = [n for n in names if f"db/{n}" not in f]
+    for _, got in distributed.run_pool(_dataset_worker, ("retrieval", *args), _describe_chunk, _chunks(todo, 16),
+                                       workers=workers, address=address, desc="retrieval db", unit="img",
+                                       progress=progress, weights=[len(c) for c in _chunks(todo, 16)]):
+        with h5py.File(gpath, "a") as f:
+            for k, v in got.items():
+                f[f"db/{k}"] = v
+
+
 def build_map(dataset_root: str | Path, out: str | Path, config: MapConfig = MapConfig(), *,
-              progress: bool = True, force: bool = False) -> Map:
+              progress: bool = True, force: bool = False, workers: int = 1, ray_address: str | None = None) -> Map:
     """Builds the map of `dataset_root`'s `db` split into the folder `out` (written atomically:
-    a temp folder renamed at the end). Returns the loaded map."""
+    a temp folder renamed at the end). Returns the loaded map.
+
+    With `workers` > 1 (or a Ray cluster `ray_address`), features, global descriptors, pair
+    matching and TSDF fusion run as Ray tasks; every array of the map is identical to the
+    one-process map (the TSDF is always fused in fixed shards of TSDF_SHARD_IMAGES images, summed
+    in shard order, whoever fuses them)."""
+    with contextlib.ExitStack() as stack:
+        from dinloc_jax import distributed
+
+        if distributed.wanted(workers, ray_address):
+            stack.enter_context(distributed.ray_session(workers, ray_address))
+        return _build_map(dataset_root, out, config, progress, force, workers, ray_address)
+
+
+def _build_map(dataset_root, out, config: MapConfig, progress: bool, force: bool, workers: int,
+               ray_address: str | None) -> Map:
     from tqdm import tqdm
 
+    from dinloc_jax import distributed
     from dinloc_jax.dataset import load
     from dinloc_jax.features import Extractor, FeatureCache, extract_split
     from dinloc_jax.retrieval import GlobalDescriptor, describe_split, top_k
-    from dinloc_jax.tsdf import empty_volume, extract_mesh, integrate
+    from dinloc_jax.tsdf import Volume, empty_volume, extract_mesh
+
+    on_ray = distributed.wanted(workers, ray_address)
 
     out = Path(out)
     if out.exists() and any(out.iterdir()) and not force:
@@ -215,6 +315,8 @@ def build_map(dataset_root: str | Path, out: str | Path, config: MapConfig = Map
         shutil.copytree(old_cache, cdir)
     try:
         t0 = time.perf_counter()
+        if on_ray:
+            _prefill_caches_on_ray(ds, db.names, config, cdir, workers, ray_address, progress)
         extractor = Extractor(config.features, config.max_keypoints)
         feats = extract_split(extractor, ds, "db", db.names, FeatureCache(cdir, config.features), progress)
         timings["features"] = time.perf_counter() - t0
@@ -231,8 +333,15 @@ def build_map(dataset_root: str | Path, out: str | Path, config: MapConfig = Map
         t0 = time.perf_counter()
         near = top_k(gdesc, gdesc, config.pairs_per_image, exclude_self=True)
         pairs = sorted({(min(i, j), max(i, j)) for i in range(len(db)) for j in near[i]})
-        matches = [extractor.match(feats[db.names[i]], feats[db.names[j]], (W, H))
-                   for i, j in tqdm(pairs, desc="match db pairs", unit="pair", disable=not progress)]
+        if on_ray:
+            jobs = _chunks([(db.names[i], db.names[j]) for i, j in pairs], 64)
+            matches = [m for chunk in distributed.run_ordered(
+                _matcher, (config.features, config.max_keypoints, feats, (W, H)), _match_chunk, jobs,
+                workers=workers, address=ray_address, desc="match db pairs", unit="pair", progress=progress,
+                weights=[len(j) for j in jobs]) for m in chunk]
+        else:
+            matches = [extractor.match(feats[db.names[i]], feats[db.names[j]], (W, H))
+                       for i, j in tqdm(pairs, desc="match db pairs", unit="pair", disable=not progress)]
         timings["pair_matching"] = time.perf_counter() - t0
 
         t0 = time.perf_counter()
@@ -274,9 +383,24 @@ def build_map(dataset_root: str | Path, out: str | Path, config: MapConfig = Map
                 track_xyz[k] = np.nanmedian(kp_xyz[idx], axis=0) if np.isfinite(kp_xyz[idx, 0]).any() else np.nan
         margin = 2 * config.voxel_size
         volume = empty_volume(lo - margin, hi + margin, config.voxel_size)
-        for b in tqdm(range(0, len(db), 36), desc="TSDF fusion", unit="batch", disable=not progress):
-            sl = slice(b, b + 36)
-            volume = integrate(volume, K_s, db.R[sl], db.t[sl], np.stack(depths[sl]), np.stack(rgbs[sl]))
+        grid = (volume.origin, volume.voxel_size, tuple(int(d) for d in volume.weight.shape), K_s)
+        shards = [slice(b, b + TSDF_SHARD_IMAGES) for b in range(0, len(db), TSDF_SHARD_IMAGES)]
+        jobs = [(db.R[sl], db.t[sl], np.stack(depths[sl]), np.stack(rgbs[sl])) for sl in shards]
+        if on_ray:
+            results = distributed.run_pool(_same, (grid,), _fuse_shard, jobs, workers=workers,
+                                           address=ray_address, desc="TSDF fusion", unit="img", progress=progress,
+                                           weights=[len(j[0]) for j in jobs])
+        else:
+            results = ((k, _fuse_shard(grid, job)) for k, job in
+                       enumerate(tqdm(jobs, desc="TSDF fusion", unit="shard", disable=not progress)))
+        pending, nxt = {}, 0
+        for k, parts in results:                  # summed in shard order, whatever order they finish in
+            pending[k] = parts
+            while nxt in pending:
+                ts, wt, cs = pending.pop(nxt)
+                volume = Volume(volume.origin, volume.voxel_size, volume.tsdf_sum + ts, volume.weight + wt,
+                                volume.color_sum + cs)
+                nxt += 1
         vertices, faces, colors = extract_mesh(volume)
         timings["tsdf_mesh"] = time.perf_counter() - t0
 

@@ -56,7 +56,11 @@ class LocalizeError(ValueError):
 class Localizer:
     """The shell around the stages for one (map, query dataset, config): models, caches, renderer."""
 
-    def __init__(self, map_, dataset, config: LocalizeConfig, progress: bool = True):
+    def __init__(self, map_, dataset, config: LocalizeConfig, progress: bool = True, write_caches: bool = True):
+        """`write_caches` False (a Ray worker): features missing from the caches are extracted but
+        kept in `fresh` {cache key: Features} for the driver to store, never written here."""
+        self.write_caches = write_caches
+        self.fresh: dict = {}
         # Lazy: torch (features, retrieval) and Mitsuba (rendering) take seconds to import.
         from dinloc_jax.dataset import load
         from dinloc_jax.features import Extractor, FeatureCache
@@ -80,8 +84,9 @@ class Localizer:
         self.K = dataset.intrinsics.K
         self.size = (dataset.intrinsics.width, dataset.intrinsics.height)
         self.extractor = Extractor(mcfg.features, mcfg.max_keypoints)
-        self.query_cache = FeatureCache(cache_dir(map_.root, dataset.root), mcfg.features)
-        self.db_cache = FeatureCache(cache_dir(map_.root, Path(map_.info["dataset"])), mcfg.features)
+        self.query_cache = FeatureCache(cache_dir(map_.root, dataset.root), mcfg.features, writable=write_caches)
+        self.db_cache = FeatureCache(cache_dir(map_.root, Path(map_.info["dataset"])), mcfg.features,
+                                     writable=write_caches)
         self.map_ds = load(map_.info["dataset"], splits=("db",), check_files=False)
         self.describer = GlobalDescriptor(mcfg.retrieval_width)
         self.segmenter = make_segmenter(config.segmenter)
@@ -97,7 +102,7 @@ class Localizer:
             feat = self.db_cache.get(f"db/{name}")
             if feat is None:
                 feat = self.extractor.extract(self.map_ds.read_rgb("db", name))
-                self.db_cache.put_many({f"db/{name}": feat})
+                self._store(self.db_cache, f"db/{name}", feat)
             self._db_features[i] = feat
         return self._db_features[i]
 
@@ -105,8 +110,14 @@ class Localizer:
         feat = self.query_cache.get(f"{split}/{name}")
         if feat is None:
             feat = self.extractor.extract(rgb)
-            self.query_cache.put_many({f"{split}/{name}": feat})
+            self._store(self.query_cache, f"{split}/{name}", feat)
         return feat
+
+    def _store(self, cache, key: str, feat) -> None:
+        if self.write_caches:
+            cache.put_many({key: feat})
+        else:
+            self.fresh[(cache.path, key)] = feat
 
     def localize_query(self, split: str, name: str, index: int) -> QueryRecord:
         """Localizes one query (Algorithm 1, lines 13-37); a failure is returned as a record
@@ -154,11 +165,11 @@ class Localizer:
         rec.inliers = poses.num_inliers.tolist()
         tick("pnp")
         order = stages.shortlist(poses, cfg.candidates)
-        renders = stages.render_candidates(self.renderer, poses, order, self.K, self.size, cfg.verification_scale,
-                                           cfg.candidates, self.scorer.size)
+        renders, gate_renders = stages.render_for_scorer(self.renderer, self.scorer, poses, order, self.K, self.size,
+                                                         cfg.verification_scale, cfg.candidates)
         tick("render")
         errors = stages.score_candidates(self.scorer, rgb, masks.dynamic if var.masks_in_verification else None,
-                                         renders)
+                                         renders, gate_renders)
         best = stages.select_pose(poses, order, errors)
         tick("verification")
         rec.candidates = [Candidate(self.db_names[int(retrieved.indices[j])], int(poses.num_inliers[j]),
@@ -185,9 +196,9 @@ class Localizer:
         ref = stages.refine_candidates(self.renderer, rgb, dynamic, poses.R[js], poses.t[js], self.K, self.size,
                                        RefineConfig())
         refined = stages.PoseCandidates(ref.R, ref.t, poses.num_inliers[js], ref.success)
-        renders = stages.render_candidates(self.renderer, refined, np.arange(len(js)), self.K, self.size,
-                                           cfg.verification_scale, cfg.candidates, self.scorer.size)
-        new_errors = stages.score_candidates(self.scorer, rgb, dynamic, renders)
+        renders, gate_renders = stages.render_for_scorer(self.renderer, self.scorer, refined, np.arange(len(js)),
+                                                         self.K, self.size, cfg.verification_scale, cfg.candidates)
+        new_errors = stages.score_candidates(self.scorer, rgb, dynamic, renders, gate_renders)
         R, t, errs = poses.R.copy(), poses.t.copy(), np.array(errors, np.float64)
         for n, (i, j) in enumerate(zip(top, js)):
             accepted = bool(ref.success[n] and np.isfinite(new_errors[n]) and new_errors[n] < errors[i])
@@ -205,12 +216,67 @@ def _num(x) -> float | None:
     return float(x) if np.isfinite(x) else None
 
 
+def _localizer_on_worker(map_, dataset_root: str, split: str, config: LocalizeConfig):
+    from dinloc_jax.dataset import load
+
+    ds = load(dataset_root, splits=(split,), check_files=False)
+    return Localizer(map_, ds, config, progress=False, write_caches=False), split
+
+
+def _localize_on_worker(state, item: tuple[int, str]):
+    loc, split = state
+    k, name = item
+    loc.fresh = {}
+    try:
+        rec = loc.localize_query(split, name, k)
+    except Exception as e:          # one bad query must not end the run
+        rec = QueryRecord(name, failure="error", reason=f"error: {type(e).__name__}: {e}")
+    return rec, loc.fresh
+
+
+def _records(map_, ds, split: str, config: LocalizeConfig, todo: list[tuple[int, str]], progress: bool,
+             workers: int, ray_address: str | None):
+    """Yields the record of each (index, name) in `todo`: in this process, or from Ray actors
+    that each hold the map (one object-store copy) and its compiled kernels; the features they
+    extract are written to the caches here."""
+    from tqdm import tqdm
+
+    from dinloc_jax import distributed
+
+    desc = f"localize {split} ({config.variant})"
+    if not distributed.wanted(workers, ray_address):
+        loc = Localizer(map_, ds, config, progress)
+        for k, name in tqdm(todo, desc=desc, unit="query", disable=not progress):
+            try:
+                yield loc.localize_query(split, name, k)
+            except Exception as e:          # one bad query must not end the run
+                yield QueryRecord(name, failure="error", reason=f"error: {type(e).__name__}: {e}")
+        return
+    from dinloc_jax.features import FeatureCache
+    from dinloc_jax.mapping import cache_dir
+
+    backend = map_.config.features
+    caches = {c.path: c for c in (FeatureCache(cache_dir(map_.root, ds.root), backend),
+                                  FeatureCache(cache_dir(map_.root, Path(map_.info["dataset"])), backend))}
+    with distributed.ray_session(workers, ray_address):
+        for _, (rec, fresh) in distributed.run_pool(_localizer_on_worker, (map_, str(ds.root), split, config),
+                                                    _localize_on_worker, todo, workers=workers,
+                                                    address=ray_address, desc=desc, unit="query",
+                                                    progress=progress):
+            for (path, key), feat in fresh.items():
+                caches[path].put_many({key: feat})
+            yield rec
+
+
 def localize(map_root: str | Path, dataset_root: str | Path, split: str, out: str | Path,
-             config: LocalizeConfig = LocalizeConfig(), *, progress: bool = True, limit: int | None = None) -> dict:
+             config: LocalizeConfig = LocalizeConfig(), *, progress: bool = True, limit: int | None = None,
+             workers: int = 1, ray_address: str | None = None) -> dict:
     """Localizes every image of `split` in `dataset_root` against the map; writes `out`
     (results), `out`.jsonl (per-query records, resumable) and `out`.config.json. Returns a
-    summary with counts and the per-stage time totals."""
-    from tqdm import tqdm
+    summary with counts and the per-stage time totals. With `workers` > 1 (or a Ray cluster
+    `ray_address`) queries are sharded across Ray actors; the results file and the records (but
+    their timings and their order in the jsonl) are the same as with one worker (each query's
+    RANSAC key comes from its index, not its worker)."""
 
     from dinloc_jax.dataset import load
     from dinloc_jax.mapping import load_map
@@ -234,18 +300,12 @@ def localize(map_root: str | Path, dataset_root: str | Path, split: str, out: st
     tmp_cfg.replace(cfg_path)
     todo = [(k, n) for k, n in enumerate(names) if n not in done]
     if todo:
-        loc = Localizer(map_, ds, config, progress)
         with open(log, "a") as f:
-            for k, name in tqdm(todo, desc=f"localize {split} ({config.variant})", unit="query",
-                                disable=not progress):
-                try:
-                    rec = loc.localize_query(split, name, k)
-                except Exception as e:          # one bad query must not end the run
-                    rec = QueryRecord(name, failure="error", reason=f"error: {type(e).__name__}: {e}")
+            for rec in _records(map_, ds, split, config, todo, progress, workers, ray_address):
                 f.write(rec.to_json() + "\n")
                 f.flush()
                 os.fsync(f.fileno())
-                done[name] = rec
+                done[rec.name] = rec
     write_pose_file(out, [(n, Pose(np.asarray(done[n].R), np.asarray(done[n].t))) for n in names
                           if done[n].localized])
     totals: dict[str, float] = {}

@@ -10,8 +10,10 @@ Registered:
 - `dsift`: dense RootSIFT median distance (InLoc's DensePV; D-InLoc passes query_keep = not dynamic);
 - `learned`: the learned scorer's predicted pose error (`dinloc_jax.learned`, InLoc++ / D-InLoc++);
 - `learned+dsift`: the authors' gate: candidates whose predicted error exceeds the checkpoint's
-  calibrated threshold are dropped and the rest ranked by dense RootSIFT; when every candidate is
-  gated out, dense RootSIFT ranks them all (their code fell back to index 0).
+  calibrated threshold are dropped and the rest ranked by dense RootSIFT (on the usual renders at
+  the verification scale; the learned scorer on its own renders); when every candidate is gated
+  out, dense RootSIFT ranks them all (their code fell back to index 0). With an infinite
+  threshold it is exactly `dsift`.
 """
 
 from __future__ import annotations
@@ -28,21 +30,21 @@ from dinloc_jax import dsift
 
 @dataclass(frozen=True)
 class Scorer:
+    """fn scores renders at `size` (or the verification scale); with `gate` (another Scorer), the
+    candidates the gate predicts above `threshold` are dropped first (`gated_errors`), the gate
+    scoring its own renders (at its own size)."""
     name: str
     fn: Callable
     colour: bool = False
     size: tuple[int, int] | None = None
+    gate: Scorer | None = None
+    threshold: float = float("inf")
 
 
 @jax.jit
 def dsift_scorer(query, query_keep, synths, synth_valid):
     """Dense RootSIFT median distance (InLoc's DensePV; D-InLoc passes query_keep = not dynamic)."""
     return dsift.batched_verification_error(query, query_keep, synths, synth_valid, scale=1.0)
-
-
-def _grey(rgb):
-    """(.., 3) RGB in [0, 1] -> grey with OpenCV's weights (RGB2GRAY)."""
-    return rgb @ jnp.array([0.299, 0.587, 0.114], rgb.dtype)
 
 
 @jax.jit
@@ -57,7 +59,6 @@ def _learned(name: str, checkpoint: str | Path | None) -> Scorer:
     from dinloc_jax.learned import load_default_or, score_many
 
     cfg, params, prov = load_default_or(checkpoint)
-    threshold = jnp.float32(prov.get("gate_threshold", 0.18))
 
     @jax.jit
     def kernel(p, query, keep, synths, valid):
@@ -67,12 +68,10 @@ def _learned(name: str, checkpoint: str | Path | None) -> Scorer:
     def learned(query, query_keep, synths, synth_valid):
         return kernel(params, query, query_keep, synths, synth_valid)
 
-    def learned_dsift(query, query_keep, synths, synth_valid):
-        pred = kernel(params, query, query_keep, synths, synth_valid)
-        d = dsift_scorer(_grey(query), query_keep, _grey(synths), synth_valid)
-        return gated_errors(pred, d, threshold)
-
-    return Scorer(name, learned if name == "learned" else learned_dsift, colour=True, size=(cfg.width, cfg.height))
+    scorer = Scorer("learned", learned, colour=True, size=(cfg.width, cfg.height))
+    if name == "learned":
+        return scorer
+    return Scorer(name, dsift_scorer, gate=scorer, threshold=float(prov.get("gate_threshold", 0.18)))
 
 
 SCORERS: dict[str, Callable[[str | Path | None], Scorer]] = {

@@ -378,10 +378,24 @@ def render_candidates(renderer, poses: PoseCandidates, order: np.ndarray, K: np.
     return Renders(greys, valid, len(order), K_s, rgb)
 
 
-def score_candidates(scorer, rgb: np.ndarray, dynamic: np.ndarray | None, renders: Renders) -> np.ndarray:
+def score_candidates(scorer, rgb: np.ndarray, dynamic: np.ndarray | None, renders: Renders,
+                     gate_renders: Renders | None = None) -> np.ndarray:
     """Errors (count,) of the rendered candidates against the query, lower = better, +inf when
     nothing could be compared (line 35). `dynamic` (H, W) bool: query pixels left out
-    (D-InLoc); None compares every pixel. `scorer`: a `scoring.Scorer` (`make_scorer`)."""
+    (D-InLoc); None compares every pixel. `scorer`: a `scoring.Scorer` (`make_scorer`); one with a
+    `gate` needs the same candidates rendered at the gate's size as `gate_renders`."""
+    from dinloc_jax.scoring import gated_errors
+
+    errors = _score(scorer, rgb, dynamic, renders)
+    if scorer.gate is None:
+        return errors
+    if gate_renders is None:
+        raise ValueError(f"scorer {scorer.name!r} has a gate: pass the candidates rendered at {scorer.gate.size}")
+    pred = _score(scorer.gate, rgb, dynamic, gate_renders)
+    return np.asarray(gated_errors(jnp.asarray(pred), jnp.asarray(errors), jnp.float32(scorer.threshold)))
+
+
+def _score(scorer, rgb: np.ndarray, dynamic: np.ndarray | None, renders: Renders) -> np.ndarray:
     import cv2
 
     h_s, w_s = renders.grey.shape[1:]
@@ -396,6 +410,16 @@ def score_candidates(scorer, rgb: np.ndarray, dynamic: np.ndarray | None, render
         q, synths = q.astype(np.float32) / 255.0, renders.grey
     errors = scorer.fn(jnp.asarray(q), jnp.asarray(keep), jnp.asarray(synths), jnp.asarray(renders.valid))
     return np.asarray(errors)[:renders.count]
+
+
+def render_for_scorer(renderer, scorer, poses: PoseCandidates, order: np.ndarray, K: np.ndarray,
+                      size: tuple[int, int], scale: float, pad_to: int) -> tuple[Renders, Renders | None]:
+    """`render_candidates` for a scorer: at its own size (or `scale`), and for a gated scorer also
+    at the gate's size; returns (renders, gate renders or None)."""
+    renders = render_candidates(renderer, poses, order, K, size, scale, pad_to, scorer.size)
+    gate = None if scorer.gate is None else render_candidates(renderer, poses, order, K, size, scale, pad_to,
+                                                              scorer.gate.size)
+    return renders, gate
 
 
 def refine_candidates(renderer, rgb: np.ndarray, dynamic: np.ndarray | None, R: np.ndarray, t: np.ndarray,

@@ -192,10 +192,35 @@ def _adam(grads, state, lr, b1=0.9, b2=0.999, eps=1e-8):
 
 
 def calibrate_gate(pred: np.ndarray, pos: np.ndarray, rot: np.ndarray) -> float:
-    """The gate threshold: the GATE_RECALL quantile of the predictions of the held-out pairs within
+    """A recall threshold: the GATE_RECALL quantile of the predictions of the held-out pairs within
     GATE_CORRECT, so that share of good candidates passes (the authors fixed it at 0.18)."""
     good = (pos <= GATE_CORRECT[0]) & (rot <= GATE_CORRECT[1])
     return float(np.quantile(pred[good], GATE_RECALL)) if good.any() else 0.18
+
+
+def gated_selection_accuracy(threshold: float, pred: list[np.ndarray], dsift: list[np.ndarray],
+                             good: list[np.ndarray]) -> float:
+    """Share of queries whose gated choice is good: per query, the candidates predicted within
+    `threshold` (all when none is) ranked by their dense RootSIFT error (scoring.gated_errors)."""
+    hits = []
+    for p, d, g in zip(pred, dsift, good):
+        passed = p <= threshold
+        errors = np.where(passed, d, np.inf) if passed.any() else d
+        hits.append(bool(np.isfinite(errors).any() and g[int(np.argmin(errors))]))
+    return float(np.mean(hits)) if hits else 0.0
+
+
+def calibrate_gate_by_selection(pred: list[np.ndarray], dsift: list[np.ndarray], good: list[np.ndarray]
+                                ) -> tuple[float, dict]:
+    """The gate threshold that maximises `gated_selection_accuracy` on held-out training queries
+    (their pipeline candidates: predicted errors, dense RootSIFT errors, whether each is within
+    GATE_CORRECT); among equals the largest (the gate that drops least). Returns it and
+    {"queries", "accuracy_without_gate", "accuracy_with_gate"}."""
+    grid = np.unique(np.concatenate(pred + [np.array([np.inf])]))
+    acc = np.array([gated_selection_accuracy(float(t), pred, dsift, good) for t in grid])
+    best = float(grid[np.flatnonzero(acc == acc.max())[-1]])
+    return best, {"queries": len(pred), "accuracy_without_gate": gated_selection_accuracy(np.inf, pred, dsift, good),
+                  "accuracy_with_gate": float(acc.max())}
 
 
 def train(pairs: dict, cfg: ScorerConfig, *, epochs: int = 10, lr: float = 1e-4, batch: int = 16, seed: int = 0,
@@ -309,6 +334,53 @@ def _pairs_cached(source: dict, cfg: ScorerConfig, cache_dir: Path, seed: int, l
     return pairs
 
 
+def _hard_negative_dsift(sources: list[dict], limit: int | None = None, max_hard: int = 25) -> list[np.ndarray]:
+    """Per image of the concatenated pairs (the order of `make_pairs` over the sources), the dense
+    RootSIFT errors (+inf where none) of its hard negatives, in pair order; empty for the others."""
+    from dinloc_jax.dataset import load
+    from dinloc_jax.records import read_records
+
+    out = []
+    for s in sources:
+        splits = tuple(s.get("splits", ("db",)))
+        ds = load(s["dataset"], splits=splits, check_files=False)
+        for split in splits:
+            errs: dict[str, list[float]] = {}
+            for path in s.get("hard_negatives", {}).get(split, []):
+                for name, rec in read_records(Path(str(path) + ".jsonl")).items():
+                    errs.setdefault(name, []).extend(np.inf if c.error is None else c.error for c in rec.candidates)
+            names = ds[split].names[:limit] if limit else ds[split].names
+            out += [np.array(errs.get(n, [])[:max_hard], np.float64) for n in names]
+    return out
+
+
+def _calibrate_on_held_out_queries(params: dict, cfg: ScorerConfig, pairs: dict, sources: list[dict], seed: int,
+                                   limit: int | None = None) -> tuple[float | None, dict]:
+    """`calibrate_gate_by_selection` on the held-out places' query images with hard negatives
+    (None when there are none)."""
+    from dinloc_jax.efficientnet import encode
+
+    _, test_q = split_by_place(pairs["place"], seed=seed, must_hold=pairs["hard"].any(1))
+    dsift = _hard_negative_dsift(sources, limit)
+    if len(dsift) != len(pairs["place"]):
+        return None, {}
+    spec = encoder_spec()
+    k = cfg.frozen_blocks
+    predict = jax.jit(jax.vmap(lambda fq, fs: apply_head(cfg, params["head"], encode(
+        spec, params["encoder"], jnp.stack([fq, fs]).astype(jnp.float32), start=k)), in_axes=(None, 0)))
+    preds, ds_err, good = [], [], []
+    for i in np.flatnonzero(test_q & pairs["hard"].any(1)):
+        cols = np.flatnonzero(pairs["hard"][i])
+        if len(dsift[i]) != len(cols):
+            return None, {}
+        preds.append(np.asarray(predict(pairs["q_feat"][i], pairs["s_feat"][i, cols]), np.float64))
+        ds_err.append(dsift[i])
+        good.append((pairs["pos"][i, cols] <= GATE_CORRECT[0]) & (pairs["rot"][i, cols] <= GATE_CORRECT[1]))
+    if not preds:
+        return None, {}
+    return calibrate_gate_by_selection(preds, ds_err, good)
+
+
 def sources_from_arguments(datasets: list[str], maps: list[str], splits: list[str],
                            hard_negatives: list[str]) -> list[dict]:
     """Training sources of the command line: datasets and maps pair up in order; each hard-negative
@@ -353,6 +425,10 @@ def train_scorer(sources: list[dict], out: str | Path, cfg: ScorerConfig = Score
         summary = Path(s["dataset"]) / "summary.json"
         datasets.append({"dataset": str(Path(s["dataset"]).resolve()), "splits": list(s.get("splits", ("db",))),
                          "seed": json.loads(summary.read_text()).get("seed") if summary.exists() else None})
+    gate, how = _calibrate_on_held_out_queries(params, cfg, pairs, sources, seed, limit)
+    if gate is not None:
+        report["gate_threshold_recall"] = report["gate_threshold"]
+        report["gate_threshold"], report["gate_calibration"] = gate, how
     digest = hashlib.sha1(pairs["q_feat"].tobytes() + pairs["s_feat"].tobytes()).hexdigest()
     report["pairs"] = {"images": int(len(pairs["place"])), "pairs": int(pairs["valid"].sum()),
                        "hard": int(pairs["hard"].sum())}

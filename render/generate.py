@@ -121,8 +121,10 @@ def _check_args(preset: str, occupancy: float, out: Path) -> None:
 
 
 def generate(preset: str, seed: int, out: str | Path, occupancy: float = DEFAULT_OCCUPANCY,
-             force: bool = False, progress: bool = True) -> dict:
-    """Generates a dataset into `out`; returns the summary dict (also written to summary.json)."""
+             force: bool = False, progress: bool = True, workers: int = 1, ray_address: str | None = None) -> dict:
+    """Generates a dataset into `out`; returns the summary dict (also written to summary.json).
+    With `workers` > 1 (or a Ray cluster address) the views are rendered by Ray workers, each with
+    its own Mitsuba scene, in the same batches: the files are byte-identical to one process's."""
     out = Path(out)
     _check_args(preset, occupancy, out)
     if out.exists() and any(out.iterdir()) and not force:
@@ -213,15 +215,14 @@ def generate(preset: str, seed: int, out: str | Path, occupancy: float = DEFAULT
                 (tmp / split / sub).mkdir(parents=True)
         pose_lines: dict[str, list[str]] = {"db": [], "query_static": [], "query_dynamic": []}
         occupancy_lines, occ_values = [], []
-        bar = tqdm(total=len(views), desc=f"render {preset}", unit="img", disable=not progress,
-                   mininterval=0.5 if sys.stderr.isatty() else 10.0)
         batch = BATCH_PIXELS // (W * H) or 1
-        for b0 in range(0, len(views), batch):
-            chunk = views[b0:b0 + batch]
-            for split in {v.split for v in chunk}:
-                sel = [v for v in chunk if v.split == split]
-                renderer = dyn_renderer if split == "query_dynamic" else map_renderer
-                rgbs, depths, insts = renderer.render_views(K, [(v.R, v.t) for v in sel], W, H, cfg["supersample"])
+        chunks = [views[b0:b0 + batch] for b0 in range(0, len(views), batch)]
+        per_chunk: dict[int, tuple[dict, list, list]] = {}
+        for c, rendered in _render_chunks(chunks, map_renderer, dyn_renderer, K, W, H, cfg["supersample"], preset,
+                                          workers, ray_address, progress):
+            lines: dict[str, list[str]] = {"db": [], "query_static": [], "query_dynamic": []}
+            occ_lines, occ_vals = [], []
+            for sel, (rgbs, depths, insts) in rendered:
                 for v, rgb, depth, inst in zip(sel, rgbs, depths, insts):
                     d = tmp / v.split
                     io.write_rgb(d / "rgb" / f"{v.name}.png", rgb)
@@ -229,13 +230,18 @@ def generate(preset: str, seed: int, out: str | Path, occupancy: float = DEFAULT
                     io.write_u16(d / "instances" / f"{v.name}.png", inst.astype(np.uint16))
                     present = [int(i) for i in np.unique(inst) if i != 0]
                     io.write_json(d / "instances" / f"{v.name}.json", {str(i): classes[str(i)] for i in present})
-                    pose_lines[v.split].append(io.format_pose_line(v.name, v.R, v.t))
+                    lines[v.split].append(io.format_pose_line(v.name, v.R, v.t))
                     if v.split == "query_dynamic":
                         frac = float(np.isin(inst, dynamic_ids).mean())
-                        occ_values.append(frac)
-                        occupancy_lines.append(f"{v.name} {frac:.6f}")
-            bar.update(len(chunk))
-        bar.close()
+                        occ_vals.append(frac)
+                        occ_lines.append(f"{v.name} {frac:.6f}")
+            per_chunk[c] = (lines, occ_lines, occ_vals)
+        for c in range(len(chunks)):                  # in view order, whatever order the chunks finished in
+            lines, occ_lines, occ_vals = per_chunk[c]
+            for split in pose_lines:
+                pose_lines[split] += lines[split]
+            occupancy_lines += occ_lines
+            occ_values += occ_vals
         for split, lines in pose_lines.items():
             (tmp / split / "poses.txt").write_text("\n".join(lines) + "\n")
         (tmp / "query_dynamic" / "occupancy.txt").write_text("\n".join(occupancy_lines) + "\n")
@@ -263,6 +269,45 @@ def generate(preset: str, seed: int, out: str | Path, occupancy: float = DEFAULT
         raise
     summary["seconds"] = time.perf_counter() - t_start
     return summary
+
+
+def _render_setup(map_args: tuple, dyn_args: tuple) -> dict:
+    return {"map": SceneRenderer(*map_args), "dyn": SceneRenderer(*dyn_args)}
+
+
+def _render_job(renderers: dict, job: tuple) -> list:
+    K, W, H, supersample, parts = job
+    return [(renderers["dyn"] if split == "query_dynamic" else renderers["map"]).render_views(
+        K, poses, W, H, supersample) for split, poses in parts]
+
+
+def _render_chunks(chunks: list, map_renderer, dyn_renderer, K, W: int, H: int, supersample: int, preset: str,
+                   workers: int, ray_address: str | None, progress: bool):
+    """Yields (chunk index, [(views of one split, (rgbs, depths, instances))]) for each chunk of
+    views, rendered here or by Ray workers (in completion order then)."""
+    from dinloc_jax import distributed
+
+    def split_parts(chunk):
+        splits = sorted({v.split for v in chunk})
+        return [[v for v in chunk if v.split == s] for s in splits]
+
+    parts = [split_parts(chunk) for chunk in chunks]
+    jobs = [(K, W, H, supersample, [(sel[0].split, [(v.R, v.t) for v in sel]) for sel in p]) for p in parts]
+    if not distributed.wanted(workers, ray_address):
+        renderers = {"map": map_renderer, "dyn": dyn_renderer}
+        bar = tqdm(total=sum(len(c) for c in chunks), desc=f"render {preset}", unit="img", disable=not progress,
+                   mininterval=0.5 if sys.stderr.isatty() else 10.0)
+        for c, job in enumerate(jobs):
+            yield c, list(zip(parts[c], _render_job(renderers, job)))
+            bar.update(len(chunks[c]))
+        bar.close()
+        return
+    with distributed.ray_session(workers, ray_address):
+        for c, rendered in distributed.run_pool(_render_setup, (map_renderer.build_args, dyn_renderer.build_args),
+                                                _render_job, jobs, workers=workers, address=ray_address,
+                                                desc=f"render {preset}", unit="img", progress=progress,
+                                                weights=[len(ch) for ch in chunks]):
+            yield c, list(zip(parts[c], rendered))
 
 
 def measure_occupancy(renderer, K: np.ndarray, poses: list, width: int, height: int, dynamic_ids: np.ndarray

@@ -45,6 +45,7 @@ class SceneRenderer:
     """
 
     def __init__(self, shapes: list[Shape], lights: list[PointLight], spaces: list[tuple], ambient: float = 0.12):
+        self.build_args = (shapes, lights, spaces, ambient)     # what a Ray worker rebuilds the scene from
         init_mitsuba()
         import drjit as dr
         import mitsuba as mi
@@ -63,9 +64,9 @@ class SceneRenderer:
             m.add_attribute("vertex_emission", 1, mi.Float(np.full(len(s.vertices), s.emissive, np.float32)))
             key = id(s.texture)
             if key not in bsdf_cache:
-                bsdf_cache[key] = mi.load_dict({
+                bsdf_cache[key] = mi.load_dict({     # a copy: arrays from Ray's object store are read-only
                     "type": "diffuse",
-                    "reflectance": {"type": "bitmap", "bitmap": mi.Bitmap(np.ascontiguousarray(s.texture, np.float32)),
+                    "reflectance": {"type": "bitmap", "bitmap": mi.Bitmap(np.array(s.texture, np.float32, order="C")),
                                     "raw": True, "wrap_mode": "repeat", "filter_type": "bilinear"}})
             m.set_bsdf(bsdf_cache[key])
             scene[f"shape{k}"] = m

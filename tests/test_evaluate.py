@@ -52,3 +52,30 @@ def test_malformed_results_name_the_line(tmp_path):
         read_results(p)
     with pytest.raises(EvaluateError, match="does not exist"):
         read_results(tmp_path / "nope.txt")
+
+
+def test_miss_causes_and_picked_best_on_known_records(seed):
+    """Two queries with three candidates each: one picks its best candidate (by rot + 10 pos),
+    one picks a worse one that misses while a good one was there (a selection miss)."""
+    from dinloc_jax.evaluate import miss_analysis
+    from dinloc_jax.records import Candidate, QueryRecord
+
+    rng = np.random.default_rng(seed)
+    R_gt = np.stack([np.eye(3), np.eye(3)])
+    t_gt = rng.normal(size=(2, 3))
+
+    def cand(dx):
+        return Candidate("db0", 10, 0.5, np.eye(3).tolist(), (t_gt[0] - np.array([dx, 0, 0])).tolist())
+
+    recs = {"a": QueryRecord("a", candidates=[cand(0.5), cand(0.01), cand(2.0)], selected=1),
+            "b": QueryRecord("b", candidates=[cand(0.05), cand(3.0), cand(1.5)], selected=1)}
+    for i, (name, r) in enumerate(recs.items()):
+        r.candidates = [Candidate(c.db, c.inliers, c.error, c.R, (np.array(c.t) - t_gt[0] + t_gt[i]).tolist())
+                        for c in r.candidates]
+        r.R, r.t = r.candidates[r.selected].R, r.candidates[r.selected].t
+    pos = np.array([0.01, 3.0])
+    rot = np.zeros(2)
+    out = miss_analysis(recs, ["a", "b"], pos, rot, R_gt, t_gt, {}, seed=seed)
+    assert out["picked_best"]["rate"] == 50.0 and out["picked_best"]["queries"] == 2
+    assert out["0.25m_10deg"]["misses"]["selection"] == 1
+    assert out["0.25m_10deg"]["ceiling"]["recall"] == 100.0

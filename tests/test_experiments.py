@@ -86,9 +86,11 @@ def test_benchmark_script(tiny_map, tiny_dataset, tmp_path):
     root.mkdir()
     (root / "data").symlink_to(tiny_dataset)      # reuse the session's dataset and map
     (root / "map").symlink_to(tiny_map)
-    _script("benchmark").main(["--presets", "tiny", "--seeds", "0", "--variants", "inloc", "d-inloc",
-                               "--splits", "query_dynamic", "--limit", "2", "--out", str(tmp_path)])
-    assert "d-inloc" in (tmp_path / "report.md").read_text()
+    _script("benchmark").main(["--presets", "tiny", "--seeds", "0", "--variants", "inloc", "d-inloc", "d-inloc++",
+                               "--compare", "d-inloc", "d-inloc++", "--splits", "query_dynamic", "--limit", "2",
+                               "--out", str(tmp_path)])
+    report = (tmp_path / "report.md").read_text()
+    assert "d-inloc++ vs d-inloc" in report and "picked the best candidate" in report
 
 
 def test_refine_basin_script(tiny_map, tiny_dataset, tmp_path):

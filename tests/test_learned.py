@@ -182,6 +182,8 @@ def test_gate_keeps_passing_candidates_and_falls_back_to_dsift_over_all(seed):
 def test_learned_scorer_in_the_scoring_stage(tmp_path, seed):
     """make_scorer('learned') from a checkpoint: colour inputs at the scorer's own size, the stage's
     output equal to score_many, padded views never chosen; a missing checkpoint named in the error."""
+    import cv2
+
     from dinloc_jax import stages
     from dinloc_jax.learned import score_many
     from dinloc_jax.scoring import make_scorer
@@ -204,6 +206,15 @@ def test_learned_scorer_in_the_scoring_stage(tmp_path, seed):
     ref = score_many(cfg, params, jnp.asarray(rgb, jnp.float32), jnp.asarray(synth, jnp.float32), jnp.asarray(~dyn))
     assert errors.shape == (2,) and np.allclose(errors, np.asarray(ref), rtol=1e-4, atol=1e-6)
     gate = make_scorer("learned+dsift", path)
-    assert np.isfinite(stages.score_candidates(gate, rgb, dyn, renders)).any()
+    assert gate.gate is not None and gate.threshold == pytest.approx(0.3) and not gate.colour
+    grey = np.stack([cv2.cvtColor(s, cv2.COLOR_RGB2GRAY) for s in renders.rgb]).astype(np.float32) / 255.0
+    grey_renders = renders._replace(grey=grey)
+    with pytest.raises(ValueError, match="has a gate"):
+        stages.score_candidates(gate, rgb, dyn, grey_renders)
+    gated = stages.score_candidates(gate, rgb, dyn, grey_renders, renders)
+    plain = stages.score_candidates(make_scorer("dsift"), rgb, dyn, grey_renders)
+    passed = np.asarray(ref) <= 0.3
+    expect = np.where(passed, plain, np.inf) if passed.any() else plain
+    assert np.array_equal(gated, expect)
     with pytest.raises(CheckpointError, match="nothing.npz does not exist"):
         make_scorer("learned", tmp_path / "nothing.npz")
