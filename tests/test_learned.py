@@ -140,9 +140,12 @@ def test_train_scorer_end_to_end(tiny_dataset, tiny_map, tmp_path, capsys):
     assert "Spearman" in printed and "frozen_features" in printed and "gate threshold" in printed
     cfg, params, prov = load_checkpoint(out.with_suffix(".npz"), ScorerConfig(width=96, height=64))
     n_hard = sum(len(r.candidates) for r in read_records(str(hard) + ".jsonl").values())
-    assert prov["pairs"]["hard"] == n_hard > 0 and prov["pairs"]["images"] == limit + 3
+    n_queries = len(load(tiny_dataset, splits=("query_dynamic",), check_files=False)["query_dynamic"].names)
+    assert prov["pairs"]["hard"] == n_hard > 0 and prov["pairs"]["images"] == limit + min(limit, n_queries)
     assert prov["test_pairs"] > 0 and prov["train_pairs"] > 0 and len(prov["pairs_sha1"]) == 40
-    assert np.isfinite(prov["gate_threshold"])
+    assert prov["gate_threshold"] > 0 and np.isfinite(prov.get("gate_threshold_recall", prov["gate_threshold"]))
+    if "gate_calibration" in prov:                                   # held-out queries with hard negatives
+        assert prov["gate_calibration"]["accuracy_with_gate"] >= prov["gate_calibration"]["accuracy_without_gate"]
     train, test = split_by_place(places[:limit])
     assert train.any() and test.any()
     assert not set(places[:limit][train]) & set(places[:limit][test])      # split by place, never by pair
@@ -218,3 +221,21 @@ def test_learned_scorer_in_the_scoring_stage(tmp_path, seed):
     assert np.array_equal(gated, expect)
     with pytest.raises(CheckpointError, match="nothing.npz does not exist"):
         make_scorer("learned", tmp_path / "nothing.npz")
+
+
+def test_gate_calibration_by_selection_picks_the_threshold_that_helps(seed):
+    """Query 0: dense RootSIFT prefers a wrong candidate that the scorer predicts badly, so a gate
+    below 0.6 fixes it; query 1 needs the gate above 0.3 (its good candidate is predicted 0.3)."""
+    from dinloc_jax.train_scorer import calibrate_gate_by_selection, gated_selection_accuracy
+
+    pred = [np.array([0.2, 0.6]), np.array([0.3, 0.9])]
+    dsift = [np.array([0.5, 0.1]), np.array([0.2, 0.4])]
+    good = [np.array([True, False]), np.array([True, False])]
+    t, how = calibrate_gate_by_selection(pred, dsift, good)
+    assert 0.3 <= t < 0.6 and how["accuracy_with_gate"] == 1.0 and how["accuracy_without_gate"] == 0.5
+    assert gated_selection_accuracy(0.1, pred, dsift, good) == 0.5          # all gated in both: dsift over all
+    rng = np.random.default_rng(seed)                                     # a scorer that never helps: +inf
+    p = [rng.uniform(size=4) for _ in range(5)]
+    d = [rng.uniform(size=4) for _ in range(5)]
+    g = [x == x.min() for x in d]                                         # dense RootSIFT is always right
+    assert calibrate_gate_by_selection(p, d, g)[0] == np.inf
