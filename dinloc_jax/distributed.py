@@ -21,7 +21,6 @@ import os
 from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
-RAY_VERSION = "2.60.0"
 MAX_RESTARTS = 3
 
 
@@ -74,21 +73,18 @@ class _Worker:
     """A Ray actor: `setup(*args)` builds its state once; `run(item)` calls `work(state, item)`."""
 
     def __init__(self, setup: Callable, work: Callable, torch_threads: int, *args):
+        import torch
+
         from dinloc_jax.jax_setup import enable_compilation_cache
 
         enable_compilation_cache()          # compiled kernels shared with the driver's runs, across workers
-        if torch_threads:
-            # torch's CPU kernels round differently with another thread count (Ray gives an actor 1):
-            # the driver's count makes features and descriptors bit-identical to the one-process path
-            import torch
-
-            torch.set_num_threads(torch_threads)
+        torch.set_num_threads(torch_threads)   # the driver's count, not Ray's 1 (see the module docstring)
         self.state = setup(*args)
         self.work = work
 
-    def run(self, index: int, item: Any) -> tuple[int, Any]:
+    def run(self, index: int, item: Any) -> Any:
         _maybe_crash_once(f"item {index}")
-        return index, self.work(self.state, item)
+        return self.work(self.state, item)
 
 
 def run_pool(setup: Callable, args: tuple, work: Callable, items: Sequence, *, workers: int,
@@ -98,6 +94,7 @@ def run_pool(setup: Callable, args: tuple, work: Callable, items: Sequence, *, w
     state = setup(*args) (args put in the object store once). `weights` (per item, e.g. images in a
     chunk) advance the progress bar. Needs an active `ray_session`."""
     import ray
+    import torch
     from tqdm import tqdm
 
     if not items:
@@ -105,31 +102,29 @@ def run_pool(setup: Callable, args: tuple, work: Callable, items: Sequence, *, w
     refs = tuple(ray.put(a) for a in args)
     actor_cls = ray.remote(num_cpus=1, max_restarts=MAX_RESTARTS, max_task_retries=MAX_RESTARTS)(_Worker)
     n = max(1, min(workers, len(items)))
-    import torch
-
-    threads = torch.get_num_threads()
-    actors = [actor_cls.remote(setup, work, threads, *refs) for _ in range(n)]   # top-level refs: resolved by Ray
+    actors = [actor_cls.remote(setup, work, torch.get_num_threads(), *refs)     # top-level refs: resolved by Ray
+              for _ in range(n)]
     weights = list(weights) if weights is not None else [1] * len(items)
     bar = tqdm(total=sum(weights), desc=f"{desc} ({n} workers)", unit=unit, disable=not progress)
-    pending, owner, nxt = {}, {}, 0
+    pending: dict = {}                      # ref -> (item index, actor)
+    nxt = 0
+
+    def submit(actor) -> None:
+        nonlocal nxt
+        if nxt < len(items):
+            pending[actor.run.remote(nxt, items[nxt])] = (nxt, actor)
+            nxt += 1
+
     try:
         for a in actors:                    # two items in flight per actor keeps them busy
-            for _ in range(2):
-                if nxt < len(items):
-                    ref = a.run.remote(nxt, items[nxt])
-                    pending[ref], owner[ref] = nxt, a
-                    nxt += 1
+            submit(a)
+            submit(a)
         while pending:
-            done, _ = ray.wait(list(pending), num_returns=1)
-            ref = done[0]
-            index, result = ray.get(ref)
-            a = owner.pop(ref)
-            del pending[ref]
+            (ref,), _ = ray.wait(list(pending), num_returns=1)
+            index, a = pending.pop(ref)
+            result = ray.get(ref)
             bar.update(weights[index])
-            if nxt < len(items):
-                new = a.run.remote(nxt, items[nxt])
-                pending[new], owner[new] = nxt, a
-                nxt += 1
+            submit(a)
             yield index, result
     finally:
         bar.close()

@@ -212,13 +212,13 @@ def _dataset_worker(kind: str, root: str, features: str, max_keypoints: int, ret
     from dinloc_jax.retrieval import GlobalDescriptor
 
     ds = load(root, splits=("db",), check_files=False)
-    model = Extractor(features, max_keypoints) if kind == "features" else GlobalDescriptor(retrieval_width)
-    return ds, model
+    describe = Extractor(features, max_keypoints).extract if kind == "features" else GlobalDescriptor(retrieval_width)
+    return ds, describe
 
 
 def _describe_chunk(state, names: list[str]) -> dict:
-    ds, model = state
-    return {n: (model.extract if hasattr(model, "extract") else model)(ds.read_rgb("db", n)) for n in names}
+    ds, describe = state
+    return {n: describe(ds.read_rgb("db", n)) for n in names}
 
 
 def _matcher(features: str, max_keypoints: int, feats: dict, size: tuple[int, int]):
@@ -246,19 +246,19 @@ def _prefill_caches_on_ray(ds, names: list[str], config: MapConfig, cdir: Path, 
     from dinloc_jax.features import FeatureCache
 
     cache = FeatureCache(cdir, config.features)
-    todo = [n for n in names if cache.get(f"db/{n}") is None]
+    jobs = _chunks([n for n in names if cache.get(f"db/{n}") is None], 16)
     args = (str(ds.root), config.features, config.max_keypoints, config.retrieval_width)
-    for _, got in distributed.run_pool(_dataset_worker, ("features", *args), _describe_chunk, _chunks(todo, 16),
+    for _, got in distributed.run_pool(_dataset_worker, ("features", *args), _describe_chunk, jobs,
                                        workers=workers, address=address, desc="features db", unit="img",
-                                       progress=progress, weights=[len(c) for c in _chunks(todo, 16)]):
+                                       progress=progress, weights=[len(c) for c in jobs]):
         cache.put_many({f"db/{k}": v for k, v in got.items()})
     gpath = cdir / "global-efficientnet_lite0.h5"
     gpath.parent.mkdir(parents=True, exist_ok=True)
     with h5py.File(gpath, "a") as f:
-        todo = [n for n in names if f"db/{n}" not in f]
-    for _, got in distributed.run_pool(_dataset_worker, ("retrieval", *args), _describe_chunk, _chunks(todo, 16),
+        jobs = _chunks([n for n in names if f"db/{n}" not in f], 16)
+    for _, got in distributed.run_pool(_dataset_worker, ("retrieval", *args), _describe_chunk, jobs,
                                        workers=workers, address=address, desc="retrieval db", unit="img",
-                                       progress=progress, weights=[len(c) for c in _chunks(todo, 16)]):
+                                       progress=progress, weights=[len(c) for c in jobs]):
         with h5py.File(gpath, "a") as f:
             for k, v in got.items():
                 f[f"db/{k}"] = v

@@ -223,15 +223,17 @@ def _localizer_on_worker(map_, dataset_root: str, split: str, config: LocalizeCo
     return Localizer(map_, ds, config, progress=False, write_caches=False), split
 
 
+def _localize_or_record_error(loc: Localizer, split: str, k: int, name: str) -> QueryRecord:
+    try:
+        return loc.localize_query(split, name, k)
+    except Exception as e:          # one bad query must not end the run
+        return QueryRecord(name, failure="error", reason=f"error: {type(e).__name__}: {e}")
+
+
 def _localize_on_worker(state, item: tuple[int, str]):
     loc, split = state
-    k, name = item
     loc.fresh = {}
-    try:
-        rec = loc.localize_query(split, name, k)
-    except Exception as e:          # one bad query must not end the run
-        rec = QueryRecord(name, failure="error", reason=f"error: {type(e).__name__}: {e}")
-    return rec, loc.fresh
+    return _localize_or_record_error(loc, split, *item), loc.fresh
 
 
 def _records(map_, ds, split: str, config: LocalizeConfig, todo: list[tuple[int, str]], progress: bool,
@@ -247,10 +249,7 @@ def _records(map_, ds, split: str, config: LocalizeConfig, todo: list[tuple[int,
     if not distributed.wanted(workers, ray_address):
         loc = Localizer(map_, ds, config, progress)
         for k, name in tqdm(todo, desc=desc, unit="query", disable=not progress):
-            try:
-                yield loc.localize_query(split, name, k)
-            except Exception as e:          # one bad query must not end the run
-                yield QueryRecord(name, failure="error", reason=f"error: {type(e).__name__}: {e}")
+            yield _localize_or_record_error(loc, split, k, name)
         return
     from dinloc_jax.features import FeatureCache
     from dinloc_jax.mapping import cache_dir

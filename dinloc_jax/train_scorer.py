@@ -68,13 +68,15 @@ def pose_errors(R_est: np.ndarray, t_est: np.ndarray, R: np.ndarray, t: np.ndarr
     return float(dpos), float(np.degrees(np.arccos(cos)))
 
 
-def _hard_negatives(results: list[str | Path]) -> dict[str, list[tuple[np.ndarray, np.ndarray]]]:
+def _hard_negatives(results: list[str | Path]) -> dict[str, list[tuple[np.ndarray, np.ndarray, float]]]:
+    """{query name: [(R, t, dense RootSIFT error or +inf)]} of the verified candidates in results files."""
     from dinloc_jax.records import read_records
 
     out: dict[str, list] = {}
     for path in results:
         for name, rec in read_records(Path(str(path) + ".jsonl")).items():
-            out.setdefault(name, []).extend((np.array(c.R), np.array(c.t)) for c in rec.candidates)
+            out.setdefault(name, []).extend((np.array(c.R), np.array(c.t), np.inf if c.error is None else c.error)
+                                            for c in rec.candidates)
     return out
 
 
@@ -84,7 +86,9 @@ def make_pairs(dataset_root: str | Path, map_root: str | Path, cfg: ScorerConfig
     """Encoded pairs of one dataset: {"q_feat" (Q, h, w, C) float16 frozen-prefix features of the
     queries, "q_painted" (Q, h, w, C) the same with dynamic pixels painted white, "s_feat"
     (Q, P, h, w, C) of the renders, "valid" (Q, P) bool (P = 15 + max_hard, hard negatives
-    padded), "hard" (Q, P) bool, "pos" / "rot" (Q, P) errors (m, deg), "target" (Q, P),
+    padded), "hard" (Q, P) bool, "dsift" (Q, P) the hard negatives' dense RootSIFT errors in their
+    results file (+inf when none could be computed, NaN for the other pairs), "pos" / "rot" (Q, P)
+    errors (m, deg), "target" (Q, P),
     "place" (Q,) str}. `hard_negatives` {split: [results files]} of `dinloc localize` runs."""
     import cv2
     from scipy.spatial.transform import Rotation
@@ -110,7 +114,7 @@ def make_pairs(dataset_root: str | Path, map_root: str | Path, cfg: ScorerConfig
     rng = np.random.default_rng(seed)
     tag = f"{Path(dataset_root).name}/"
     P = 1 + sum(n for *_, n in SCHEDULE) + max_hard
-    out = {key: [] for key in ("q_feat", "q_painted", "s_feat", "valid", "hard", "pos", "rot", "place")}
+    out = {key: [] for key in ("q_feat", "q_painted", "s_feat", "valid", "hard", "dsift", "pos", "rot", "place")}
     gamma = LocalizeConfig().gamma
     for split in splits:
         hard = _hard_negatives((hard_negatives or {}).get(split, []))
@@ -121,14 +125,15 @@ def make_pairs(dataset_root: str | Path, map_root: str | Path, cfg: ScorerConfig
             i = sp.index(name)
             R, t = sp.R[i], sp.t[i]
             C = -R.T @ t
-            poses, kinds = [], []
+            poses, kinds, dsift = [], [], []
             for rv, dt in perturbations(rng):
                 R_p = Rotation.from_rotvec(rv).as_matrix() @ R
                 poses.append((R_p, -R_p @ (C + dt)))
                 kinds.append(False)
-            for R_h, t_h in hard.get(name, [])[:max_hard]:
+            for R_h, t_h, d_h in hard.get(name, [])[:max_hard]:
                 poses.append((R_h, t_h))
                 kinds.append(True)
+                dsift.append(d_h)
             errs = np.array([pose_errors(R_p, t_p, R, t) for R_p, t_p in poses])
             rgb_full = ds.read_rgb(split, name)
             try:
@@ -151,6 +156,7 @@ def make_pairs(dataset_root: str | Path, map_root: str | Path, cfg: ScorerConfig
             out["s_feat"].append(s_feat)
             out["valid"].append(np.arange(P) < n)
             out["hard"].append(np.concatenate([kinds, pad]).astype(bool))
+            out["dsift"].append(np.concatenate([np.full(n - len(dsift), np.nan), dsift, np.full(P - n, np.nan)]))
             out["pos"].append(np.concatenate([errs[:, 0], pad]))
             out["rot"].append(np.concatenate([errs[:, 1], pad]))
             out["place"].append(place_of(C, tag))
@@ -223,6 +229,15 @@ def calibrate_gate_by_selection(pred: list[np.ndarray], dsift: list[np.ndarray],
                   "accuracy_with_gate": float(acc.max())}
 
 
+def predict_from_prefix(cfg: ScorerConfig, params: dict, fq, fs):
+    """The scorer's prediction from the cached frozen-prefix features of a query and a render
+    (the outputs of block frozen_blocks - 1)."""
+    from dinloc_jax.efficientnet import encode
+
+    f = encode(encoder_spec(), params["encoder"], jnp.stack([fq, fs]).astype(jnp.float32), start=cfg.frozen_blocks)
+    return apply_head(cfg, params["head"], f)
+
+
 def train(pairs: dict, cfg: ScorerConfig, *, epochs: int = 10, lr: float = 1e-4, batch: int = 16, seed: int = 0,
           progress: bool = True) -> tuple[dict, dict]:
     """Fine-tunes the scorer on `make_pairs` output; returns (params, report) with held-out
@@ -231,9 +246,6 @@ def train(pairs: dict, cfg: ScorerConfig, *, epochs: int = 10, lr: float = 1e-4,
     from scipy.stats import spearmanr
     from tqdm import tqdm
 
-    from dinloc_jax.efficientnet import encode
-
-    spec = encoder_spec()
     k = cfg.frozen_blocks
     params = init_params(jax.random.PRNGKey(seed), cfg)
     trainable = {"blocks": params["encoder"]["blocks"][k:], "head": params["encoder"]["head"],
@@ -242,8 +254,7 @@ def train(pairs: dict, cfg: ScorerConfig, *, epochs: int = 10, lr: float = 1e-4,
     def predict(tp, fq, fs):
         enc = {**params["encoder"], "blocks": params["encoder"]["blocks"][:k] + list(tp["blocks"]),
                "head": tp["head"]}
-        f = encode(spec, enc, jnp.stack([fq, fs]).astype(jnp.float32), start=k)
-        return apply_head(cfg, tp["scorer_head"], f)
+        return predict_from_prefix(cfg, {"encoder": enc, "head": tp["scorer_head"]}, fq, fs)
 
     batched = jax.vmap(predict, in_axes=(None, 0, 0))
 
@@ -314,7 +325,8 @@ def _pairs_cached(source: dict, cfg: ScorerConfig, cache_dir: Path, seed: int, l
                   progress: bool) -> dict:
     """`make_pairs` of one source {"dataset", "map", "splits", "hard_negatives"}, cached on disk
     under a key of everything it depends on."""
-    key = json.dumps({"dataset": str(Path(source["dataset"]).resolve()), "map": str(Path(source["map"]).resolve()),
+    key = json.dumps({"version": 2, "dataset": str(Path(source["dataset"]).resolve()),
+                      "map": str(Path(source["map"]).resolve()),
                       "splits": list(source.get("splits", ("db",))),
                       "hard": {s: [str(Path(p).resolve()) for p in v]
                                for s, v in sorted(source.get("hard_negatives", {}).items())},
@@ -334,47 +346,17 @@ def _pairs_cached(source: dict, cfg: ScorerConfig, cache_dir: Path, seed: int, l
     return pairs
 
 
-def _hard_negative_dsift(sources: list[dict], limit: int | None = None, max_hard: int = 25) -> list[np.ndarray]:
-    """Per image of the concatenated pairs (the order of `make_pairs` over the sources), the dense
-    RootSIFT errors (+inf where none) of its hard negatives, in pair order; empty for the others."""
-    from dinloc_jax.dataset import load
-    from dinloc_jax.records import read_records
-
-    out = []
-    for s in sources:
-        splits = tuple(s.get("splits", ("db",)))
-        ds = load(s["dataset"], splits=splits, check_files=False)
-        for split in splits:
-            errs: dict[str, list[float]] = {}
-            for path in s.get("hard_negatives", {}).get(split, []):
-                for name, rec in read_records(Path(str(path) + ".jsonl")).items():
-                    errs.setdefault(name, []).extend(np.inf if c.error is None else c.error for c in rec.candidates)
-            names = ds[split].names[:limit] if limit else ds[split].names
-            out += [np.array(errs.get(n, [])[:max_hard], np.float64) for n in names]
-    return out
-
-
-def _calibrate_on_held_out_queries(params: dict, cfg: ScorerConfig, pairs: dict, sources: list[dict], seed: int,
-                                   limit: int | None = None) -> tuple[float | None, dict]:
+def _calibrate_on_held_out_queries(params: dict, cfg: ScorerConfig, pairs: dict, seed: int
+                                   ) -> tuple[float | None, dict]:
     """`calibrate_gate_by_selection` on the held-out places' query images with hard negatives
     (None when there are none)."""
-    from dinloc_jax.efficientnet import encode
-
     _, test_q = split_by_place(pairs["place"], seed=seed, must_hold=pairs["hard"].any(1))
-    dsift = _hard_negative_dsift(sources, limit)
-    if len(dsift) != len(pairs["place"]):
-        return None, {}
-    spec = encoder_spec()
-    k = cfg.frozen_blocks
-    predict = jax.jit(jax.vmap(lambda fq, fs: apply_head(cfg, params["head"], encode(
-        spec, params["encoder"], jnp.stack([fq, fs]).astype(jnp.float32), start=k)), in_axes=(None, 0)))
+    predict = jax.jit(jax.vmap(lambda fq, fs: predict_from_prefix(cfg, params, fq, fs), in_axes=(None, 0)))
     preds, ds_err, good = [], [], []
     for i in np.flatnonzero(test_q & pairs["hard"].any(1)):
         cols = np.flatnonzero(pairs["hard"][i])
-        if len(dsift[i]) != len(cols):
-            return None, {}
         preds.append(np.asarray(predict(pairs["q_feat"][i], pairs["s_feat"][i, cols]), np.float64))
-        ds_err.append(dsift[i])
+        ds_err.append(pairs["dsift"][i, cols])
         good.append((pairs["pos"][i, cols] <= GATE_CORRECT[0]) & (pairs["rot"][i, cols] <= GATE_CORRECT[1]))
     if not preds:
         return None, {}
@@ -425,7 +407,7 @@ def train_scorer(sources: list[dict], out: str | Path, cfg: ScorerConfig = Score
         summary = Path(s["dataset"]) / "summary.json"
         datasets.append({"dataset": str(Path(s["dataset"]).resolve()), "splits": list(s.get("splits", ("db",))),
                          "seed": json.loads(summary.read_text()).get("seed") if summary.exists() else None})
-    gate, how = _calibrate_on_held_out_queries(params, cfg, pairs, sources, seed, limit)
+    gate, how = _calibrate_on_held_out_queries(params, cfg, pairs, seed)
     if gate is not None:
         report["gate_threshold_recall"] = report["gate_threshold"]
         report["gate_threshold"], report["gate_calibration"] = gate, how
