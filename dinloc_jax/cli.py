@@ -12,7 +12,7 @@ def _cmd_generate(args) -> int:
     from render.generate import format_summary, generate
 
     summary = generate(args.preset, args.seed, args.out, args.occupancy, force=args.force, workers=args.workers,
-                       ray_address=args.ray_address)
+                       ray_address=args.ray_address, sweeps=args.sweeps)
     print(format_summary(summary))
     return 0
 
@@ -140,6 +140,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--occupancy", type=float, default=0.20,
                    help="target mean dynamic occupancy of query_dynamic images, in (0, 0.9)")
     g.add_argument("--force", action="store_true", help="replace an existing non-empty --out")
+    g.add_argument("--sweeps", type=int, default=None,
+                   help="render only part of the building: this many map sweeps (those nearest the first query "
+                        "sweep) and the query sweeps among them; for measuring a large preset's costs")
     _add_ray_arguments(g)
     g.set_defaults(func=_cmd_generate)
 

@@ -187,23 +187,31 @@ TSDF_SHARD_IMAGES = 144      # images fused into one partial volume; fixed, so t
 TSDF_BATCH = 36
 
 
-def _fuse_shard(grid: tuple, job: tuple) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """One TSDF shard: its images fused, in batches of TSDF_BATCH, into an empty volume of the
-    map's grid (origin, voxel size, dims, K); returns its (tsdf_sum, weight, color_sum)."""
+def _fuse_shard(state: tuple, job: tuple) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One TSDF shard: its db images (job = (R (n,3,3), t (n,3), names)) read at the grid's
+    stride and fused, in batches of TSDF_BATCH, into an empty volume of the map's grid; state =
+    (grid (origin, voxel size, dims, K at the stride, stride), dataset). Returns the shard's
+    (tsdf_sum, weight, color_sum). The images are read where the shard is fused, so only the
+    shards in flight are in memory (at the paper preset's 1344 x 756 all of them would be 1.8 MB
+    an image) and the driver reads none of them."""
     from dinloc_jax.tsdf import Volume, integrate
 
-    origin, voxel, dims, K_s = grid
-    R, t, depths, rgbs = job
+    (origin, voxel, dims, K_s, s), ds = state
+    R, t, names = job
     vol = Volume(origin, voxel, np.zeros(dims, np.float32), np.zeros(dims, np.float32),
                  np.zeros((*dims, 3), np.float32))
     for b in range(0, len(R), TSDF_BATCH):
         sl = slice(b, b + TSDF_BATCH)
-        vol = integrate(vol, K_s, R[sl], t[sl], depths[sl], rgbs[sl])
+        depths = np.stack([ds.read_depth("db", n)[::s, ::s] for n in names[sl]])
+        rgbs = np.stack([ds.read_rgb("db", n)[::s, ::s] for n in names[sl]])
+        vol = integrate(vol, K_s, R[sl], t[sl], depths, rgbs)
     return vol.tsdf_sum, vol.weight, vol.color_sum
 
 
-def _same(x):
-    return x
+def _tsdf_worker(grid: tuple, root: str) -> tuple:
+    from dinloc_jax.dataset import load
+
+    return grid, load(root, splits=("db",), check_files=False)
 
 
 def _dataset_worker(kind: str, root: str, features: str, max_keypoints: int, retrieval_width: int):
@@ -362,14 +370,11 @@ def _build_map(dataset_root, out, config: MapConfig, progress: bool, force: bool
         s = config.tsdf_stride
         K_s = np.diag([1.0 / s, 1.0 / s, 1.0]) @ K
         kp_xyz = np.zeros((len(keypoints), 3), np.float32)
-        depths, rgbs = [], []
         lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
         for i, name in enumerate(tqdm(db.names, desc="read depth", unit="img", disable=not progress)):
             depth = ds.read_depth("db", name)        # sizes checked up front (_check_image_sizes)
             kp_xyz[offsets[i]:offsets[i + 1]] = _keypoint_xyz(feats[name].keypoints, depth, K, db.R[i], db.t[i])
-            d, c = depth[::s, ::s], ds.read_rgb("db", name)[::s, ::s]
-            depths.append(d)
-            rgbs.append(c)
+            d = depth[::s, ::s]
             v, u = np.nonzero(d > 0)
             if len(u):
                 X = _world_points(K_s, db.R[i], db.t[i], u, v, d[v, u])
@@ -381,17 +386,20 @@ def _build_map(dataset_root, out, config: MapConfig, progress: bool, force: bool
             splits = np.cumsum(np.bincount(track[members], minlength=num_tracks))[:-1]
             for k, idx in enumerate(np.split(order, splits)):
                 track_xyz[k] = np.nanmedian(kp_xyz[idx], axis=0) if np.isfinite(kp_xyz[idx, 0]).any() else np.nan
+        timings["points_bounds"] = time.perf_counter() - t0
+
+        t0 = time.perf_counter()
         margin = 2 * config.voxel_size
         volume = empty_volume(lo - margin, hi + margin, config.voxel_size)
-        grid = (volume.origin, volume.voxel_size, tuple(int(d) for d in volume.weight.shape), K_s)
-        shards = [slice(b, b + TSDF_SHARD_IMAGES) for b in range(0, len(db), TSDF_SHARD_IMAGES)]
-        jobs = [(db.R[sl], db.t[sl], np.stack(depths[sl]), np.stack(rgbs[sl])) for sl in shards]
+        grid = (volume.origin, volume.voxel_size, tuple(int(d) for d in volume.weight.shape), K_s, s)
+        jobs = [(db.R[b:b + TSDF_SHARD_IMAGES], db.t[b:b + TSDF_SHARD_IMAGES], db.names[b:b + TSDF_SHARD_IMAGES])
+                for b in range(0, len(db), TSDF_SHARD_IMAGES)]
         if on_ray:
-            results = distributed.run_pool(_same, (grid,), _fuse_shard, jobs, workers=workers,
+            results = distributed.run_pool(_tsdf_worker, (grid, str(ds.root)), _fuse_shard, jobs, workers=workers,
                                            address=ray_address, desc="TSDF fusion", unit="img", progress=progress,
-                                           weights=[len(j[0]) for j in jobs])
+                                           weights=[len(j[2]) for j in jobs])
         else:
-            results = ((k, _fuse_shard(grid, job)) for k, job in
+            results = ((k, _fuse_shard((grid, ds), job)) for k, job in
                        enumerate(tqdm(jobs, desc="TSDF fusion", unit="shard", disable=not progress)))
         pending, nxt = {}, 0
         for k, parts in results:                  # summed in shard order, whatever order they finish in
@@ -401,8 +409,10 @@ def _build_map(dataset_root, out, config: MapConfig, progress: bool, force: bool
                 volume = Volume(volume.origin, volume.voxel_size, volume.tsdf_sum + ts, volume.weight + wt,
                                 volume.color_sum + cs)
                 nxt += 1
+        timings["tsdf_fusion"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
         vertices, faces, colors = extract_mesh(volume)
-        timings["tsdf_mesh"] = time.perf_counter() - t0
+        timings["mesh"] = time.perf_counter() - t0
 
         arrays = dict(db_names=np.array(db.names), R=db.R.astype(np.float64), t=db.t.astype(np.float64),
                       global_desc=gdesc, kp_offsets=offsets, keypoints=keypoints, kp_xyz=kp_xyz,

@@ -70,6 +70,52 @@ def peer_pose(corr, row: int, K: np.ndarray, size: tuple[int, int], threshold_px
     return pose.R, pose.t
 
 
+def reprojection_residuals(uv: np.ndarray, X: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray
+                           ) -> np.ndarray:
+    """(N,) pixel distance between uv (N, 2) and the projection of X (N, 3) by world-to-camera
+    (R, t) and K (inf behind the camera)."""
+    xc = X.astype(np.float64) @ np.asarray(R, np.float64).T + np.asarray(t, np.float64)
+    z = xc[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        p = (xc[:, :2] / z[:, None]) * np.diag(K)[:2] + K[:2, 2]
+    return np.where(z > 1e-6, np.linalg.norm(p - uv, axis=1), np.inf)
+
+
+def ground_truth_consistency(uv: np.ndarray, X: np.ndarray, K: np.ndarray, est: tuple, gt: tuple,
+                             inlier_px: float) -> tuple[float, float, int]:
+    """How well the ground-truth pose explains the matches the estimate rests on: the median
+    reprojection residual (px) of the estimate's inliers (within `inlier_px` under `est`) under
+    `gt` and under `est`, and their count. A ground truth that explains its own map's matches
+    worse than the estimate does bounds the precision any estimator can show against it."""
+    r_est = reprojection_residuals(uv, X, K, *est)
+    inl = r_est <= inlier_px
+    if not inl.any():
+        return float("nan"), float("nan"), 0
+    return float(np.median(reprojection_residuals(uv[inl], X[inl], K, *gt))), float(np.median(r_est[inl])), \
+        int(inl.sum())
+
+
+def _angular_speed(ds, split: str) -> np.ndarray:
+    """(Q,) deg/s of each query camera from the ground truth of its neighbours in time (all
+    splits' frames, names = timestamps), nan where names are not timestamps."""
+    try:
+        times = {s: np.array([float(n) for n in ds[s].names]) for s in ("db", split)}
+    except ValueError:
+        return np.full(len(ds[split].names), np.nan)
+    all_t = np.concatenate([times["db"], times[split]])
+    all_R = np.concatenate([ds["db"].R, ds[split].R])
+    order = np.argsort(all_t)
+    all_t, all_R = all_t[order], all_R[order]
+    out = []
+    for tq, Rq in zip(times[split], ds[split].R):
+        i = int(np.searchsorted(all_t, tq))
+        nb = [j for j in (i - 1, i + 1) if 0 <= j < len(all_t) and all_t[j] != tq]
+        speeds = [np.degrees(np.arccos(np.clip((np.trace(all_R[j] @ Rq.T) - 1) / 2, -1, 1))) / abs(all_t[j] - tq)
+                  for j in nb]
+        out.append(float(np.mean(speeds)) if speeds else np.nan)
+    return np.asarray(out)
+
+
 def run_real(map_root: Path, data: Path, out: Path, variants: list[str], *, segmenter: str = "none",
              refine: bool = False, seed: int = 0, split: str = "query", progress: bool = True) -> dict:
     """Localizes `split` with each variant (the map's segmenter for those with masks), plus the
@@ -90,7 +136,7 @@ def run_real(map_root: Path, data: Path, out: Path, variants: list[str], *, segm
     for variant in variants:
         cfg = LocalizeConfig(variant=variant, seed=seed, segmenter=segmenter, refine=refine)
         loc = Localizer(map_, ds, cfg, progress=False)
-        found, peer, recs = {}, {}, []
+        found, peer, recs, consistency = {}, {}, [], {}
         t0 = time.perf_counter()
         for k, name in enumerate(tqdm(sp.names, desc=f"localize {variant}", unit="query", disable=not progress)):
             rec = loc.localize_query(split, name, k)
@@ -98,6 +144,13 @@ def run_real(map_root: Path, data: Path, out: Path, variants: list[str], *, segm
             if rec.localized:
                 found[name] = (np.asarray(rec.R), np.asarray(rec.t))
                 chosen = rec.candidates[rec.selected].db
+                row = rec.retrieved.index(chosen)
+                corr = loc.last_correspondences
+                v = corr.valid[row]
+                gi = sp.names.index(name)
+                consistency[name] = ground_truth_consistency(
+                    corr.uv[row][v], corr.X[row][v], ds.intrinsics.K, found[name], (sp.R[gi], sp.t[gi]),
+                    cfg.pnp_threshold_px)
                 p = peer_pose(loc.last_correspondences, rec.retrieved.index(chosen), ds.intrinsics.K,
                               (ds.intrinsics.width, ds.intrinsics.height), cfg.pnp_threshold_px)
                 if p is not None:
@@ -117,10 +170,15 @@ def run_real(map_root: Path, data: Path, out: Path, variants: list[str], *, segm
         rows[label]["seconds_per_query"] = timings[variant]
         rows[label]["stage_seconds_per_query"] = stage
         _failure_pictures(loc, ds, split, sp, found, pos, rot, out / "failures" / variant)
+        rows[label]["ground_truth_consistency"] = _consistency_summary(sp.names, pos, rot, consistency,
+                                                                       _angular_speed(ds, split))
     text = format_real(rows)
     diff = split_difficulty(ds, split)
     text += (f"\n\nNearest map camera to a query: median {diff['median_m']:.3f} m / {diff['median_deg']:.1f} deg "
              f"(max {diff['max_m']:.3f} m / {diff['max_deg']:.1f} deg).\n")
+    for variant in variants:
+        label = variant + (" + refine" if refine else "")
+        text += "\n" + format_consistency(label, rows[label]["ground_truth_consistency"])
     for variant in variants:
         label = variant + (" + refine" if refine else "")
         st = rows[label]["stage_seconds_per_query"]
@@ -129,6 +187,42 @@ def run_real(map_root: Path, data: Path, out: Path, variants: list[str], *, segm
     (out / "table.md").write_text(text + "\n")
     (out / "metrics.json").write_text(json.dumps({"rows": rows, "split": diff}, indent=1))
     return {"rows": rows, "split": diff, "text": text}
+
+
+def _consistency_summary(names: list[str], pos: np.ndarray, rot: np.ndarray, consistency: dict,
+                         speed: np.ndarray) -> dict:
+    """Per group of queries (hits / misses at the first REAL_THRESHOLDS): how many, the median
+    residual of the estimate's inliers under the ground truth and under the estimate (px), how
+    many of the group the ground truth explains worse than the estimate, the median angular speed
+    (deg/s)."""
+    d, a = REAL_THRESHOLDS[0]
+    hit = hits_at(pos, rot, d, a)
+    out = {}
+    for group, sel in (("hits", hit), ("misses", ~hit)):
+        idx = [i for i in np.nonzero(sel)[0] if names[i] in consistency]
+        gt = np.array([consistency[names[i]][0] for i in idx])
+        est = np.array([consistency[names[i]][1] for i in idx])
+        out[group] = {"queries": int(sel.sum()), "gt_residual_px": float(np.nanmedian(gt)) if idx else None,
+                      "estimate_residual_px": float(np.nanmedian(est)) if idx else None,
+                      "gt_worse": int(np.sum(gt > est)), "angular_speed_deg_s": float(np.nanmedian(speed[sel]))
+                      if sel.any() and np.isfinite(speed[sel]).any() else None}
+    return out
+
+
+def format_consistency(label: str, c: dict) -> str:
+    d, a = REAL_THRESHOLDS[0]
+    parts = []
+    for group in ("hits", "misses"):
+        g = c[group]
+        if g["gt_residual_px"] is None:
+            parts.append(f"{g['queries']} {group}")
+            continue
+        turn = g["angular_speed_deg_s"]
+        speed = "" if turn is None else f", camera turning at a median {turn:.0f} deg/s"
+        parts.append(f"{g['queries']} {group}: the estimate's inliers lie a median {g['gt_residual_px']:.2f} px from "
+                     f"their projection under the ground truth vs {g['estimate_residual_px']:.2f} px under the "
+                     f"estimate (ground truth worse for {g['gt_worse']}){speed}")
+    return f"{label}, ground truth against its own map at ({d:g} m, {a:g} deg): " + "; ".join(parts)
 
 
 def _failure_pictures(loc, ds, split, sp, poses: dict, pos, rot, folder: Path, worst: int = 4) -> None:

@@ -215,7 +215,9 @@ def refine_pose(R: Float[Array, "3 3"], t: Float[Array, "3"], K: Float[Array, "3
     n_last = jnp.int32(0)
     for li, s in enumerate(cfg.levels):
         fq, kq = feature_map(query_grey, query_keep, s, cfg.sigma)
-        fr, _ = feature_map(ref_grey, jnp.ones_like(ref_grey, bool), s, cfg.sigma)
+        # The reference's features at the query level's pixel size (whatever the reference's own
+        # resolution), so that both are smoothed alike and their gradients are in the same units.
+        fr, _ = feature_map(ref_grey, jnp.ones_like(ref_grey, bool), s * W / Wr, cfg.sigma)
         K_l = _level_intrinsics(K.astype(dt), fq.shape[1] / W, fq.shape[0] / H)
         sx, sy = fr.shape[1] / Wr, fr.shape[0] / Hr
         f_ref, inside = _bilinear(fr, jnp.stack([(uv_ref[:, 0] + 0.5) * sx - 0.5, (uv_ref[:, 1] + 0.5) * sy - 0.5], 1))

@@ -99,6 +99,16 @@ def _select_query_sweeps(sweeps: list, spaces: list, n: int, rng) -> list[int]:
     return sorted(chosen)
 
 
+def _part_of_building(sweeps: list, map_idx: list[int], q_idx: list[int], n: int) -> tuple[list[int], list[int]]:
+    """The `n` map sweeps nearest the first query sweep, and the query sweeps with a kept map
+    sweep within 2.2 m (the first always kept): a connected part of the building."""
+    pts = np.asarray(sweeps, float)
+    anchor = pts[q_idx[0]]
+    kept = sorted(sorted(map_idx, key=lambda i: (float(np.linalg.norm(pts[i] - anchor)), i))[:n])
+    queries = [q for q in q_idx if q == q_idx[0] or np.linalg.norm(pts[kept] - pts[q], axis=1).min() <= 2.2]
+    return kept, queries
+
+
 def _shapes(parts, linear_tex: dict, instance: int = 0) -> list[Shape]:
     return [Shape(p.vertices, p.faces, p.uv, linear_tex[p.texture], instance, p.emissive) for p in parts]
 
@@ -121,12 +131,18 @@ def _check_args(preset: str, occupancy: float, out: Path) -> None:
 
 
 def generate(preset: str, seed: int, out: str | Path, occupancy: float = DEFAULT_OCCUPANCY,
-             force: bool = False, progress: bool = True, workers: int = 1, ray_address: str | None = None) -> dict:
+             force: bool = False, progress: bool = True, workers: int = 1, ray_address: str | None = None,
+             sweeps: int | None = None) -> dict:
     """Generates a dataset into `out`; returns the summary dict (also written to summary.json).
     With `workers` > 1 (or a Ray cluster address) the views are rendered by Ray workers, each with
-    its own Mitsuba scene, in the same batches: the files are byte-identical to one process's."""
+    its own Mitsuba scene, in the same batches: the files are byte-identical to one process's.
+    `sweeps` renders only part of the building (the whole scene is still built and placed): the
+    `sweeps` map sweeps nearest the first query sweep and the query sweeps among them (see
+    `_part_of_building`); for measuring a large preset's costs without rendering all of it."""
     out = Path(out)
     _check_args(preset, occupancy, out)
+    if sweeps is not None and sweeps < 2:
+        raise GenerateError(f"--sweeps must be at least 2 (map sweeps to render), got {sweeps}")
     if out.exists() and any(out.iterdir()) and not force:
         raise GenerateError(f"--out {out} already exists and is not empty (pass --force to replace it)")
     t_start = time.perf_counter()
@@ -140,6 +156,8 @@ def generate(preset: str, seed: int, out: str | Path, occupancy: float = DEFAULT
     if not q_idx:
         raise GenerateError(f"preset {preset!r} produced no usable query sweep (seed {seed}); try another seed")
     map_idx = [i for i in range(len(lay.sweeps)) if i not in q_idx]
+    if sweeps is not None:
+        map_idx, q_idx = _part_of_building(lay.sweeps, map_idx, q_idx, sweeps)
     intr = cameras.intrinsics(cfg["width"], cfg["height"], cfg["focal"])
     K = cameras.K_matrix(intr)
     W, H = intr["width"], intr["height"]
@@ -171,6 +189,7 @@ def generate(preset: str, seed: int, out: str | Path, occupancy: float = DEFAULT
     init_mitsuba()
     map_shapes = base_shapes + [s for o in map_objs for s in _shapes(o.parts, linear, o.instance)]
     map_renderer = SceneRenderer(map_shapes, lights, spaces)
+    t_scene = time.perf_counter()
 
     low = 8
     K_low = scale_intrinsics(K, (W, H), (W / low, H / low))
@@ -218,8 +237,10 @@ def generate(preset: str, seed: int, out: str | Path, occupancy: float = DEFAULT
         batch = BATCH_PIXELS // (W * H) or 1
         chunks = [views[b0:b0 + batch] for b0 in range(0, len(views), batch)]
         per_chunk: dict[int, tuple[dict, list, list]] = {}
+        t_render, t_write = time.perf_counter(), 0.0
         for c, rendered in _render_chunks(chunks, map_renderer, dyn_renderer, K, W, H, cfg["supersample"], preset,
                                           workers, ray_address, progress):
+            t0 = time.perf_counter()
             lines: dict[str, list[str]] = {"db": [], "query_static": [], "query_dynamic": []}
             occ_lines, occ_vals = [], []
             for sel, (rgbs, depths, insts) in rendered:
@@ -236,6 +257,9 @@ def generate(preset: str, seed: int, out: str | Path, occupancy: float = DEFAULT
                         occ_vals.append(frac)
                         occ_lines.append(f"{v.name} {frac:.6f}")
             per_chunk[c] = (lines, occ_lines, occ_vals)
+            t_write += time.perf_counter() - t0
+        timings = {"scene": t_scene - t_start, "placement": t_render - t_scene,
+                   "render": time.perf_counter() - t_render - t_write, "write": t_write}
         for c in range(len(chunks)):                  # in view order, whatever order the chunks finished in
             lines, occ_lines, occ_vals = per_chunk[c]
             for split in pose_lines:
@@ -252,6 +276,7 @@ def generate(preset: str, seed: int, out: str | Path, occupancy: float = DEFAULT
         summary = {
             "preset": preset, "seed": seed, "images": {s: len(lines) for s, lines in pose_lines.items()},
             "sweeps": {"map": len(map_idx), "query": len(q_idx)},
+            **({"part_of_building": {"sweeps_in_building": len(lay.sweeps)}} if sweeps is not None else {}),
             "objects": {"map": len(map_objs), "moved": len(moved),
                         "added": len(added), "people": sum(o.cls == "person" for o in added)},
             "occupancy_target": occupancy,
@@ -268,6 +293,7 @@ def generate(preset: str, seed: int, out: str | Path, occupancy: float = DEFAULT
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     summary["seconds"] = time.perf_counter() - t_start
+    summary["timings"] = timings          # not in summary.json: the files do not depend on the run
     return summary
 
 
@@ -363,7 +389,8 @@ def _write_scene(d: Path, lay, map_objs, added, moved, q_idx, map_idx, cfg, pres
                    "query_dynamic": "static scene + tv + map objects not moved + objects moved/added"}})
     io.write_json(d / "sweeps.json", {
         "camera_height": CAMERA_HEIGHT,
-        "sweeps": [{"id": i, "x": round(x, 4), "y": round(y, 4), "role": "query" if i in q_idx else "map",
+        "sweeps": [{"id": i, "x": round(x, 4), "y": round(y, 4),
+                    "role": "query" if i in q_idx else "map" if i in map_idx else "not rendered",
                     "space": lay.spaces[lay.sweep_space[i]].name} for i, (x, y) in enumerate(lay.sweeps)],
         "spaces": [{"name": s.name, "kind": s.kind, "x0": s.x0, "y0": s.y0, "x1": s.x1, "y1": s.y1,
                     "height": s.height} for s in lay.spaces]})
@@ -388,4 +415,6 @@ def format_summary(s: dict) -> str:
             f"{a['aim']:.1%} -> {a['measured']:.1%}" for a in s["occupancy_attempts"]))
     if "seconds" in s:
         lines.append(f"time {s['seconds']:.1f} s")
+    if "timings" in s:
+        lines.append("  of which " + ", ".join(f"{k.replace('_', ' ')} {v:.1f} s" for k, v in s["timings"].items()))
     return "\n".join(lines)

@@ -6,6 +6,7 @@ import importlib.util
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 EXPERIMENTS = Path(__file__).resolve().parents[1] / "experiments"
@@ -20,8 +21,8 @@ def _script(name: str):
 
 def test_every_script_is_covered():
     assert {p.stem for p in EXPERIMENTS.glob("*.py")} == {"ablation", "benchmark", "curves", "mask_accuracy",
-                                                           "occupancy", "refine_basin", "tum_fr1_desk",
-                                                           "sevenscenes"}
+                                                           "occupancy", "refine_basin", "refine_references",
+                                                           "tum_fr1_desk", "sevenscenes"}
 
 
 @pytest.fixture(scope="module")
@@ -97,6 +98,30 @@ def test_refine_basin_script(tiny_map, tiny_dataset, tmp_path):
     _script("refine_basin").main(["--data", str(tiny_dataset), "--map", str(tiny_map), "--queries", "1",
                                   "--meters", "0.1", "--degrees", "2", "--out", str(tmp_path)])
     assert (tmp_path / "basin.png").stat().st_size > 1000 and (tmp_path / "basin.md").exists()
+
+
+def test_refine_references_script(tiny_map, tiny_dataset, tmp_path):
+    """Against the query's own image and depth the refinement must return to the truth (the method
+    alone); the other references are measured, not bounded."""
+    _script("refine_references").main(["--data", str(tiny_dataset), "--map", str(tiny_map), "--queries", "2",
+                                       "--out", str(tmp_path)])
+    rows = json.loads((tmp_path / "references.json").read_text())["rows"]
+    assert rows["start"]["median_m"] == pytest.approx(0.1, abs=1e-4)
+    assert rows["own image at the truth"]["median_m"] < 0.01
+    assert set(rows) == {"start", *_script("refine_references").REFERENCES}
+
+
+def test_drop_occluded_keeps_visible_points_only():
+    """A fronto-parallel wall 3 m away seen by the reference; the query at the same pose sees it
+    all (kept), a query surface 1 m away hides it (dropped), a query turned away sees none."""
+    drop = _script("refine_references").drop_occluded
+    K = np.array([[100.0, 0, 31.5], [0, 100.0, 23.5], [0, 0, 1]])
+    depth = np.full((48, 64), 3.0, np.float32)
+    R, t = np.eye(3), np.zeros(3)
+    assert (drop(depth, K, R, t, R, t, np.full((48, 64), 3.0)) > 0).all()
+    assert (drop(depth, K, R, t, R, t, np.full((48, 64), 1.0)) == 0).all()
+    R_away = np.diag([-1.0, 1.0, -1.0])                 # turned by 180 deg about y: the wall behind it
+    assert (drop(depth, K, R, t, R_away, t, np.zeros((48, 64))) == 0).all()
 
 
 def test_sevenscenes_script(tmp_path):

@@ -208,6 +208,26 @@ def test_bad_input_gives_clear_errors(tmp_path):
     r = _run_cli("generate", "--preset", "tiny", "--out", str(blocker / "sub" / "data"))
     assert r.returncode != 0 and "cannot create output folder" in r.stderr and "Traceback" not in r.stderr
     assert not (tmp_path / "x").exists()
+    r = _run_cli("generate", "--preset", "tiny", "--sweeps", "1", "--out", str(tmp_path / "x"))
+    assert r.returncode != 0 and "--sweeps must be at least 2" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_part_of_building_keeps_the_map_sweeps_nearest_the_first_query_sweep(seed):
+    """`--sweeps N`: the N map sweeps nearest the first query sweep (checked against a brute-force
+    sort), and only the query sweeps that have one of them within 2.2 m."""
+    rng = np.random.default_rng(seed)
+    sweeps = [(float(x), float(y)) for x, y in rng.uniform(0, 30, size=(60, 2))]
+    q_idx = sorted(int(i) for i in rng.choice(60, size=6, replace=False))
+    map_idx = [i for i in range(60) if i not in q_idx]
+    kept, queries = gen._part_of_building(sweeps, map_idx, q_idx, 8)
+    pts = np.asarray(sweeps)
+    d = np.linalg.norm(pts[map_idx] - pts[q_idx[0]], axis=1)
+    assert kept == sorted(np.asarray(map_idx)[np.argsort(d, kind="stable")[:8]].tolist())
+    assert queries[0] == q_idx[0] and set(queries) <= set(q_idx)
+    for q in q_idx[1:]:
+        near = np.linalg.norm(pts[kept] - pts[q], axis=1).min() <= 2.2
+        assert (q in queries) == near
+    assert gen._part_of_building(sweeps, map_idx, q_idx, 100)[0] == map_idx      # more than there are: all
 
 
 def test_failure_leaves_nothing_half_written(tmp_path, monkeypatch):

@@ -23,10 +23,10 @@ def _texture(x, y, phases):
     return np.clip(v, 0, 1)
 
 
-def _render(R, t, phases):
-    """Grey image and z-depth of the wall z = WALL_Z seen by world-to-camera (R, t)."""
-    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
-    rays_cam = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
+def _render(R, t, phases, Kc=K, size=(W, H)):
+    """Grey image and z-depth of the wall z = WALL_Z seen by world-to-camera (R, t) through Kc."""
+    v, u = np.mgrid[0:size[1], 0:size[0]].astype(np.float64)
+    rays_cam = np.stack([(u - Kc[0, 2]) / Kc[0, 0], (v - Kc[1, 2]) / Kc[1, 1], np.ones_like(u)], -1)
     C = -R.T @ t
     d = rays_cam @ R                                    # world directions (R^T d_cam)
     s = (WALL_Z - C[2]) / d[..., 2]
@@ -49,12 +49,12 @@ def _scene(rng):
     return phases, (R_ref, t_ref, ref_grey, ref_depth), (R_q, t_q, q_grey)
 
 
-def _run(R0, t0, q_grey, ref, keep=None, cfg=RefineConfig()):
+def _run(R0, t0, q_grey, ref, keep=None, cfg=RefineConfig(), K_ref=K):
     R_ref, t_ref, ref_grey, ref_depth = ref
     keep = np.ones(q_grey.shape, bool) if keep is None else keep
     f = jax.jit(lambda *a: refine_pose(*a, cfg=cfg))
     return f(jnp.asarray(R0, jnp.float32), jnp.asarray(t0, jnp.float32), jnp.asarray(K, jnp.float32), q_grey, keep,
-             ref_grey, ref_depth, jnp.asarray(K, jnp.float32), jnp.asarray(R_ref, jnp.float32),
+             ref_grey, ref_depth, jnp.asarray(K_ref, jnp.float32), jnp.asarray(R_ref, jnp.float32),
              jnp.asarray(t_ref, jnp.float32))
 
 
@@ -80,6 +80,27 @@ def test_refines_a_perturbed_pose_on_an_analytic_wall(seed):
     assert bool(out.success) and int(out.steps) > 0
     assert float(out.cost_after) < float(out.cost_before)
     assert after[0] < 0.5 * before[0] and after[1] < 0.5 * before[1], (before, after)
+
+
+def test_a_half_resolution_reference_refines_as_well_as_a_full_one(seed):
+    """The pipeline renders its references at half the query's size: the reference's features must
+    be taken at the query level's pixel size (same smoothing, gradients in the same units), or
+    the cost's minimum moves away from the truth."""
+    from dinloc_jax.geometry import scale_intrinsics
+
+    rng = np.random.default_rng(seed)
+    phases, (R_ref, t_ref, ref_grey, ref_depth), (R_q, t_q, q_grey) = _scene(rng)
+    K_half = scale_intrinsics(K, (W, H), (W // 2, H // 2))
+    half_grey, half_depth = _render(R_ref, t_ref, phases, K_half, (W // 2, H // 2))
+    C_q = -R_q.T @ t_q
+    d = rng.normal(size=3)
+    d /= np.linalg.norm(d)
+    R0, t0 = R_q, -R_q @ (C_q + 0.05 * d)
+    full = _errors(*_run(R0, t0, q_grey, (R_ref, t_ref, ref_grey, ref_depth))[:2], R_q, t_q)
+    out = _run(R0, t0, q_grey, (R_ref, t_ref, half_grey, half_depth), K_ref=K_half)
+    half = _errors(out.R, out.t, R_q, t_q)
+    assert bool(out.success)
+    assert half[0] < 0.4 * 0.05 and half[0] < 2 * full[0] + 0.005, (full, half)
 
 
 def test_a_step_that_raises_the_cost_is_rejected(seed):
