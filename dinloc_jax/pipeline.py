@@ -43,6 +43,7 @@ class LocalizeConfig:
     scorer_checkpoint: str | None = None   # the learned scorers' checkpoint (None: the one shipped)
     refine: bool = False             # featuremetric refinement of the best candidates (dinloc_jax.refine)
     refine_top: int = 3              # candidates refined, by verification error
+    refine_keep_inliers: float = 0.95  # a refined pose must keep this share of its PnP pose's inliers
     seed: int = 0
 
     def __post_init__(self):
@@ -176,16 +177,18 @@ class Localizer:
                                     float(e) if np.isfinite(e) else None, poses.R[j].tolist(), poses.t[j].tolist())
                           for j, e in zip(order, errors)]
         if cfg.refine:
-            best = self._refine(rgb, masks.dynamic if var.masks_in_verification else None, poses, order, errors,
-                                rec)
+            best = self._refine(rgb, masks.dynamic if var.masks_in_verification else None, corr, poses, order,
+                                errors, rec)
             tick("refinement")
         rec.R, rec.t = best.R.tolist(), best.t.tolist()
         rec.num_inliers, rec.selected = best.num_inliers, best.index
 
-    def _refine(self, rgb, dynamic, poses, order, errors, rec: QueryRecord) -> stages.Selection:
+    def _refine(self, rgb, dynamic, corr, poses, order, errors, rec: QueryRecord) -> stages.Selection:
         """Refines the `refine_top` best-scored candidates, re-scores them with the variant's scorer
-        and keeps a refined pose only where its verification error is lower; then selects again.
-        The trace goes to `rec.refinement`."""
+        and keeps a refined pose only where its verification error is lower and it keeps at least
+        `refine_keep_inliers` of its PnP pose's inliers (the 2D-3D matches anchor it: a render-based
+        cost alone lets a pose drift along the mesh's blur); then selects again. The trace goes to
+        `rec.refinement`."""
         from dinloc_jax.refine import RefineConfig
 
         cfg = self.config
@@ -201,11 +204,15 @@ class Localizer:
         new_errors = stages.score_candidates(self.scorer, rgb, dynamic, renders, gate_renders)
         R, t, errs = poses.R.copy(), poses.t.copy(), np.array(errors, np.float64)
         for n, (i, j) in enumerate(zip(top, js)):
-            accepted = bool(ref.success[n] and np.isfinite(new_errors[n]) and new_errors[n] < errors[i])
+            inl_before, inl_after = (stages.count_inliers(corr, j, R_, t_, self.K, cfg.pnp_threshold_px)
+                                     for R_, t_ in ((poses.R[j], poses.t[j]), (ref.R[n], ref.t[n])))
+            accepted = bool(ref.success[n] and np.isfinite(new_errors[n]) and new_errors[n] < errors[i]
+                            and inl_after >= cfg.refine_keep_inliers * inl_before)
             rec.refinement.append({"candidate": i, "accepted": accepted, "steps": int(ref.steps[n]),
                                    "rounds": int(ref.rounds[n]), "cost_before": _num(ref.cost_before[n]),
                                    "cost_after": _num(ref.cost_after[n]), "error_before": _num(errors[i]),
-                                   "error_after": _num(new_errors[n]), "R": ref.R[n].tolist(), "t": ref.t[n].tolist()})
+                                   "error_after": _num(new_errors[n]), "inliers_before": inl_before,
+                                   "inliers_after": inl_after, "R": ref.R[n].tolist(), "t": ref.t[n].tolist()})
             if accepted:
                 R[j], t[j], errs[i] = ref.R[n], ref.t[n], new_errors[n]
         return stages.select_pose(stages.PoseCandidates(R, t, poses.num_inliers, poses.success), order, errs)

@@ -285,6 +285,32 @@ def test_localize_with_refine_records_the_trace(tiny_map, tiny_dataset, tmp_path
     for r in recs.values():
         assert 1 <= len(r.refinement) <= 3 and "refinement" in r.timings
         for step in r.refinement:
-            assert set(step) >= {"candidate", "accepted", "error_before", "error_after", "R", "t", "steps"}
+            assert set(step) >= {"candidate", "accepted", "error_before", "error_after", "R", "t", "steps",
+                                 "inliers_before", "inliers_after"}
             if step["accepted"]:
                 assert step["error_after"] < step["error_before"]
+                assert step["inliers_after"] >= LocalizeConfig().refine_keep_inliers * step["inliers_before"]
+
+
+def test_count_inliers_agrees_with_opencv(seed):
+    """Inliers of a pose by re-projection, against cv2.projectPoints on random points (some
+    behind the camera, some padded rows invalid)."""
+    import cv2
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(seed)
+    K = np.array([[500.0, 0, 320], [0, 510.0, 240], [0, 0, 1]])
+    R = Rotation.from_rotvec(rng.normal(size=3) * 0.2).as_matrix()
+    t = rng.normal(size=3)
+    X = rng.uniform(-3, 3, size=(2, 300, 3)) + np.array([0, 0, 4.0])
+    uv_true, _ = cv2.projectPoints(X[0], cv2.Rodrigues(R)[0], t, K, None)
+    uv = np.stack([uv_true[:, 0], uv_true[:, 0]]) + rng.normal(scale=6.0, size=(2, 300, 2))
+    valid = rng.random((2, 300)) < 0.8
+    corr = stages.Correspondences(uv.astype(np.float32), X.astype(np.float32), valid, valid.sum(1))
+    z = (X[0] @ R.T + t)[:, 2]
+    d = np.linalg.norm(uv_true[:, 0] - uv[0], axis=1)
+    expected = int(np.sum(valid[0] & (z > 0) & (d <= 8.0)))
+    assert stages.count_inliers(corr, 0, R, t, K, 8.0) == expected
+    empty = stages.Correspondences(uv.astype(np.float32), X.astype(np.float32), np.zeros((2, 300), bool),
+                                   np.zeros(2, int))
+    assert stages.count_inliers(empty, 0, R, t, K, 8.0) == 0
