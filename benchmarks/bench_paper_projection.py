@@ -1,7 +1,7 @@
 """The `paper` preset's cost, measured on part of its building, and projected to the whole of it.
 
     python benchmarks/bench_paper_projection.py --work out/paper [--sweeps 12] [--scaling-sweeps 2]
-        [--queries 48] [--project-only]
+        [--queries 48]
 
 Runs, each as its own process with its memory sampled (peak RSS of the driver and of every Ray
 worker, read from /proc), and resuming finished runs (one json each under WORK/runs/):
@@ -10,8 +10,8 @@ worker, read from /proc), and resuming finished runs (one json each under WORK/r
   2. the same on a smaller part (`--scaling-sweeps`) with 1 and 2 workers: the 2-worker scaling and
      the per-worker memory at this resolution.
 Then prints the projection for the whole building (3636 database cutouts + 2 x 180 queries) on
-1, 2, 8 and 32 workers and writes it to WORK/projection.md and .json. The model, per stage:
-T(n) = fixed + serial + parallel / n (+ the measured Ray start-up for n > 1), where `serial` is the
+1, 2, 8 and 32 workers and writes it to WORK/projection.json. The model, per stage:
+T(n) = fixed + serial + parallel / n (Ray's start-up, seconds, left out), where `serial` is the
 driver's own per-item work (writing files, verification, tracks, the mesh) and `parallel` the work
 items Ray hands out; each worker is assumed to have this machine's 2 cores to itself.
 """
@@ -149,12 +149,7 @@ def building_voxels(data: Path, voxel: float = 0.05, margin: int = 5) -> float:
     return float(np.prod([np.ceil(e / voxel) + margin for e in ext]))
 
 
-def _median(x: list[float]) -> float:
-    x = sorted(x)
-    return 0.5 * (x[(len(x) - 1) // 2] + x[len(x) // 2]) if x else float("nan")
-
-
-def projection(main: dict, one: dict, two: dict) -> dict:
+def projection(main: dict, one: dict) -> dict:
     """Per-stage fixed / serial / parallel seconds for the whole paper building, and T(n)."""
     g = main["generate"]
     gs, gt = g["summary"], g["summary"]["timings"]
@@ -174,7 +169,7 @@ def projection(main: dict, one: dict, two: dict) -> dict:
     other = main["build_map"]["wall_s"] - sum(mt.values())    # start-up, imports, writing the map
     bmap = {"fixed": other + mt["mesh"] * ratio, "serial": ser * scale, "parallel": par * scale}
     lz = main["localize"]
-    per_q = _median(lz["per_query_s"])
+    per_q = float(np.median(lz["per_query_s"]))
     loc = {"fixed": lz["wall_s"] - sum(lz["per_query_s"]), "serial": 0.0, "parallel": per_q * 2 * PAPER_QUERIES}
     stages = {"generate": gen, "build_map": bmap, "localize (both query splits)": loc}
     table = {k: {n: st["fixed"] + st["serial"] + st["parallel"] / n for n in WORKERS} for k, st in stages.items()}
@@ -206,7 +201,7 @@ def main() -> None:
     main_run["building_voxels"] = building_voxels(args.work / f"paper_s{args.sweeps}_w1")
     one = measure_part(args.work, args.scaling_sweeps, 1, args.queries, args.seed)
     two = measure_part(args.work, args.scaling_sweeps, 2, args.queries, args.seed)
-    proj = projection(main_run, one, two)
+    proj = projection(main_run, one)
     con = Console()
     t = Table(title=f"measured: paper preset, part of {args.sweeps} map sweeps, 1 worker")
     for c in ("stage", "items", "wall s", "per item s", "driver peak GB", "output GB"):
@@ -218,7 +213,7 @@ def main() -> None:
               f"{g['dataset_gb']:.2f}")
     t.add_row("build-map", f"{b['map']['num_images']} db images", f"{b['wall_s']:.0f}",
               f"{b['wall_s'] / b['map']['num_images']:.2f}", f"{b['driver_peak_gb']:.2f}", f"{b['map_gb']:.2f}")
-    t.add_row("localize", f"{lz['queries']} queries", f"{lz['wall_s']:.0f}", f"{_median(lz['per_query_s']):.2f}",
+    t.add_row("localize", f"{lz['queries']} queries", f"{lz['wall_s']:.0f}", f"{np.median(lz['per_query_s']):.2f}",
               f"{lz['driver_peak_gb']:.2f}", "")
     con.print(t)
     s = Table(title=f"scaling: part of {args.scaling_sweeps} map sweeps, 1 vs 2 workers on this machine")

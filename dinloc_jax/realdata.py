@@ -70,28 +70,19 @@ def peer_pose(corr, row: int, K: np.ndarray, size: tuple[int, int], threshold_px
     return pose.R, pose.t
 
 
-def reprojection_residuals(uv: np.ndarray, X: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray
-                           ) -> np.ndarray:
-    """(N,) pixel distance between uv (N, 2) and the projection of X (N, 3) by world-to-camera
-    (R, t) and K (inf behind the camera)."""
-    xc = X.astype(np.float64) @ np.asarray(R, np.float64).T + np.asarray(t, np.float64)
-    z = xc[:, 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        p = (xc[:, :2] / z[:, None]) * np.diag(K)[:2] + K[:2, 2]
-    return np.where(z > 1e-6, np.linalg.norm(p - uv, axis=1), np.inf)
-
-
 def ground_truth_consistency(uv: np.ndarray, X: np.ndarray, K: np.ndarray, est: tuple, gt: tuple,
                              inlier_px: float) -> tuple[float, float, int]:
     """How well the ground-truth pose explains the matches the estimate rests on: the median
     reprojection residual (px) of the estimate's inliers (within `inlier_px` under `est`) under
     `gt` and under `est`, and their count. A ground truth that explains its own map's matches
     worse than the estimate does bounds the precision any estimator can show against it."""
-    r_est = reprojection_residuals(uv, X, K, *est)
+    from dinloc_jax.stages import reprojection_errors
+
+    r_est = reprojection_errors(uv, X, K, *est)
     inl = r_est <= inlier_px
     if not inl.any():
         return float("nan"), float("nan"), 0
-    return float(np.median(reprojection_residuals(uv[inl], X[inl], K, *gt))), float(np.median(r_est[inl])), \
+    return float(np.median(reprojection_errors(uv[inl], X[inl], K, *gt))), float(np.median(r_est[inl])), \
         int(inl.sum())
 
 
@@ -144,15 +135,13 @@ def run_real(map_root: Path, data: Path, out: Path, variants: list[str], *, segm
             if rec.localized:
                 found[name] = (np.asarray(rec.R), np.asarray(rec.t))
                 chosen = rec.candidates[rec.selected].db
-                row = rec.retrieved.index(chosen)
-                corr = loc.last_correspondences
+                row, corr = rec.retrieved.index(chosen), loc.last_correspondences
                 v = corr.valid[row]
-                gi = sp.names.index(name)
                 consistency[name] = ground_truth_consistency(
-                    corr.uv[row][v], corr.X[row][v], ds.intrinsics.K, found[name], (sp.R[gi], sp.t[gi]),
+                    corr.uv[row][v], corr.X[row][v], ds.intrinsics.K, found[name], (sp.R[k], sp.t[k]),
                     cfg.pnp_threshold_px)
-                p = peer_pose(loc.last_correspondences, rec.retrieved.index(chosen), ds.intrinsics.K,
-                              (ds.intrinsics.width, ds.intrinsics.height), cfg.pnp_threshold_px)
+                p = peer_pose(corr, row, ds.intrinsics.K, (ds.intrinsics.width, ds.intrinsics.height),
+                              cfg.pnp_threshold_px)
                 if p is not None:
                     peer[name] = p
         timings[variant] = (time.perf_counter() - t0) / len(sp.names)

@@ -468,16 +468,22 @@ def refine_candidates(renderer, rgb: np.ndarray, dynamic: np.ndarray | None, R: 
     return RefinedPoses(R, t, steps, cost_before, cost_after, success, rounds)
 
 
+def reprojection_errors(uv: np.ndarray, X: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """(N,) pixel distance between uv (N, 2) and the projection of world points X (N, 3) by the
+    world-to-camera pose (R, t) and K (float64; inf for a point behind the camera)."""
+    xc = np.asarray(X, np.float64) @ np.asarray(R, np.float64).T + np.asarray(t, np.float64)
+    z = xc[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        p = xc[:, :2] / z[:, None] * np.diag(K)[:2] + K[:2, 2]
+    return np.where(z > 1e-6, np.linalg.norm(p - uv, axis=1), np.inf)
+
+
 def count_inliers(corr: Correspondences, row: int, R: np.ndarray, t: np.ndarray, K: np.ndarray,
                   threshold_px: float) -> int:
     """How many of retrieved image `row`'s valid 2D-3D correspondences the world-to-camera pose
     (R, t) re-projects within `threshold_px` (in front of the camera)."""
     v = corr.valid[row]
-    xc = corr.X[row][v].astype(np.float64) @ np.asarray(R, np.float64).T + np.asarray(t, np.float64)
-    z = xc[:, 2]
-    front = z > 1e-6
-    uv = xc[front, :2] / z[front, None] * np.diag(K)[:2] + K[:2, 2]
-    return int(np.sum(np.linalg.norm(uv - corr.uv[row][v][front], axis=1) <= threshold_px))
+    return int(np.sum(reprojection_errors(corr.uv[row][v], corr.X[row][v], K, R, t) <= threshold_px))
 
 
 def select_pose(poses: PoseCandidates, order: np.ndarray, errors: np.ndarray) -> Selection:
