@@ -39,7 +39,8 @@ def _cmd_localize(args) -> int:
 
     enable_compilation_cache()
     cfg = LocalizeConfig(variant=args.variant, retrieval_k=args.k, candidates=args.candidates, seed=args.seed,
-                         segmenter=args.segmenter, refine=args.refine, scorer_checkpoint=args.scorer_checkpoint)
+                         segmenter=args.segmenter, refine=args.refine, refine_top=args.refine_top,
+                         refine_texture=args.refine_texture, scorer_checkpoint=args.scorer_checkpoint)
     summary = localize(args.map, args.dataset, args.split, args.out, cfg, limit=args.limit, workers=args.workers,
                        ray_address=args.ray_address)
     print(f"{args.out}: {summary['localized']} of {summary['queries']} queries localized")
@@ -170,6 +171,11 @@ def build_parser() -> argparse.ArgumentParser:
     lo.add_argument("--seed", type=int, default=0)
     lo.add_argument("--refine", action="store_true",
                     help="refine the best candidates featuremetrically against renders of the map (dinloc_jax.refine)")
+    lo.add_argument("--refine-top", type=int, default=1,
+                    help="with --refine: candidates refined, best verified first")
+    lo.add_argument("--refine-texture", type=int, default=3,
+                    help="with --refine: database images whose colours are projected onto the renders "
+                         "(0: the mesh's vertex colours)")
     lo.add_argument("--limit", type=int, default=None, help="only the first N queries")
     lo.add_argument("--scorer-checkpoint", default=None,
                     help="learned scorer (.npz of `dinloc train-scorer`) for inloc++ / d-inloc++ "

@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import os
 import time
+from collections import OrderedDict
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -42,8 +43,11 @@ class LocalizeConfig:
     segmenter: str = "oracle"
     scorer_checkpoint: str | None = None   # the learned scorers' checkpoint (None: the one shipped)
     refine: bool = False             # featuremetric refinement of the best candidates (dinloc_jax.refine)
-    refine_top: int = 3              # candidates refined, by verification error
+    refine_top: int = 1              # candidates refined, by verification error (1: the selected one)
     refine_keep_inliers: float = 0.95  # a refined pose must keep this share of its PnP pose's inliers
+    refine_score_tolerance: float = 0.01  # a refined pose may score this much worse (the scorer's noise at cm scale)
+    refine_anchors: bool = True      # the PnP inliers' reprojection cost joins the refinement's (refine.refine_pose)
+    refine_texture: int = 3          # database images whose colours are projected onto the refinement's renders (0: mesh colours)
     seed: int = 0
 
     def __post_init__(self):
@@ -95,6 +99,7 @@ class Localizer:
         self.scorer = make_scorer(self.variant.scorer, config.scorer_checkpoint)
         self.db_names = [str(n) for n in map_.db_names]
         self._db_features: dict[int, object] = {}
+        self._db_textures: OrderedDict[int, tuple[np.ndarray, np.ndarray]] = OrderedDict()
 
     def db_features(self, i: int):
         """Features of database image i (from the map's cache; extracted if missing), kept in memory."""
@@ -106,6 +111,28 @@ class Localizer:
                 self._store(self.db_cache, f"db/{name}", feat)
             self._db_features[i] = feat
         return self._db_features[i]
+
+    def db_grey_depth(self, i: int, keep: int = 64) -> tuple[np.ndarray, np.ndarray]:
+        """Grey (H, W, 1) float32 in [0, 1] and depth (H, W) m of database image i (the
+        refinement's textures); the last `keep` read are kept."""
+        import cv2
+
+        if i in self._db_textures:
+            self._db_textures.move_to_end(i)
+        else:
+            name = self.db_names[i]
+            grey = cv2.cvtColor(self.map_ds.read_rgb("db", name), cv2.COLOR_RGB2GRAY).astype(np.float32) / 255.0
+            self._db_textures[i] = (grey[..., None], self.map_ds.read_depth("db", name))
+            if len(self._db_textures) > keep:
+                self._db_textures.popitem(last=False)
+        return self._db_textures[i]
+
+    def texture_views(self, R: np.ndarray, t: np.ndarray):
+        """The `refine_texture` database images nearest the pose (R, t): (greys, depths, R, t)
+        as `stages.refine_candidates` takes them."""
+        idx = stages.nearest_views(self.map.R, self.map.t, R, t, self.config.refine_texture)
+        rgbd = [self.db_grey_depth(int(i)) for i in idx]
+        return (np.stack([a for a, _ in rgbd]), np.stack([d for _, d in rgbd]), self.map.R[idx], self.map.t[idx])
 
     def query_features(self, split: str, name: str, rgb: np.ndarray):
         feat = self.query_cache.get(f"{split}/{name}")
@@ -196,8 +223,14 @@ class Localizer:
         if not top:
             return stages.select_pose(poses, order, errors)
         js = order[top]
+        anchors = None
+        if cfg.refine_anchors:
+            inl = np.stack([stages.inlier_mask(corr, j, poses.R[j], poses.t[j], self.K, cfg.pnp_threshold_px)
+                            for j in js])
+            anchors = (corr.uv[js], np.nan_to_num(corr.X[js]), inl)
         ref = stages.refine_candidates(self.renderer, rgb, dynamic, poses.R[js], poses.t[js], self.K, self.size,
-                                       RefineConfig())
+                                       RefineConfig(), anchors=anchors,
+                                       texture_views=self.texture_views if cfg.refine_texture > 0 else None)
         refined = stages.PoseCandidates(ref.R, ref.t, poses.num_inliers[js], ref.success)
         renders, gate_renders = stages.render_for_scorer(self.renderer, self.scorer, refined, np.arange(len(js)),
                                                          self.K, self.size, cfg.verification_scale, cfg.candidates)
@@ -206,7 +239,8 @@ class Localizer:
         for n, (i, j) in enumerate(zip(top, js)):
             inl_before, inl_after = (stages.count_inliers(corr, j, R_, t_, self.K, cfg.pnp_threshold_px)
                                      for R_, t_ in ((poses.R[j], poses.t[j]), (ref.R[n], ref.t[n])))
-            accepted = bool(ref.success[n] and np.isfinite(new_errors[n]) and new_errors[n] < errors[i]
+            accepted = bool(ref.success[n] and np.isfinite(new_errors[n])
+                            and new_errors[n] < errors[i] + cfg.refine_score_tolerance
                             and inl_after >= cfg.refine_keep_inliers * inl_before)
             rec.refinement.append({"candidate": i, "accepted": accepted, "steps": int(ref.steps[n]),
                                    "rounds": int(ref.rounds[n]), "cost_before": _num(ref.cost_before[n]),
@@ -214,7 +248,7 @@ class Localizer:
                                    "error_after": _num(new_errors[n]), "inliers_before": inl_before,
                                    "inliers_after": inl_after, "R": ref.R[n].tolist(), "t": ref.t[n].tolist()})
             if accepted:
-                R[j], t[j], errs[i] = ref.R[n], ref.t[n], new_errors[n]
+                R[j], t[j], errs[i] = ref.R[n], ref.t[n], min(errors[i], new_errors[n])
         return stages.select_pose(stages.PoseCandidates(R, t, poses.num_inliers, poses.success), order, errs)
 
 

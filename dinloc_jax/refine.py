@@ -43,6 +43,8 @@ class RefineConfig:
     min_points: int = 10
     stop_m: float = 0.005
     stop_deg: float = 0.05
+    anchor_weight: float = 1.0       # weight of each 2D-3D anchor (a PnP inlier) against one lifted point
+    anchor_sigma_px: float = 2.0     # px at full resolution: an anchor's Cauchy scale
 
 
 class Refined(NamedTuple):
@@ -143,9 +145,21 @@ def _retract(R, t, delta):
     return dR @ R, dR @ t + delta[3:]
 
 
-def _level(R, t, K_l, X, f_ref, w_point, fq, keep_q, cfg: RefineConfig):
-    """LM at one level. X (N, 3), f_ref (N, 3) reference features, w_point (N,) 0/1."""
+def _level(R, t, K_l, X, f_ref, w_point, fq, keep_q, cfg: RefineConfig, anchors):
+    """LM at one level. X (N, 3), f_ref (N, 3) reference features, w_point (N,) 0/1; anchors
+    (uv (M, 2) px at this level, X (M, 3), w (M,) 0/1, sigma px at this level): 2D-3D matches
+    whose Cauchy reprojection cost joins the featuremetric one (M = 0: none)."""
     c2 = cfg.cauchy ** 2
+    uv_a, X_a, w_a, sigma_a = anchors
+    lam_a = cfg.anchor_weight
+
+    def anchor_residuals(R, t):
+        uv, front = _project(R, t, K_l, X_a)
+        return (uv - uv_a) / sigma_a, front & (w_a > 0)
+
+    def anchor_cost(R, t):
+        r, ok = anchor_residuals(R, t)
+        return lam_a * jnp.sum(jnp.where(ok, jnp.log1p(jnp.sum(r * r, 1)), jnp.where(w_a > 0, 10.0, 0.0)))
 
     def residuals(R, t):
         uv, front = _project(R, t, K_l, X)
@@ -163,7 +177,7 @@ def _level(R, t, K_l, X, f_ref, w_point, fq, keep_q, cfg: RefineConfig):
         r, ok = residuals(R, t)
         s = jnp.sum(r * r, 1)
         per_point = jnp.where(ok, c2 * jnp.log1p(s / c2), lost)
-        return jnp.sum(jnp.where(w_point > 0, per_point, 0.0)) / n_ref, jnp.sum(ok)
+        return (jnp.sum(jnp.where(w_point > 0, per_point, 0.0)) + anchor_cost(R, t)) / n_ref, jnp.sum(ok)
 
     def body(carry):
         i, R, t, lam, c, steps, done = carry
@@ -174,6 +188,13 @@ def _level(R, t, K_l, X, f_ref, w_point, fq, keep_q, cfg: RefineConfig):
         Jw = J * w[:, None, None]
         H = jnp.einsum("nci,ncj->ij", Jw, J)
         g = jnp.einsum("nci,nc->i", Jw, r)
+        # Anchors: the IRLS weight of lam_a log1p(|r|^2) is lam_a / (1 + |r|^2), as that of a
+        # feature term c2 log1p(s / c2) is 1 / (1 + s / c2).
+        r_a, ok_a = anchor_residuals(R, t)
+        J_a = jax.jacfwd(lambda d: anchor_residuals(*_retract(R, t, d))[0])(jnp.zeros(6, R.dtype))
+        Jw_a = J_a * jnp.where(ok_a, lam_a / (1.0 + jnp.sum(r_a * r_a, 1)), 0.0)[:, None, None]
+        H = H + jnp.einsum("nci,ncj->ij", Jw_a, J_a)
+        g = g + jnp.einsum("nci,nc->i", Jw_a, r_a)
         A = H + lam * jnp.diag(jnp.diag(H)) + 1e-9 * jnp.eye(6, dtype=H.dtype)
         delta = -jnp.linalg.solve(A, g)
         delta = jnp.where(jnp.all(jnp.isfinite(delta)), delta, 0.0)
@@ -195,14 +216,23 @@ def _level(R, t, K_l, X, f_ref, w_point, fq, keep_q, cfg: RefineConfig):
 def refine_pose(R: Float[Array, "3 3"], t: Float[Array, "3"], K: Float[Array, "3 3"],
                 query_grey: Float[Array, "H W"], query_keep: Bool[Array, "H W"],
                 ref_grey: Float[Array, "Hr Wr"], ref_depth: Float[Array, "Hr Wr"], K_ref: Float[Array, "3 3"],
-                R_ref: Float[Array, "3 3"], t_ref: Float[Array, "3"], cfg: RefineConfig = RefineConfig()) -> Refined:
+                R_ref: Float[Array, "3 3"], t_ref: Float[Array, "3"], cfg: RefineConfig = RefineConfig(),
+                anchor_uv: Float[Array, "M 2"] | None = None, anchor_X: Float[Array, "M 3"] | None = None,
+                anchor_valid: Bool[Array, "M"] | None = None) -> Refined:
     """Refines the query's world-to-camera pose (R, t) against one reference RGB-D view.
 
     query_grey (H, W) in [0, 1] with intrinsics K; query_keep (H, W) bool (False on dynamic
     pixels, left out); ref_grey (Hr, Wr), ref_depth (Hr, Wr) z-depth m (0 = none), K_ref and the
-    reference's world-to-camera pose R_ref, t_ref. Returns `Refined` (the input pose when fewer
-    than `cfg.min_points` points are valid at a level, or on a non-finite result)."""
+    reference's world-to-camera pose R_ref, t_ref. Optional anchors: query keypoints anchor_uv
+    (M, 2) px and their world points anchor_X (M, 3) (e.g. the PnP pose's inliers; anchor_valid
+    (M,) bool) whose robust reprojection cost (Cauchy, scale `cfg.anchor_sigma_px`, weight
+    `cfg.anchor_weight` each) is added to the featuremetric cost. Returns `Refined` (the input
+    pose when fewer than `cfg.min_points` points are valid at a level, or on a non-finite result)."""
     dt = query_grey.dtype
+    if anchor_uv is None:
+        anchor_uv, anchor_X, anchor_valid = jnp.zeros((0, 2), dt), jnp.zeros((0, 3), dt), jnp.zeros((0,), bool)
+    elif anchor_valid is None:
+        anchor_valid = jnp.ones(anchor_uv.shape[:1], bool)
     X, uv_ref, valid = lift(ref_depth.astype(dt), K_ref.astype(dt), R_ref.astype(dt), t_ref.astype(dt), cfg.grid,
                             cfg.margin)
     H, W = query_grey.shape
@@ -222,12 +252,15 @@ def refine_pose(R: Float[Array, "3 3"], t: Float[Array, "3"], K: Float[Array, "3
         sx, sy = fr.shape[1] / Wr, fr.shape[0] / Hr
         f_ref, inside = _bilinear(fr, jnp.stack([(uv_ref[:, 0] + 0.5) * sx - 0.5, (uv_ref[:, 1] + 0.5) * sy - 0.5], 1))
         w_point = (valid & inside).astype(dt)
-        Rc, tc, c0, c1, steps, n0 = _level(Rc, tc, K_l, X, f_ref, w_point, fq, kq, cfg)
+        sx_q, sy_q = fq.shape[1] / W, fq.shape[0] / H
+        anchors = (jnp.stack([(anchor_uv[:, 0] + 0.5) * sx_q - 0.5, (anchor_uv[:, 1] + 0.5) * sy_q - 0.5], 1).astype(dt),
+                   anchor_X.astype(dt), anchor_valid.astype(dt), cfg.anchor_sigma_px * sx_q)
+        Rc, tc, c0, c1, steps, n0 = _level(Rc, tc, K_l, X, f_ref, w_point, fq, kq, cfg, anchors)
         ok = ok & (n0 >= cfg.min_points)
         total_steps = total_steps + steps
         if li == len(cfg.levels) - 1:
             c_last, n_last = c1, n0
-            c_first = _level(R0, t0, K_l, X, f_ref, w_point, fq, kq, replace(cfg, iterations=0))[2]
+            c_first = _level(R0, t0, K_l, X, f_ref, w_point, fq, kq, replace(cfg, iterations=0), anchors)[2]
     ok = ok & jnp.all(jnp.isfinite(Rc)) & jnp.all(jnp.isfinite(tc))
     # The coarse levels lower their own cost; keep their result only if the finest level agrees.
     keep = ok & (c_last <= c_first)

@@ -191,9 +191,17 @@ def _pnp_kernel(threshold_px: float, num_hypotheses: int, confidence: float):
 def _refine_kernel(cfg):
     from dinloc_jax.refine import refine_pose
 
-    return jax.jit(jax.vmap(lambda R, t, K, q, keep, g, d, K_r, R_r, t_r: refine_pose(R, t, K, q, keep, g, d, K_r,
-                                                                                        R_r, t_r, cfg),
-                            in_axes=(0, 0, None, None, None, 0, 0, None, 0, 0)))
+    return jax.jit(jax.vmap(lambda R, t, K, q, keep, g, d, K_r, R_r, t_r, a_uv, a_X, a_v: refine_pose(
+        R, t, K, q, keep, g, d, K_r, R_r, t_r, cfg, a_uv, a_X, a_v),
+        in_axes=(0, 0, None, None, None, 0, 0, None, 0, 0, 0, 0, 0)))
+
+
+@lru_cache(maxsize=None)
+def _texture_kernel(tolerance_m: float):
+    from dinloc_jax.texturing import project_colours
+
+    return jax.jit(jax.vmap(lambda c, d, K, R, t, im, dp, K_db, R_db, t_db: project_colours(
+        c, d, K, R, t, im, dp, K_db, R_db, t_db, tolerance_m), in_axes=(0, 0, None, 0, 0, 0, 0, None, 0, 0)))
 
 
 # ------------------------------------------------------------------------------------ stages
@@ -422,14 +430,45 @@ def render_for_scorer(renderer, scorer, poses: PoseCandidates, order: np.ndarray
     return renders, gate
 
 
+def nearest_views(R_db: np.ndarray, t_db: np.ndarray, R: np.ndarray, t: np.ndarray, n: int,
+                  metres_per_degree: float = 0.02) -> np.ndarray:
+    """Indices (n,) of the database views (R_db (N, 3, 3), t_db (N, 3) world-to-camera) nearest
+    the pose (R, t): camera-centre distance plus `metres_per_degree` x the angle between the
+    optical axes (so the cutouts of one panorama rank by direction)."""
+    centres = -np.einsum("nji,nj->ni", R_db, t_db)
+    angle = np.degrees(np.arccos(np.clip(R_db[:, 2] @ R[2], -1.0, 1.0)))
+    cost = np.linalg.norm(centres - (-R.T @ t), axis=1) + metres_per_degree * angle
+    return np.argsort(cost, kind="stable")[:n]
+
+
+def texture_renders(images: np.ndarray, depth: np.ndarray, K_render: np.ndarray, R: np.ndarray, t: np.ndarray,
+                    views, K_db: np.ndarray, tolerance_m: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
+    """Projective texturing (`dinloc_jax.texturing`) of m renders images (m, h, w, C) float,
+    depth (m, h, w) m at poses R (m, 3, 3), t (m, 3): `views(R_i, t_i)` gives the database images
+    to take values from, (images (n, H, W, C) float, depths (n, H, W) m, R (n, 3, 3), t (n, 3)).
+    Returns the textured images (m, h, w, C) float32 and which pixels took a database value (m, h, w)."""
+    src = [views(R_i, t_i) for R_i, t_i in zip(R, t)]
+    f32 = lambda a: jnp.asarray(np.asarray(a), jnp.float32)     # noqa: E731
+    out, seen = _texture_kernel(float(tolerance_m))(
+        f32(images), f32(depth), f32(K_render), f32(R), f32(t), f32(np.stack([s[0] for s in src])),
+        f32(np.stack([s[1] for s in src])), f32(K_db), f32(np.stack([s[2] for s in src])),
+        f32(np.stack([s[3] for s in src])))
+    return np.asarray(out), np.asarray(seen)
+
+
 def refine_candidates(renderer, rgb: np.ndarray, dynamic: np.ndarray | None, R: np.ndarray, t: np.ndarray,
                       K: np.ndarray, size: tuple[int, int], cfg, *, scale: float = 0.5, max_rounds: int = 3,
-                      moved_m: float = 0.03) -> RefinedPoses:
+                      moved_m: float = 0.03, texture_views=None, anchors=None) -> RefinedPoses:
     """Featuremetric refinement (`dinloc_jax.refine`) of m candidate poses R (m, 3, 3), t (m, 3) in
     one vmap'ed call a round: each round renders the map mesh (colour and depth) at the current
     poses at `scale` x the query size, lifts the render's pixels and refines against the query;
     rounds repeat while some pose moves more than `moved_m` (at most `max_rounds`). `dynamic`
-    (H, W) bool: query pixels left out (None: none). `cfg`: a `refine.RefineConfig`."""
+    (H, W) bool: query pixels left out (None: none). `cfg`: a `refine.RefineConfig`.
+    `texture_views` (None: the mesh's colours): a function of a pose (R, t) giving the database
+    images (grey, (n, H, W, 1) in [0, 1]) whose values are projected onto the render (see
+    `texture_renders`, K the query's); then only the pixels that took a database value are lifted. `anchors` (None: none): 2D-3D
+    matches (uv (m, M, 2) px, X (m, M, 3), valid (m, M)) whose reprojection cost joins each
+    candidate's featuremetric cost (`refine.refine_pose`)."""
     import cv2
 
     W, H = size
@@ -440,6 +479,10 @@ def refine_candidates(renderer, rgb: np.ndarray, dynamic: np.ndarray | None, R: 
     kern = _refine_kernel(cfg)
     R, t = np.asarray(R, np.float64), np.asarray(t, np.float64)
     m = len(R)
+    if anchors is None:
+        anchors = (np.zeros((m, 0, 2)), np.zeros((m, 0, 3)), np.zeros((m, 0), bool))
+    a_uv, a_X = jnp.asarray(anchors[0], jnp.float32), jnp.asarray(anchors[1], jnp.float32)
+    a_valid = jnp.asarray(anchors[2], bool)
     steps, rounds = np.zeros(m, np.int64), np.zeros(m, np.int64)
     success = np.zeros(m, bool)
     cost_before, cost_after = np.full(m, np.nan), np.full(m, np.nan)
@@ -448,9 +491,13 @@ def refine_candidates(renderer, rgb: np.ndarray, dynamic: np.ndarray | None, R: 
         rgb_r, depth_r, valid_r = renderer.render_views(K_s, list(zip(R, t)), w_s, h_s)
         greys = np.stack([cv2.cvtColor(c, cv2.COLOR_RGB2GRAY) for c in rgb_r]).astype(np.float32) / 255.0
         depth_r = np.where(valid_r, depth_r, 0.0).astype(np.float32)
+        if texture_views is not None:
+            textured, seen = texture_renders(greys[..., None], depth_r, K_s, R, t, texture_views, K)
+            greys, depth_r = textured[..., 0], np.where(seen, depth_r, 0.0)
         out = kern(jnp.asarray(R, jnp.float32), jnp.asarray(t, jnp.float32), jnp.asarray(K, jnp.float32),
                    jnp.asarray(q_grey), jnp.asarray(keep), jnp.asarray(greys), jnp.asarray(depth_r),
-                   jnp.asarray(K_s, jnp.float32), jnp.asarray(R, jnp.float32), jnp.asarray(t, jnp.float32))
+                   jnp.asarray(K_s, jnp.float32), jnp.asarray(R, jnp.float32), jnp.asarray(t, jnp.float32),
+                   a_uv, a_X, a_valid)
         R_new, t_new = np.asarray(out.R, np.float64), np.asarray(out.t, np.float64)
         ok = np.asarray(out.success) & active
         moved = np.linalg.norm(np.einsum("nji,nj->ni", R_new, t_new) - np.einsum("nji,nj->ni", R, t), axis=1)
@@ -478,12 +525,18 @@ def reprojection_errors(uv: np.ndarray, X: np.ndarray, K: np.ndarray, R: np.ndar
     return np.where(z > 1e-6, np.linalg.norm(p - uv, axis=1), np.inf)
 
 
+def inlier_mask(corr: Correspondences, row: int, R: np.ndarray, t: np.ndarray, K: np.ndarray,
+                threshold_px: float) -> np.ndarray:
+    """(P,) which of retrieved image `row`'s (padded) 2D-3D correspondences are valid and
+    re-projected by the world-to-camera pose (R, t) within `threshold_px` (in front of the camera)."""
+    return corr.valid[row] & (reprojection_errors(corr.uv[row], np.nan_to_num(corr.X[row]), K, R, t) <= threshold_px)
+
+
 def count_inliers(corr: Correspondences, row: int, R: np.ndarray, t: np.ndarray, K: np.ndarray,
                   threshold_px: float) -> int:
     """How many of retrieved image `row`'s valid 2D-3D correspondences the world-to-camera pose
     (R, t) re-projects within `threshold_px` (in front of the camera)."""
-    v = corr.valid[row]
-    return int(np.sum(reprojection_errors(corr.uv[row][v], corr.X[row][v], K, R, t) <= threshold_px))
+    return int(np.sum(inlier_mask(corr, row, R, t, K, threshold_px)))
 
 
 def select_pose(poses: PoseCandidates, order: np.ndarray, errors: np.ndarray) -> Selection:

@@ -32,10 +32,14 @@ from dinloc_jax.jax_setup import enable_compilation_cache
 from dinloc_jax.mapping import load_map
 from dinloc_jax.refine import RefineConfig, refine_pose
 from dinloc_jax.rendering import ColoredMeshRenderer
+from dinloc_jax.texturing import frustum_coverage, lift_render, project_colours
 
 REFERENCES = ("own image at the truth", "mesh render at the truth", "mesh render at the start",
               "mesh render at the start, half resolution", "nearest database image",
-              "nearest database image, occluded points dropped")
+              "nearest database image, occluded points dropped",
+              "mesh render at the start, database colours projected",
+              "mesh render at the start, half resolution, database colours projected",
+              "own colours on the mesh's depth at the truth")
 
 
 def _grey(rgb: np.ndarray) -> np.ndarray:
@@ -71,7 +75,7 @@ def drop_occluded(depth: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray
 
 
 def run(data: Path, map_dir: Path, split: str, queries: int, meters: float, degrees: float, levels: tuple,
-        seed: int, progress: bool = True) -> dict:
+        seed: int, textures: int = 3, progress: bool = True) -> dict:
     ds = load(data, check_files=False)
     m = load_map(map_dir)
     renderer = ColoredMeshRenderer(m.mesh_vertices, m.mesh_faces, m.mesh_colors)
@@ -83,6 +87,7 @@ def run(data: Path, map_dir: Path, split: str, queries: int, meters: float, degr
     rng = np.random.default_rng(seed)
     names = sp.names[:: max(1, len(sp.names) // queries)][:queries]
     errors: dict[str, list] = {r: [] for r in ("start", *REFERENCES)}
+    seen_share: list[float] = []
     for name in tqdm(names, desc="references", unit="query", disable=not progress):
         i = sp.index(name)
         R_gt, t_gt = sp.R[i], sp.t[i]
@@ -96,7 +101,21 @@ def run(data: Path, map_dir: Path, split: str, queries: int, meters: float, degr
         rgb_h, dep_h, _ = renderer.render_views(K_half, [(R0, t0)], W // 2, H // 2)
         # Nearest by position plus 2 cm a degree of viewing direction (a sweep's 36 cutouts share a centre).
         angle = np.degrees(np.arccos(np.clip(db.R[:, 2] @ R_gt[2], -1, 1)))
-        j = int(np.argmin(np.linalg.norm(db.centers - C, axis=1) + 0.02 * angle))
+        near = np.argsort(np.linalg.norm(db.centers - C, axis=1) + 0.02 * angle, kind="stable")
+        j = int(near[0])
+        # Texture from the nearby database views that have most of the start render in view.
+        pool = near[:30]
+        cover = frustum_coverage(lift_render(dep_0[0], K, R0, t0), K, db.R[pool], db.t[pool], (W, H))
+        tex_views = pool[np.argsort(-cover, kind="stable")[:textures]]
+        tex = [(ds.read_rgb("db", db.names[k]), ds.read_depth("db", db.names[k]), db.R[k], db.t[k])
+               for k in tex_views]
+        tex_rgb, tex_dep = np.stack([a[0] for a in tex]).astype(np.float32), np.stack([a[1] for a in tex])
+        tex_R, tex_t = np.stack([a[2] for a in tex]), np.stack([a[3] for a in tex])
+
+        def textured(rgb, dep, K_r):
+            out, seen = project_colours(rgb.astype(np.float32), dep, K_r, R0, t0, tex_rgb, tex_dep, K, tex_R, tex_t)
+            seen_share.append(float(np.mean(np.asarray(seen)[dep > 0])))
+            return _grey(np.clip(np.rint(np.asarray(out)), 0, 255).astype(np.uint8)), np.where(seen, dep, 0.0)
         db_grey, db_depth = _grey(ds.read_rgb("db", db.names[j])), ds.read_depth("db", db.names[j])
         refs = {REFERENCES[0]: (q, ds.read_depth(split, name), K, R_gt, t_gt),
                 REFERENCES[1]: (_grey(rgb_gt[0]), dep_gt[0], K, R_gt, t_gt),
@@ -104,7 +123,10 @@ def run(data: Path, map_dir: Path, split: str, queries: int, meters: float, degr
                 REFERENCES[3]: (_grey(rgb_h[0]), dep_h[0], K_half, R0, t0),
                 REFERENCES[4]: (db_grey, db_depth, K, db.R[j], db.t[j]),
                 REFERENCES[5]: (db_grey, drop_occluded(db_depth, K, db.R[j], db.t[j], R0, t0, dep_0[0]), K,
-                                db.R[j], db.t[j])}
+                                db.R[j], db.t[j]),
+                REFERENCES[6]: (*textured(rgb_0[0], dep_0[0], K), K, R0, t0),
+                REFERENCES[7]: (*textured(rgb_h[0], dep_h[0], K_half), K_half, R0, t0),
+                REFERENCES[8]: (q, dep_gt[0], K, R_gt, t_gt)}
         errors["start"].append(_errors(R0, t0, R_gt, t_gt))
         f32 = lambda a: jnp.asarray(a, jnp.float32)          # noqa: E731
         for key, (g, dep, K_r, R_r, t_r) in refs.items():
@@ -116,7 +138,9 @@ def run(data: Path, map_dir: Path, split: str, queries: int, meters: float, degr
         e = np.asarray(e)
         rows[key] = {"median_m": float(np.median(e[:, 0])), "median_deg": float(np.median(e[:, 1])),
                      "within_2cm": float(np.mean(e[:, 0] < 0.02))}
-    return {"split": split, "queries": len(names), "start": [meters, degrees], "levels": list(levels), "rows": rows}
+    return {"split": split, "queries": len(names), "start": [meters, degrees], "levels": list(levels), "rows": rows,
+            "textured_share_median": float(np.median(seen_share)), "per_query": {k: np.asarray(e).tolist() for k, e in errors.items()},
+            "seen_share": seen_share}
 
 
 def write(result: dict, out: Path) -> str:
@@ -144,11 +168,12 @@ def main(argv: list[str] | None = None):
     ap.add_argument("--degrees", type=float, default=2.0)
     ap.add_argument("--levels", type=float, nargs="+", default=list(RefineConfig().levels))
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--textures", type=int, default=3, help="database images whose colours are projected")
     ap.add_argument("--out", type=Path, default=Path("out/refine_references"))
     args = ap.parse_args(argv)
     enable_compilation_cache()
     print(write(run(args.data, args.map, args.split, args.queries, args.meters, args.degrees, tuple(args.levels),
-                    args.seed), args.out))
+                    args.seed, args.textures), args.out))
 
 
 if __name__ == "__main__":

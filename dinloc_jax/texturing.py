@@ -1,0 +1,99 @@
+"""Projective texturing: the colours of database RGB-D images projected onto a render of the map.
+
+A render of the 5 cm TSDF mesh carries its vertex colours: a blurred copy of the scene. Here each
+rendered pixel's surface point is lifted with the render's depth, projected into a few database
+images, and takes the colour of the one that sees it (its measured depth agrees within a
+tolerance) with the smallest angle between its viewing ray and the render's: real colours at the
+render's viewpoint and geometry. Pixels no database image sees keep the render's own colour.
+Pure JAX (jit / vmap over views of one shape).
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float
+
+
+def _sample_bilinear(image: Float[Array, "H W C"], u: Float[Array, "N"], v: Float[Array, "N"]) -> Float[Array, "N C"]:
+    H, W = image.shape[:2]
+    u, v = jnp.clip(u, 0, W - 1.001), jnp.clip(v, 0, H - 1.001)
+    u0, v0 = jnp.floor(u).astype(jnp.int32), jnp.floor(v).astype(jnp.int32)
+    a, b = (u - u0)[:, None], (v - v0)[:, None]
+    return (image[v0, u0] * (1 - a) * (1 - b) + image[v0, u0 + 1] * a * (1 - b)
+            + image[v0 + 1, u0] * (1 - a) * b + image[v0 + 1, u0 + 1] * a * b)
+
+
+def project_colours(render_rgb: Float[Array, "h w C"], render_depth: Float[Array, "h w"], K: Float[Array, "3 3"],
+                    R: Float[Array, "3 3"], t: Float[Array, "3"], images: Float[Array, "n H W C"],
+                    depths: Float[Array, "n H W"], K_db: Float[Array, "3 3"], R_db: Float[Array, "n 3 3"],
+                    t_db: Float[Array, "n 3"], tolerance_m: float = 0.05, relative: float = 0.02
+                    ) -> tuple[Float[Array, "h w C"], Bool[Array, "h w"]]:
+    """Colours (h, w, C) of a render (render_rgb, render_depth z-depth m, 0 = none; intrinsics K,
+    world-to-camera R, t) replaced where one of n database images (images (n, H, W, C), depths
+    (n, H, W) z-depth m, 0 = none; intrinsics K_db; poses R_db, t_db) sees the surface point: its
+    depth there within tolerance_m + relative x distance of the point's. Per pixel the seeing image
+    with the smallest angle between its ray and the render's is used. Also returns which pixels
+    took a database colour (h, w)."""
+    h, w = render_depth.shape
+    dt = render_depth.dtype
+    v, u = jnp.meshgrid(jnp.arange(h, dtype=dt), jnp.arange(w, dtype=dt), indexing="ij")
+    z = render_depth.ravel()
+    has = z > 0
+    x_cam = jnp.stack([(u.ravel() - K[0, 2]) / K[0, 0] * z, (v.ravel() - K[1, 2]) / K[1, 1] * z, z], 1)
+    X = (x_cam - t) @ R                                        # (N, 3) world
+    C = -R.T @ t
+    ray = X - C
+    ray = ray / jnp.maximum(jnp.linalg.norm(ray, axis=1, keepdims=True), 1e-9)
+    Hd, Wd = depths.shape[1:]
+
+    def one_view(img, dep, R_i, t_i):
+        xc = X @ R_i.T + t_i
+        zi = xc[:, 2]
+        zs = jnp.where(zi > 1e-3, zi, 1.0)
+        ui, vi = K_db[0, 0] * xc[:, 0] / zs + K_db[0, 2], K_db[1, 1] * xc[:, 1] / zs + K_db[1, 2]
+        inside = (zi > 1e-3) & (ui >= 0) & (ui <= Wd - 1) & (vi >= 0) & (vi <= Hd - 1)
+        measured = dep[jnp.clip(jnp.rint(vi), 0, Hd - 1).astype(jnp.int32),
+                       jnp.clip(jnp.rint(ui), 0, Wd - 1).astype(jnp.int32)]
+        sees = inside & (measured > 0) & (jnp.abs(measured - zi) <= tolerance_m + relative * zi)
+        ray_i = X + (R_i.T @ t_i)
+        cos = jnp.sum(ray * ray_i, 1) / jnp.maximum(jnp.linalg.norm(ray_i, axis=1), 1e-9)
+        return _sample_bilinear(img, ui, vi), sees, cos
+
+    cols, sees, cos = [], [], []
+    for i in range(images.shape[0]):                           # n is small (a few views)
+        c, s, a = one_view(images[i].astype(dt), depths[i].astype(dt), R_db[i].astype(dt), t_db[i].astype(dt))
+        cols.append(c), sees.append(s & has), cos.append(jnp.where(s & has, a, -2.0))
+    cos = jnp.stack(cos)                                       # (n, N)
+    best = jnp.argmax(cos, 0)
+    seen = jnp.any(jnp.stack(sees), 0)
+    chosen = jnp.take_along_axis(jnp.stack(cols), best[None, :, None], 0)[0]
+    out = jnp.where(seen[:, None], chosen, render_rgb.reshape(-1, render_rgb.shape[-1]).astype(dt))
+    return out.reshape(h, w, -1), seen.reshape(h, w)
+
+
+def frustum_coverage(X: np.ndarray, K_db: np.ndarray, R_db: np.ndarray, t_db: np.ndarray, size: tuple[int, int],
+                     max_distance_m: float = 8.0) -> np.ndarray:
+    """(m,) share of the world points X (N, 3) that each of m database views (world-to-camera
+    R_db (m, 3, 3), t_db (m, 3); intrinsics K_db; size (W, H)) has inside its image, in front and
+    closer than max_distance_m (occlusion not checked: a cheap ranking of views to texture from)."""
+    W, H = size
+    if len(X) == 0:
+        return np.zeros(len(R_db))
+    xc = np.einsum("mij,nj->mni", np.asarray(R_db, np.float64), np.asarray(X, np.float64)) + np.asarray(t_db)[:, None]
+    z = xc[..., 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = K_db[0, 0] * xc[..., 0] / z + K_db[0, 2]
+        v = K_db[1, 1] * xc[..., 1] / z + K_db[1, 2]
+    inside = (z > 0.1) & (z < max_distance_m) & (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1)
+    return inside.mean(1)
+
+
+def lift_render(depth: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray, step: int = 8) -> np.ndarray:
+    """World points (N, 3) of every `step`-th pixel of a render with depth (H, W) z-depth m (0 = none)."""
+    v, u = np.mgrid[0:depth.shape[0]:step, 0:depth.shape[1]:step]
+    z = depth[v, u]
+    keep = z > 0
+    u, v, z = u[keep], v[keep], z[keep]
+    x_cam = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], 1)
+    return (x_cam - t) @ R
