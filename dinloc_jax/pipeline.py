@@ -47,7 +47,7 @@ class LocalizeConfig:
     refine_keep_inliers: float = 0.95  # a refined pose must keep this share of its PnP pose's inliers
     refine_score_tolerance: float = 0.01  # a refined pose may score this much worse (the scorer's noise at cm scale)
     refine_anchors: bool = True      # the PnP inliers' reprojection cost joins the refinement's (refine.refine_pose)
-    refine_texture: int = 3          # database images whose colours are projected onto the refinement's renders (0: mesh colours)
+    refine_texture: int = 3          # database images projected onto the refinement's renders (0: mesh colours)
     seed: int = 0
 
     def __post_init__(self):

@@ -466,9 +466,9 @@ def refine_candidates(renderer, rgb: np.ndarray, dynamic: np.ndarray | None, R: 
     (H, W) bool: query pixels left out (None: none). `cfg`: a `refine.RefineConfig`.
     `texture_views` (None: the mesh's colours): a function of a pose (R, t) giving the database
     images (grey, (n, H, W, 1) in [0, 1]) whose values are projected onto the render (see
-    `texture_renders`, K the query's); then only the pixels that took a database value are lifted. `anchors` (None: none): 2D-3D
-    matches (uv (m, M, 2) px, X (m, M, 3), valid (m, M)) whose reprojection cost joins each
-    candidate's featuremetric cost (`refine.refine_pose`)."""
+    `texture_renders`, K the query's); then only the pixels that took a database value are lifted.
+    `anchors` (None: none): 2D-3D matches (uv (m, M, 2) px, X (m, M, 3), valid (m, M)) whose
+    reprojection cost joins each candidate's featuremetric cost (`refine.refine_pose`)."""
     import cv2
 
     W, H = size

@@ -139,8 +139,8 @@ def run(data: Path, map_dir: Path, split: str, queries: int, meters: float, degr
         rows[key] = {"median_m": float(np.median(e[:, 0])), "median_deg": float(np.median(e[:, 1])),
                      "within_2cm": float(np.mean(e[:, 0] < 0.02))}
     return {"split": split, "queries": len(names), "start": [meters, degrees], "levels": list(levels), "rows": rows,
-            "textured_share_median": float(np.median(seen_share)), "per_query": {k: np.asarray(e).tolist() for k, e in errors.items()},
-            "seen_share": seen_share}
+            "textured_share_median": float(np.median(seen_share)),
+            "per_query": {k: np.asarray(e).tolist() for k, e in errors.items()}, "seen_share": seen_share}
 
 
 def write(result: dict, out: Path) -> str:
