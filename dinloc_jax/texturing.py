@@ -11,7 +11,6 @@ Pure JAX (jit / vmap over views of one shape).
 from __future__ import annotations
 
 import jax.numpy as jnp
-import numpy as np
 from jaxtyping import Array, Bool, Float
 
 
@@ -35,6 +34,9 @@ def project_colours(render_rgb: Float[Array, "h w C"], render_depth: Float[Array
     depth there within tolerance_m + relative x distance of the point's. Per pixel the seeing image
     with the smallest angle between its ray and the render's is used. Also returns which pixels
     took a database colour (h, w)."""
+    if images.ndim != 4 or images.shape[0] == 0 or depths.shape != images.shape[:3]:
+        raise ValueError(f"project_colours: images must be (n >= 1, H, W, C) and depths (n, H, W); got images "
+                         f"{tuple(images.shape)}, depths {tuple(depths.shape)}")
     h, w = render_depth.shape
     dt = render_depth.dtype
     v, u = jnp.meshgrid(jnp.arange(h, dtype=dt), jnp.arange(w, dtype=dt), indexing="ij")
@@ -71,29 +73,3 @@ def project_colours(render_rgb: Float[Array, "h w C"], render_depth: Float[Array
     out = jnp.where(seen[:, None], chosen, render_rgb.reshape(-1, render_rgb.shape[-1]).astype(dt))
     return out.reshape(h, w, -1), seen.reshape(h, w)
 
-
-def frustum_coverage(X: np.ndarray, K_db: np.ndarray, R_db: np.ndarray, t_db: np.ndarray, size: tuple[int, int],
-                     max_distance_m: float = 8.0) -> np.ndarray:
-    """(m,) share of the world points X (N, 3) that each of m database views (world-to-camera
-    R_db (m, 3, 3), t_db (m, 3); intrinsics K_db; size (W, H)) has inside its image, in front and
-    closer than max_distance_m (occlusion not checked: a cheap ranking of views to texture from)."""
-    W, H = size
-    if len(X) == 0:
-        return np.zeros(len(R_db))
-    xc = np.einsum("mij,nj->mni", np.asarray(R_db, np.float64), np.asarray(X, np.float64)) + np.asarray(t_db)[:, None]
-    z = xc[..., 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u = K_db[0, 0] * xc[..., 0] / z + K_db[0, 2]
-        v = K_db[1, 1] * xc[..., 1] / z + K_db[1, 2]
-    inside = (z > 0.1) & (z < max_distance_m) & (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1)
-    return inside.mean(1)
-
-
-def lift_render(depth: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray, step: int = 8) -> np.ndarray:
-    """World points (N, 3) of every `step`-th pixel of a render with depth (H, W) z-depth m (0 = none)."""
-    v, u = np.mgrid[0:depth.shape[0]:step, 0:depth.shape[1]:step]
-    z = depth[v, u]
-    keep = z > 0
-    u, v, z = u[keep], v[keep], z[keep]
-    x_cam = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], 1)
-    return (x_cam - t) @ R

@@ -3,10 +3,14 @@ by a fixed magnitude (random direction and axis) refined, one round, against eac
 the query's own image and depth at the truth (the method alone), a render of the map mesh at the
 true pose and at the start pose (full and half resolution: the pipeline's renders), and the
 nearest database RGB-D image (plain, and with the points it sees occluded from the query dropped
-by the mesh's depth at the start pose).
+by the mesh's depth at the start pose), the render at the start with the colours of the
+`--textures` database images nearest it projected onto it (`dinloc_jax.texturing`, full and half
+resolution, only the pixels they see lifted), and the query's own colours on the mesh's depth
+(which separates the mesh's colours from its geometry).
 
     python experiments/refine_references.py --data out/tiny --map out/tiny_map [--split query_static]
-        [--queries 12] [--meters 0.1] [--degrees 2] [--levels 0.25 0.5] [--out out/refine_references]
+        [--queries 12] [--meters 0.1] [--degrees 2] [--levels 0.25 0.5] [--textures 3]
+        [--out out/refine_references]
 
 Prints and writes --out/references.md and .json: median final position / rotation error and the
 share within 2 cm per reference.
@@ -32,7 +36,8 @@ from dinloc_jax.jax_setup import enable_compilation_cache
 from dinloc_jax.mapping import load_map
 from dinloc_jax.refine import RefineConfig, refine_pose
 from dinloc_jax.rendering import ColoredMeshRenderer
-from dinloc_jax.texturing import frustum_coverage, lift_render, project_colours
+from dinloc_jax.stages import nearest_views
+from dinloc_jax.texturing import project_colours
 
 REFERENCES = ("own image at the truth", "mesh render at the truth", "mesh render at the start",
               "mesh render at the start, half resolution", "nearest database image",
@@ -103,10 +108,8 @@ def run(data: Path, map_dir: Path, split: str, queries: int, meters: float, degr
         angle = np.degrees(np.arccos(np.clip(db.R[:, 2] @ R_gt[2], -1, 1)))
         near = np.argsort(np.linalg.norm(db.centers - C, axis=1) + 0.02 * angle, kind="stable")
         j = int(near[0])
-        # Texture from the nearby database views that have most of the start render in view.
-        pool = near[:30]
-        cover = frustum_coverage(lift_render(dep_0[0], K, R0, t0), K, db.R[pool], db.t[pool], (W, H))
-        tex_views = pool[np.argsort(-cover, kind="stable")[:textures]]
+        # Texture from the database views nearest the start pose (as the pipeline does).
+        tex_views = nearest_views(db.R, db.t, R0, t0, textures)
         tex = [(ds.read_rgb("db", db.names[k]), ds.read_depth("db", db.names[k]), db.R[k], db.t[k])
                for k in tex_views]
         tex_rgb, tex_dep = np.stack([a[0] for a in tex]).astype(np.float32), np.stack([a[1] for a in tex])

@@ -164,3 +164,50 @@ def test_residual_gradient_matches_finite_differences(seed):
             assert fd == pytest.approx(g[i], rel=2e-3, abs=1e-3 * np.abs(g).max()), i
     finally:
         jax.config.update("jax_enable_x64", False)
+
+
+def _anchors(rng, R, t, n=60):
+    """n world points on the wall in front of (R, t) and their exact projections (px)."""
+    uv = np.stack([rng.uniform(20, W - 20, n), rng.uniform(20, H - 20, n)], 1)
+    d = np.stack([(uv[:, 0] - K[0, 2]) / K[0, 0], (uv[:, 1] - K[1, 2]) / K[1, 1], np.ones(n)], 1) @ R
+    C = -R.T @ t
+    X = C + ((WALL_Z - C[2]) / d[:, 2])[:, None] * d
+    return uv, X
+
+
+def _run_anchored(R0, t0, q_grey, ref, uv, X, valid, cfg=RefineConfig()):
+    R_ref, t_ref, ref_grey, ref_depth = ref
+    f32 = lambda a: jnp.asarray(a, jnp.float32)          # noqa: E731
+    f = jax.jit(lambda *a: refine_pose(*a[:10], cfg, *a[10:]))
+    return f(f32(R0), f32(t0), f32(K), f32(q_grey), jnp.ones(q_grey.shape, bool), f32(ref_grey), f32(ref_depth),
+             f32(K), f32(R_ref), f32(t_ref), f32(uv), f32(X), jnp.asarray(valid))
+
+
+def test_anchors_alone_recover_the_pose(seed):
+    """A blank reference (constant grey: no featuremetric signal) and 2D-3D anchors at their exact
+    projections: the anchors' reprojection cost alone brings a 10 cm / 2 deg start to the truth."""
+    print("seed", seed)
+    rng = np.random.default_rng(seed)
+    _, (R_ref, t_ref, ref_grey, ref_depth), (R_q, t_q, q_grey) = _scene(rng)
+    uv, X = _anchors(rng, R_q, t_q)
+    d, ax = rng.normal(size=3), rng.normal(size=3)
+    R0 = Rotation.from_rotvec(np.radians(2.0) * ax / np.linalg.norm(ax)).as_matrix() @ R_q
+    t0 = -R0 @ (-R_q.T @ t_q + 0.10 * d / np.linalg.norm(d))
+    blank = (R_ref, t_ref, np.full_like(ref_grey, 0.5), ref_depth)
+    out = _run_anchored(R0, t0, np.full_like(q_grey, 0.5), blank, uv, X, np.ones(len(uv), bool))
+    pos, rot = _errors(out.R, out.t, R_q, t_q)
+    assert bool(out.success) and pos < 0.005 and rot < 0.1, (pos, rot)
+    # Without anchors nothing pulls it: the pose stays where it started.
+    out = _run_anchored(R0, t0, np.full_like(q_grey, 0.5), blank, uv, X, np.zeros(len(uv), bool))
+    assert np.allclose(np.asarray(out.t), t0, atol=1e-5)
+
+
+def test_anchors_marked_invalid_change_nothing(seed):
+    rng = np.random.default_rng(seed)
+    _, ref, (R_q, t_q, q_grey) = _scene(rng)
+    uv, X = _anchors(rng, R_q, t_q)
+    R0, t0 = R_q, t_q + np.array([0.05, -0.03, 0.02])
+    plain = _run(R0, t0, q_grey, ref)
+    off = _run_anchored(R0, t0, q_grey, ref, uv + 40.0, X, np.zeros(len(uv), bool))
+    assert np.allclose(np.asarray(plain.t), np.asarray(off.t), atol=1e-5)
+    assert float(plain.cost_after) == pytest.approx(float(off.cost_after), rel=1e-5)

@@ -274,6 +274,40 @@ def test_refine_candidates_runs_batched_and_improves_some_perturbed_poses(loc, s
     assert improved >= 4, improved
 
 
+def test_textured_and_anchored_refinement_brings_perturbed_poses_closer(loc, seed):
+    """The pipeline's refinement: database colours projected onto the renders and the true pose's
+    projections of map points as anchors. From 10 cm / 2 deg on `tiny` static queries, most end
+    nearer the truth; with the anchors marked invalid it still runs (texture alone)."""
+    from scipy.spatial.transform import Rotation
+
+    from dinloc_jax.refine import RefineConfig
+
+    print("seed", seed)
+    rng = np.random.default_rng(seed)
+    split = "query_static"
+    sp = loc.ds[split]
+    closer, total = 0, 0
+    for i, name in enumerate(sp.names[:6]):
+        rgb = stages.read_query(loc.ds, split, name, loc.size)
+        C_gt = -sp.R[i].T @ sp.t[i]
+        X = loc.map.track_xyz[rng.choice(len(loc.map.track_xyz), 400)]
+        xc = X @ sp.R[i].T + sp.t[i]
+        uv = xc[:, :2] / np.maximum(xc[:, 2:], 1e-3) * np.diag(loc.K)[:2] + loc.K[:2, 2]
+        ok = (xc[:, 2] > 0.2) & np.all((uv > 0) & (uv < np.array(loc.size) - 1), axis=1)
+        d, ax = rng.normal(size=3), rng.normal(size=3)
+        R0 = (Rotation.from_rotvec(np.radians(2.0) * ax / np.linalg.norm(ax)).as_matrix() @ sp.R[i])[None]
+        t0 = -np.einsum("nij,j->ni", R0, C_gt + 0.1 * d / np.linalg.norm(d))
+        for valid in (ok, np.zeros_like(ok)):
+            out = stages.refine_candidates(loc.renderer, rgb, None, R0, t0, loc.K, loc.size, RefineConfig(),
+                                           texture_views=loc.texture_views,
+                                           anchors=(uv[None], X[None], valid[None]))
+            assert np.all(np.isfinite(out.R)) and np.all(out.rounds >= 1)
+            if valid.any():
+                total += 1
+                closer += int(np.linalg.norm(-out.R[0].T @ out.t[0] - C_gt) < 0.05)
+    assert closer >= total - 1, (closer, total)
+
+
 def test_localize_with_refine_records_the_trace(tiny_map, tiny_dataset, tmp_path):
     from dinloc_jax.records import read_records
 
@@ -288,7 +322,7 @@ def test_localize_with_refine_records_the_trace(tiny_map, tiny_dataset, tmp_path
             assert set(step) >= {"candidate", "accepted", "error_before", "error_after", "R", "t", "steps",
                                  "inliers_before", "inliers_after"}
             if step["accepted"]:
-                assert step["error_after"] < step["error_before"]
+                assert step["error_after"] < step["error_before"] + LocalizeConfig().refine_score_tolerance
                 assert step["inliers_after"] >= LocalizeConfig().refine_keep_inliers * step["inliers_before"]
 
 
