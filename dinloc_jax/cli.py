@@ -40,7 +40,9 @@ def _cmd_localize(args) -> int:
     enable_compilation_cache()
     cfg = LocalizeConfig(variant=args.variant, retrieval_k=args.k, candidates=args.candidates, seed=args.seed,
                          segmenter=args.segmenter, refine=args.refine, refine_top=args.refine_top,
-                         refine_texture=args.refine_texture, scorer_checkpoint=args.scorer_checkpoint)
+                         refine_texture=args.refine_texture, refine_features=args.refine_features,
+                         verification_texture=args.verification_texture,
+                         scorer_checkpoint=args.scorer_checkpoint)
     summary = localize(args.map, args.dataset, args.split, args.out, cfg, limit=args.limit, workers=args.workers,
                        ray_address=args.ray_address)
     print(f"{args.out}: {summary['localized']} of {summary['queries']} queries localized")
@@ -176,6 +178,11 @@ def build_parser() -> argparse.ArgumentParser:
     lo.add_argument("--refine-texture", type=int, default=3,
                     help="with --refine: database images whose colours are projected onto the renders "
                          "(0: the mesh's vertex colours)")
+    lo.add_argument("--refine-features", default="intensity", choices=("intensity", "dsift"),
+                    help="with --refine: dense features (standardised intensity + gradients, or dense RootSIFT)")
+    lo.add_argument("--verification-texture", type=int, default=0,
+                    help="database images whose values are projected onto the verification renders (0: the mesh's "
+                         "vertex colours)")
     lo.add_argument("--limit", type=int, default=None, help="only the first N queries")
     lo.add_argument("--scorer-checkpoint", default=None,
                     help="learned scorer (.npz of `dinloc train-scorer`) for inloc++ / d-inloc++ "

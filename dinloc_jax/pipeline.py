@@ -47,6 +47,8 @@ class LocalizeConfig:
     refine_keep_inliers: float = 0.95  # a refined pose must keep this share of its PnP pose's inliers
     refine_score_tolerance: float = 0.01  # a refined pose may score this much worse (the scorer's noise at cm scale)
     refine_anchors: bool = True      # the PnP inliers' reprojection cost joins the refinement's (refine.refine_pose)
+    refine_features: str = "intensity"  # the refinement's dense features: "intensity" or "dsift" (refine.RefineConfig)
+    verification_texture: int = 0    # database images projected onto the verification renders (0: mesh colours)
     refine_texture: int = 3          # database images projected onto the refinement's renders (0: mesh colours)
     seed: int = 0
 
@@ -112,7 +114,7 @@ class Localizer:
             self._db_features[i] = feat
         return self._db_features[i]
 
-    def db_grey_depth(self, i: int, keep: int = 64) -> tuple[np.ndarray, np.ndarray]:
+    def db_grey_depth(self, i: int, keep: int = 128) -> tuple[np.ndarray, np.ndarray]:
         """Grey (H, W, 1) float32 in [0, 1] and depth (H, W) m of database image i (the
         refinement's textures); the last `keep` read are kept."""
         import cv2
@@ -127,10 +129,14 @@ class Localizer:
                 self._db_textures.popitem(last=False)
         return self._db_textures[i]
 
-    def texture_views(self, R: np.ndarray, t: np.ndarray):
-        """The `refine_texture` database images nearest the pose (R, t): (greys, depths, R, t)
-        as `stages.refine_candidates` takes them."""
-        idx = stages.nearest_views(self.map.R, self.map.t, R, t, self.config.refine_texture)
+    def _views(self, n: int):
+        """A `texture_views` function giving the n database images nearest a pose (None for n = 0)."""
+        return None if n <= 0 else (lambda R, t: self.texture_views(R, t, n))
+
+    def texture_views(self, R: np.ndarray, t: np.ndarray, n: int | None = None):
+        """The n (default `refine_texture`) database images nearest the pose (R, t): (greys,
+        depths, R, t) as `stages.refine_candidates` / `render_candidates` take them."""
+        idx = stages.nearest_views(self.map.R, self.map.t, R, t, self.config.refine_texture if n is None else n)
         rgbd = [self.db_grey_depth(int(i)) for i in idx]
         return (np.stack([a for a, _ in rgbd]), np.stack([d for _, d in rgbd]), self.map.R[idx], self.map.t[idx])
 
@@ -193,8 +199,9 @@ class Localizer:
         rec.inliers = poses.num_inliers.tolist()
         tick("pnp")
         order = stages.shortlist(poses, cfg.candidates)
-        renders, gate_renders = stages.render_for_scorer(self.renderer, self.scorer, poses, order, self.K, self.size,
-                                                         cfg.verification_scale, cfg.candidates)
+        renders, gate_renders = stages.render_for_scorer(
+            self.renderer, self.scorer, poses, order, self.K, self.size, cfg.verification_scale, cfg.candidates,
+            self._views(cfg.verification_texture))
         tick("render")
         errors = stages.score_candidates(self.scorer, rgb, masks.dynamic if var.masks_in_verification else None,
                                          renders, gate_renders)
@@ -229,11 +236,12 @@ class Localizer:
                             for j in js])
             anchors = (corr.uv[js], np.nan_to_num(corr.X[js]), inl)
         ref = stages.refine_candidates(self.renderer, rgb, dynamic, poses.R[js], poses.t[js], self.K, self.size,
-                                       RefineConfig(), anchors=anchors,
-                                       texture_views=self.texture_views if cfg.refine_texture > 0 else None)
+                                       RefineConfig(features=cfg.refine_features), anchors=anchors,
+                                       texture_views=self._views(cfg.refine_texture))
         refined = stages.PoseCandidates(ref.R, ref.t, poses.num_inliers[js], ref.success)
-        renders, gate_renders = stages.render_for_scorer(self.renderer, self.scorer, refined, np.arange(len(js)),
-                                                         self.K, self.size, cfg.verification_scale, cfg.candidates)
+        renders, gate_renders = stages.render_for_scorer(
+            self.renderer, self.scorer, refined, np.arange(len(js)), self.K, self.size, cfg.verification_scale,
+            cfg.candidates, self._views(cfg.verification_texture))
         new_errors = stages.score_candidates(self.scorer, rgb, dynamic, renders, gate_renders)
         R, t, errs = poses.R.copy(), poses.t.copy(), np.array(errors, np.float64)
         for n, (i, j) in enumerate(zip(top, js)):

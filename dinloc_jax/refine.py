@@ -43,6 +43,8 @@ class RefineConfig:
     min_points: int = 10
     stop_m: float = 0.005
     stop_deg: float = 0.05
+    features: str = "intensity"      # "intensity" (standardised intensity + gradients) or "dsift" (dense RootSIFT)
+    dsift_bin: int = 4               # px at each level: dense RootSIFT's bin size for features="dsift"
     anchor_weight: float = 1.0       # weight of each 2D-3D anchor (a PnP inlier) against one lifted point
     anchor_sigma_px: float = 2.0     # px at full resolution: an anchor's Cauchy scale
 
@@ -74,14 +76,26 @@ def _smooth(image: Float[Array, "H W"], sigma: float) -> Float[Array, "H W"]:
     return sum(k[i] * rows[:, i:i + w] for i in range(2 * radius + 1))
 
 
-def feature_map(grey: Float[Array, "H W"], keep: Bool[Array, "H W"], scale: float, sigma: float
-                ) -> tuple[Float[Array, "h w 3"], Bool[Array, "h w"]]:
-    """Features (h, w, 3) at `scale` x the image size: standardised smoothed intensity (over
-    `keep`) and its x and y central differences; and `keep` at that size."""
+def feature_map(grey: Float[Array, "H W"], keep: Bool[Array, "H W"], scale: float, sigma: float,
+                kind: str = "intensity", dsift_bin: int = 4) -> tuple[Float[Array, "h w C"], Bool[Array, "h w"]]:
+    """Features (h, w, C) at `scale` x the image size and `keep` at that size. kind "intensity"
+    (C = 3): standardised smoothed intensity (over `keep`) and its x and y central differences;
+    "dsift" (C = 128): dense RootSIFT at every pixel (`dsift.dense_rootsift`, step 1, bins of
+    `dsift_bin` px; pixels too near the border for a descriptor are not kept)."""
+    if kind not in ("intensity", "dsift"):
+        raise ValueError(f"RefineConfig.features must be 'intensity' or 'dsift', not {kind!r}")
     h, w = grey.shape
     shape = (max(8, int(round(h * scale))), max(8, int(round(w * scale))))
     g = jax.image.resize(grey, shape, method="linear", antialias=True)
     k = jax.image.resize(keep.astype(grey.dtype), shape, method="linear", antialias=True) > 0.99
+    if kind == "dsift":
+        from dinloc_jax.dsift import dense_rootsift
+
+        desc, valid = dense_rootsift(g, bin_size=dsift_bin, step=1)
+        b = 3 * dsift_bin // 2
+        pad = ((b, shape[0] - b - desc.shape[0]), (b, shape[1] - b - desc.shape[1]))
+        desc = jnp.pad(desc, (*pad, (0, 0)))
+        return desc, k & jnp.pad(valid, pad)
     g = _smooth(g, sigma)
     n = jnp.maximum(k.sum(), 1)
     mean = jnp.sum(jnp.where(k, g, 0.0)) / n
@@ -244,14 +258,17 @@ def refine_pose(R: Float[Array, "3 3"], t: Float[Array, "3"], K: Float[Array, "3
     c_first = c_last = jnp.asarray(jnp.inf, dt)
     n_last = jnp.int32(0)
     for li, s in enumerate(cfg.levels):
-        fq, kq = feature_map(query_grey, query_keep, s, cfg.sigma)
+        fq, kq = feature_map(query_grey, query_keep, s, cfg.sigma, cfg.features, cfg.dsift_bin)
         # The reference's features at the query level's pixel size (whatever the reference's own
         # resolution), so that both are smoothed alike and their gradients are in the same units.
-        fr, _ = feature_map(ref_grey, jnp.ones_like(ref_grey, bool), s * W / Wr, cfg.sigma)
+        fr, kr = feature_map(ref_grey, jnp.ones_like(ref_grey, bool), s * W / Wr, cfg.sigma, cfg.features,
+                             cfg.dsift_bin)
         K_l = _level_intrinsics(K.astype(dt), fq.shape[1] / W, fq.shape[0] / H)
         sx, sy = fr.shape[1] / Wr, fr.shape[0] / Hr
-        f_ref, inside = _bilinear(fr, jnp.stack([(uv_ref[:, 0] + 0.5) * sx - 0.5, (uv_ref[:, 1] + 0.5) * sy - 0.5], 1))
-        w_point = (valid & inside).astype(dt)
+        uv_level = jnp.stack([(uv_ref[:, 0] + 0.5) * sx - 0.5, (uv_ref[:, 1] + 0.5) * sy - 0.5], 1)
+        f_ref, inside = _bilinear(fr, uv_level)
+        k_ref, _ = _bilinear(kr[..., None].astype(dt), uv_level)
+        w_point = (valid & inside & (k_ref[:, 0] > 0.99)).astype(dt)
         sx_q, sy_q = fq.shape[1] / W, fq.shape[0] / H
         uv_level = jnp.stack([(anchor_uv[:, 0] + 0.5) * sx_q - 0.5, (anchor_uv[:, 1] + 0.5) * sy_q - 0.5], 1)
         anchors = (uv_level.astype(dt),

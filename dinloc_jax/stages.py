@@ -368,17 +368,23 @@ def shortlist(poses: PoseCandidates, l: int) -> np.ndarray:
 
 
 def render_candidates(renderer, poses: PoseCandidates, order: np.ndarray, K: np.ndarray, size: tuple[int, int],
-                      scale: float, pad_to: int, out_size: tuple[int, int] | None = None) -> Renders:
+                      scale: float, pad_to: int, out_size: tuple[int, int] | None = None,
+                      texture_views=None) -> Renders:
     """Renders the shortlisted poses from the map mesh at `scale` x the query size (line 34), or
     at `out_size` (w, h) when given (a scorer's own input size), zero-padded to `pad_to` views so
-    the scorer compiles once."""
+    the scorer compiles once. `texture_views` (None: the mesh's colours): the grey renders take
+    the values of the database images it gives for each pose where they see the surface
+    (`texture_renders`; the colour renders stay the mesh's)."""
     import cv2
 
     W, H = size
     w_s, h_s = out_size or (max(32, int(round(W * scale))), max(32, int(round(H * scale))))
     K_s = scale_intrinsics(K, (W, H), (w_s, h_s))
-    rgb, _, valid = renderer.render_views(K_s, [(poses.R[j], poses.t[j]) for j in order], w_s, h_s)
+    R, t = poses.R[order], poses.t[order]
+    rgb, depth, valid = renderer.render_views(K_s, list(zip(R, t)), w_s, h_s)
     greys = np.stack([cv2.cvtColor(c, cv2.COLOR_RGB2GRAY) for c in rgb]).astype(np.float32) / 255.0
+    if texture_views is not None and len(order):
+        greys = texture_renders(greys[..., None], np.where(valid, depth, 0.0), K_s, R, t, texture_views, K)[0][..., 0]
     pad = pad_to - len(order)
     greys = np.concatenate([greys, np.zeros((pad, h_s, w_s), np.float32)])
     valid = np.concatenate([valid, np.zeros((pad, h_s, w_s), bool)])
@@ -421,10 +427,11 @@ def _score(scorer, rgb: np.ndarray, dynamic: np.ndarray | None, renders: Renders
 
 
 def render_for_scorer(renderer, scorer, poses: PoseCandidates, order: np.ndarray, K: np.ndarray,
-                      size: tuple[int, int], scale: float, pad_to: int) -> tuple[Renders, Renders | None]:
+                      size: tuple[int, int], scale: float, pad_to: int, texture_views=None
+                      ) -> tuple[Renders, Renders | None]:
     """`render_candidates` for a scorer: at its own size (or `scale`), and for a gated scorer also
     at the gate's size; returns (renders, gate renders or None)."""
-    renders = render_candidates(renderer, poses, order, K, size, scale, pad_to, scorer.size)
+    renders = render_candidates(renderer, poses, order, K, size, scale, pad_to, scorer.size, texture_views)
     gate = None if scorer.gate is None else render_candidates(renderer, poses, order, K, size, scale, pad_to,
                                                               scorer.gate.size)
     return renders, gate

@@ -80,14 +80,14 @@ def drop_occluded(depth: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray
 
 
 def run(data: Path, map_dir: Path, split: str, queries: int, meters: float, degrees: float, levels: tuple,
-        seed: int, textures: int = 3, progress: bool = True) -> dict:
+        seed: int, textures: int = 3, features: str = "intensity", progress: bool = True) -> dict:
     ds = load(data, check_files=False)
     m = load_map(map_dir)
     renderer = ColoredMeshRenderer(m.mesh_vertices, m.mesh_faces, m.mesh_colors)
     K, (W, H) = ds.intrinsics.K, (ds.intrinsics.width, ds.intrinsics.height)
     K_half = scale_intrinsics(K, (W, H), (W // 2, H // 2))
     sp, db = ds[split], ds["db"]
-    cfg = replace(RefineConfig(), levels=tuple(levels))
+    cfg = replace(RefineConfig(), levels=tuple(levels), features=features)
     kern = jax.jit(lambda *a: refine_pose(*a, cfg=cfg))
     rng = np.random.default_rng(seed)
     names = sp.names[:: max(1, len(sp.names) // queries)][:queries]
@@ -141,7 +141,8 @@ def run(data: Path, map_dir: Path, split: str, queries: int, meters: float, degr
         e = np.asarray(e)
         rows[key] = {"median_m": float(np.median(e[:, 0])), "median_deg": float(np.median(e[:, 1])),
                      "within_2cm": float(np.mean(e[:, 0] < 0.02))}
-    return {"split": split, "queries": len(names), "start": [meters, degrees], "levels": list(levels), "rows": rows,
+    return {"split": split, "queries": len(names), "start": [meters, degrees], "levels": list(levels),
+            "features": features, "rows": rows,
             "textured_share_median": float(np.median(seen_share)),
             "per_query": {k: np.asarray(e).tolist() for k, e in errors.items()}, "seen_share": seen_share}
 
@@ -172,11 +173,12 @@ def main(argv: list[str] | None = None):
     ap.add_argument("--levels", type=float, nargs="+", default=list(RefineConfig().levels))
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--textures", type=int, default=3, help="database images whose colours are projected")
+    ap.add_argument("--features", default="intensity", help="dense features: intensity | dsift")
     ap.add_argument("--out", type=Path, default=Path("out/refine_references"))
     args = ap.parse_args(argv)
     enable_compilation_cache()
     print(write(run(args.data, args.map, args.split, args.queries, args.meters, args.degrees, tuple(args.levels),
-                    args.seed, args.textures), args.out))
+                    args.seed, args.textures, args.features), args.out))
 
 
 if __name__ == "__main__":
