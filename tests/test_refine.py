@@ -211,3 +211,16 @@ def test_anchors_marked_invalid_change_nothing(seed):
     off = _run_anchored(R0, t0, q_grey, ref, uv + 40.0, X, np.zeros(len(uv), bool))
     assert np.allclose(np.asarray(plain.t), np.asarray(off.t), atol=1e-5)
     assert float(plain.cost_after) == pytest.approx(float(off.cost_after), rel=1e-5)
+
+
+def test_dense_rootsift_features_refine_too(seed):
+    rng = np.random.default_rng(seed)
+    print("seed", seed)
+    _, ref, (R_q, t_q, q_grey) = _scene(rng)
+    d = rng.normal(size=3)
+    R0, t0 = R_q, -R_q @ (-R_q.T @ t_q + 0.05 * d / np.linalg.norm(d))
+    out = _run(R0, t0, q_grey, ref, cfg=RefineConfig(features="dsift"))
+    pos, _ = _errors(out.R, out.t, R_q, t_q)
+    assert bool(out.success) and pos < 0.5 * 0.05, pos
+    with pytest.raises(ValueError, match="features"):
+        _run(R0, t0, q_grey, ref, cfg=RefineConfig(features="sift"))

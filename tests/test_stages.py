@@ -308,6 +308,30 @@ def test_textured_and_anchored_refinement_brings_perturbed_poses_closer(loc, see
     assert closer >= total - 1, (closer, total)
 
 
+def test_textured_verification_renders_are_closer_to_the_photo(loc):
+    """Renders at the true poses of `tiny` static queries: with the nearest database images'
+    values projected onto them they are closer to the query photo than the mesh's vertex colours."""
+    import cv2
+
+    sp = loc.ds["query_static"]
+    order = np.arange(4)
+    poses = stages.PoseCandidates(sp.R[:4], sp.t[:4], np.zeros(4, int), np.ones(4, bool))
+    plain = stages.render_candidates(loc.renderer, poses, order, loc.K, loc.size, 0.5, 5)
+    textured = stages.render_candidates(loc.renderer, poses, order, loc.K, loc.size, 0.5, 5,
+                                        texture_views=loc.texture_views)
+    assert textured.grey.shape == plain.grey.shape == (5, *plain.grey.shape[1:]) and textured.count == 4
+    assert np.all(textured.grey[4] == 0)
+    h, w = plain.grey.shape[1:]
+    diffs = []
+    for i, name in enumerate(sp.names[:4]):
+        q = cv2.resize(cv2.cvtColor(loc.ds.read_rgb("query_static", name), cv2.COLOR_RGB2GRAY), (w, h),
+                       interpolation=cv2.INTER_AREA).astype(np.float32) / 255.0
+        v = plain.valid[i]
+        diffs.append((np.mean(np.abs(plain.grey[i] - q)[v]), np.mean(np.abs(textured.grey[i] - q)[v])))
+    diffs = np.array(diffs)
+    assert np.all(diffs[:, 1] < diffs[:, 0]), diffs
+
+
 def test_localize_with_refine_records_the_trace(tiny_map, tiny_dataset, tmp_path):
     from dinloc_jax.records import read_records
 
