@@ -12,7 +12,6 @@ from __future__ import annotations
 import json
 import os
 import time
-from collections import OrderedDict
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -101,7 +100,7 @@ class Localizer:
         self.scorer = make_scorer(self.variant.scorer, config.scorer_checkpoint)
         self.db_names = [str(n) for n in map_.db_names]
         self._db_features: dict[int, object] = {}
-        self._db_textures: OrderedDict[int, tuple[np.ndarray, np.ndarray]] = OrderedDict()
+        self.db_images = stages.DatabaseImages(self.map_ds, self.db_names, map_.R, map_.t)
 
     def db_features(self, i: int):
         """Features of database image i (from the map's cache; extracted if missing), kept in memory."""
@@ -114,31 +113,14 @@ class Localizer:
             self._db_features[i] = feat
         return self._db_features[i]
 
-    def db_grey_depth(self, i: int, keep: int = 128) -> tuple[np.ndarray, np.ndarray]:
-        """Grey (H, W, 1) float32 in [0, 1] and depth (H, W) m of database image i (the
-        refinement's textures); the last `keep` read are kept."""
-        import cv2
-
-        if i in self._db_textures:
-            self._db_textures.move_to_end(i)
-        else:
-            name = self.db_names[i]
-            grey = cv2.cvtColor(self.map_ds.read_rgb("db", name), cv2.COLOR_RGB2GRAY).astype(np.float32) / 255.0
-            self._db_textures[i] = (grey[..., None], self.map_ds.read_depth("db", name))
-            if len(self._db_textures) > keep:
-                self._db_textures.popitem(last=False)
-        return self._db_textures[i]
-
     def _views(self, n: int):
         """A `texture_views` function giving the n database images nearest a pose (None for n = 0)."""
-        return None if n <= 0 else (lambda R, t: self.texture_views(R, t, n))
+        return None if n <= 0 else self.db_images.nearest(n)
 
     def texture_views(self, R: np.ndarray, t: np.ndarray, n: int | None = None):
         """The n (default `refine_texture`) database images nearest the pose (R, t): (greys,
         depths, R, t) as `stages.refine_candidates` / `render_candidates` take them."""
-        idx = stages.nearest_views(self.map.R, self.map.t, R, t, self.config.refine_texture if n is None else n)
-        rgbd = [self.db_grey_depth(int(i)) for i in idx]
-        return (np.stack([a for a, _ in rgbd]), np.stack([d for _, d in rgbd]), self.map.R[idx], self.map.t[idx])
+        return self.db_images.nearest(self.config.refine_texture if n is None else n)(R, t)
 
     def query_features(self, split: str, name: str, rgb: np.ndarray):
         feat = self.query_cache.get(f"{split}/{name}")

@@ -15,6 +15,7 @@ compiled once per static shape (padded sizes) and option set and cached at modul
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from functools import lru_cache
 from typing import NamedTuple
 
@@ -446,6 +447,38 @@ def nearest_views(R_db: np.ndarray, t_db: np.ndarray, R: np.ndarray, t: np.ndarr
     angle = np.degrees(np.arccos(np.clip(R_db[:, 2] @ R[2], -1.0, 1.0)))
     cost = np.linalg.norm(centres - (-R.T @ t), axis=1) + metres_per_degree * angle
     return np.argsort(cost, kind="stable")[:n]
+
+
+class DatabaseImages:
+    """Grey and depth images of a dataset's database views (names (N,), world-to-camera R (N, 3, 3),
+    t (N, 3)) read on demand, the last `keep` kept in memory: the source of projected textures."""
+
+    def __init__(self, dataset, names: list[str], R: np.ndarray, t: np.ndarray, keep: int = 128):
+        self.dataset, self.names, self.R, self.t, self.keep = dataset, list(names), R, t, keep
+        self._cache: OrderedDict[int, tuple[np.ndarray, np.ndarray]] = OrderedDict()
+
+    def grey_depth(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """Grey (H, W, 1) float32 in [0, 1] and depth (H, W) m of database view i."""
+        import cv2
+
+        if i in self._cache:
+            self._cache.move_to_end(i)
+        else:
+            name = self.names[i]
+            grey = cv2.cvtColor(self.dataset.read_rgb("db", name), cv2.COLOR_RGB2GRAY).astype(np.float32) / 255.0
+            self._cache[i] = (grey[..., None], self.dataset.read_depth("db", name))
+            if len(self._cache) > self.keep:
+                self._cache.popitem(last=False)
+        return self._cache[i]
+
+    def nearest(self, n: int):
+        """A `texture_views` function: the n views nearest a pose (`nearest_views`) as (greys
+        (n, H, W, 1), depths (n, H, W), R (n, 3, 3), t (n, 3))."""
+        def views(R: np.ndarray, t: np.ndarray):
+            idx = nearest_views(self.R, self.t, R, t, n)
+            images = [self.grey_depth(int(i)) for i in idx]
+            return np.stack([g for g, _ in images]), np.stack([d for _, d in images]), self.R[idx], self.t[idx]
+        return views
 
 
 def texture_renders(images: np.ndarray, depth: np.ndarray, K_render: np.ndarray, R: np.ndarray, t: np.ndarray,

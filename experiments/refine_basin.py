@@ -4,7 +4,7 @@ within (5 cm, 1 deg) and the median final error, per (translation, rotation) bin
 of one query are refined in one vmap'ed call against renders of the map mesh.
 
     python experiments/refine_basin.py --data out/small --map out/small_map [--split query_static]
-        [--queries 24] [--meters 0.05 0.1 0.2 0.3 0.5] [--degrees 2 5 10 15] [--out out/refine_basin]
+        [--queries 24] [--meters 0.05 0.1 0.2 0.3 0.5] [--degrees 2 5 10 15] [--texture 0] [--out out/refine_basin]
 
 Writes --out/basin.json, basin.md and basin.png (two heatmaps).
 """
@@ -41,12 +41,16 @@ def _errors(R, t, R_gt, t_gt):
 
 
 def run(data: Path, map_dir: Path, split: str, queries: int, meters: list[float], degrees: list[float], seed: int,
-        progress: bool = True) -> dict:
+        progress: bool = True, texture: int = 0) -> dict:
     ds = load(data, check_files=False)
     m = load_map(map_dir)
     renderer = ColoredMeshRenderer(m.mesh_vertices, m.mesh_faces, m.mesh_colors)
     K, size = ds.intrinsics.K, (ds.intrinsics.width, ds.intrinsics.height)
     sp = ds[split]
+    views = None
+    if texture > 0:
+        map_ds = load(m.info["dataset"], splits=("db",), check_files=False)
+        views = stages.DatabaseImages(map_ds, [str(n) for n in m.db_names], m.R, m.t).nearest(texture)
     rng = np.random.default_rng(seed)
     cells = [(a, b) for a in meters for b in degrees]
     final_pos = np.zeros((queries, len(cells)))
@@ -60,13 +64,14 @@ def run(data: Path, map_dir: Path, split: str, queries: int, meters: list[float]
         R0 = np.stack([Rotation.from_rotvec(np.radians(b) * ax).as_matrix() @ R_gt for (_, b), ax in zip(cells, axes)])
         t0 = -np.einsum("nij,nj->ni", R0, C_gt + np.array([a for a, _ in cells])[:, None] * dirs)
         rgb = ds.read_rgb(split, name)
-        out = stages.refine_candidates(renderer, rgb, None, R0, t0, K, size, RefineConfig())
+        out = stages.refine_candidates(renderer, rgb, None, R0, t0, K, size, RefineConfig(), texture_views=views)
         final_pos[qi], final_rot[qi] = _errors(out.R, out.t, R_gt, t_gt)
     ok = (final_pos < SUCCESS_M) & (final_rot < SUCCESS_DEG)
     table = {f"{a:g}m_{b:g}deg": {"success": float(ok[:, c].mean()), "median_m": float(np.median(final_pos[:, c])),
                                   "median_deg": float(np.median(final_rot[:, c]))}
              for c, (a, b) in enumerate(cells)}
     return {"split": split, "queries": len(names), "meters": meters, "degrees": degrees, "cells": table,
+            "texture": texture,
             "success_rule": [SUCCESS_M, SUCCESS_DEG]}
 
 
@@ -85,7 +90,8 @@ def write(result: dict, out: Path) -> str:
     for r, a in enumerate(meters):
         lines.append(f"| {100 * a:g} cm | " + " | ".join(f"{100 * succ[r, c]:.0f} % ({100 * med[r, c]:.1f} cm)"
                                                          for c in range(len(degrees))) + " |")
-    text = (f"Refinement basin on {result['split']} ({result['queries']} queries): share ending within "
+    source = f"{result['texture']} database images projected" if result.get("texture") else "mesh colours"
+    text = (f"Refinement basin on {result['split']} ({result['queries']} queries, {source}): share ending within "
             f"(5 cm, 1 deg) (median final position error)\n\n" + "\n".join(lines) + "\n")
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
     for ax, vals, title, fmt in ((axes[0], 100 * succ, "within (5 cm, 1 deg), %", "{:.0f}"),
@@ -117,10 +123,13 @@ def main(argv: list[str] | None = None):
     ap.add_argument("--meters", type=float, nargs="+", default=[0.05, 0.1, 0.2, 0.3, 0.5])
     ap.add_argument("--degrees", type=float, nargs="+", default=[2, 5, 10, 15])
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--texture", type=int, default=0,
+                    help="database images whose values are projected onto the renders (0: the mesh's colours)")
     ap.add_argument("--out", type=Path, default=Path("out/refine_basin"))
     args = ap.parse_args(argv)
     enable_compilation_cache()
-    print(write(run(args.data, args.map, args.split, args.queries, args.meters, args.degrees, args.seed), args.out))
+    print(write(run(args.data, args.map, args.split, args.queries, args.meters, args.degrees, args.seed,
+                    texture=args.texture), args.out))
 
 
 if __name__ == "__main__":

@@ -96,8 +96,8 @@ def test_benchmark_script(tiny_map, tiny_dataset, tmp_path):
 
 def test_refine_basin_script(tiny_map, tiny_dataset, tmp_path):
     _script("refine_basin").main(["--data", str(tiny_dataset), "--map", str(tiny_map), "--queries", "1",
-                                  "--meters", "0.1", "--degrees", "2", "--out", str(tmp_path)])
-    assert (tmp_path / "basin.png").stat().st_size > 1000 and (tmp_path / "basin.md").exists()
+                                  "--meters", "0.1", "--degrees", "2", "--texture", "2", "--out", str(tmp_path)])
+    assert (tmp_path / "basin.png").stat().st_size > 1000 and "2 database images" in (tmp_path / "basin.md").read_text()
 
 
 def test_refine_references_script(tiny_map, tiny_dataset, tmp_path):
