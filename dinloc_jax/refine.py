@@ -5,11 +5,12 @@ map mesh with its depth) is lifted to 3D points on a pixel grid; the query pose 
 optimised so that dense features of the query, sampled bilinearly at the re-projections of those
 points, agree with the reference's features at the points (PixLoc's residual, Sarlin et al. CVPR
 2021, here without a learned network). Features: standardised, smoothed intensity and its two
-gradients, per level of an image pyramid (coarse to fine). Robust loss: Cauchy on each point's
-squared residual (IRLS weights 1 / (1 + s / c^2)). Step: LM with damping lambda * diag(H) and the
-update T <- exp(delta) T (left, world-to-camera), accepted only when the robust cost decreases
-(else lambda grows). Query pixels on dynamic masks carry no weight. Pure JAX: `refine_pose` is
-jit-able and vmap-able over reference views of one shape.
+gradients (or dense RootSIFT), per level of an image pyramid (coarse to fine). Robust loss: Cauchy
+on each point's squared residual (IRLS weights 1 / (1 + s / c^2)). Optional anchors: 2D-3D
+matches (the PnP inliers) whose Cauchy reprojection cost is added. Step: LM with damping
+lambda * diag(H) and the update T <- exp(delta) T (left, world-to-camera), accepted only when the
+robust cost decreases (else lambda grows). Query pixels on dynamic masks carry no weight. Pure
+JAX: `refine_pose` is jit-able and vmap-able over reference views of one shape.
 """
 
 from __future__ import annotations

@@ -251,7 +251,7 @@ def test_failure_codes_are_a_fixed_set():
 def test_refine_candidates_runs_batched_and_improves_some_perturbed_poses(loc, seed):
     """Poses perturbed by 20 cm / 3 deg on every `tiny` static query, refined in one batch against
     renders of the map: finite poses, at least one round each, and several moved towards the truth
-    (the refinement is experimental: on blank walls it may not converge, see the README basin)."""
+    (mesh colours only: on blank walls it may not converge, see the README basin)."""
     from scipy.spatial.transform import Rotation
 
     from dinloc_jax.refine import RefineConfig
