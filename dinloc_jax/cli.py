@@ -41,6 +41,7 @@ def _cmd_localize(args) -> int:
     cfg = LocalizeConfig(variant=args.variant, retrieval_k=args.k, candidates=args.candidates, seed=args.seed,
                          segmenter=args.segmenter, refine=args.refine, refine_top=args.refine_top,
                          refine_texture=args.refine_texture, refine_features=args.refine_features,
+                         refine_keep_inliers=args.refine_keep_inliers,
                          verification_texture=args.verification_texture,
                          scorer_checkpoint=args.scorer_checkpoint)
     summary = localize(args.map, args.dataset, args.split, args.out, cfg, limit=args.limit, workers=args.workers,
@@ -178,6 +179,8 @@ def build_parser() -> argparse.ArgumentParser:
     lo.add_argument("--refine-texture", type=int, default=3,
                     help="with --refine: database images whose colours are projected onto the renders "
                          "(0: the mesh's vertex colours)")
+    lo.add_argument("--refine-keep-inliers", type=float, default=0.95,
+                    help="with --refine: share of the PnP pose's inliers a refined pose must keep")
     lo.add_argument("--refine-features", default="intensity", choices=("intensity", "dsift"),
                     help="with --refine: dense features (standardised intensity + gradients, or dense RootSIFT)")
     lo.add_argument("--verification-texture", type=int, default=0,
