@@ -65,6 +65,10 @@ class DifferentiableMeshRenderer:
         self.mi, self.dr, self.cfg = mi, dr, cfg
         self.vertices = np.asarray(vertices, np.float64)
         self.faces = np.asarray(faces, np.int64)
+        tri = self.vertices[self.faces]
+        self._normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])   # pose-independent
+        self._centroids = tri.mean(1)
+        self._V = [mi.Float(self.vertices[:, j].astype(np.float32)) for j in range(3)]
         W, H = size
         self.size = (max(8, int(round(W * cfg.scale))), max(8, int(round(H * cfg.scale))))
         w, h = self.size
@@ -99,27 +103,24 @@ class DifferentiableMeshRenderer:
         C = -R.T @ t
         self.params["sensor.to_world"] = mi.ScalarTransform4f().look_at(
             origin=C.tolist(), target=(C + R[2]).tolist(), up=(-R[1]).tolist())
-        tri = self.vertices[self.faces]
-        normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-        away = np.einsum("fi,fi->f", normal, C - tri.mean(1)) < 0
+        away = np.einsum("fi,fi->f", self._normals, C - self._centroids) < 0
         faces = self.faces.copy()
         faces[away] = faces[away][:, ::-1]
         self.params["map.faces"] = mi.UInt32(faces.astype(np.uint32).ravel())
         self.params["map.vertex_positions"] = mi.Float(self.vertices.astype(np.float32).ravel())
         self.params.update()
-        self._R, self._t = R, t
+        self._R = R
+        Xc = self.vertices @ R.T + t                               # camera coordinates at the placed pose
+        self._xc = [mi.Float(Xc[:, i].astype(np.float32)) for i in range(3)]
 
     def _moved_vertices(self, delta):
         """Vertex positions (Dr.Jit) after the geometry moves by T^-1 exp(delta) T, to first order."""
         mi, dr = self.mi, self.dr
-        R, t = self._R, self._t
+        R, xc = self._R, self._xc
         w, v = delta[:3], delta[3:]
-        V = self.vertices
-        Xc = V @ R.T + t                                           # camera coordinates (numpy, constant)
-        xc = [mi.Float(Xc[:, i].astype(np.float32)) for i in range(3)]
         cross = [w[1] * xc[2] - w[2] * xc[1], w[2] * xc[0] - w[0] * xc[2], w[0] * xc[1] - w[1] * xc[0]]
         d = [cross[i] + v[i] for i in range(3)]
-        out = [mi.Float(V[:, j].astype(np.float32)) + sum(float(R[i, j]) * d[i] for i in range(3)) for j in range(3)]
+        out = [self._V[j] + sum(float(R[i, j]) * d[i] for i in range(3)) for j in range(3)]
         return dr.ravel(mi.Point3f(*out))
 
     def render(self, R: np.ndarray, t: np.ndarray, seed: int = 0) -> np.ndarray:

@@ -117,11 +117,6 @@ class Localizer:
         """A `texture_views` function giving the n database images nearest a pose (None for n = 0)."""
         return None if n <= 0 else self.db_images.nearest(n)
 
-    def texture_views(self, R: np.ndarray, t: np.ndarray, n: int | None = None):
-        """The n (default `refine_texture`) database images nearest the pose (R, t): (greys,
-        depths, R, t) as `stages.refine_candidates` / `render_candidates` take them."""
-        return self.db_images.nearest(self.config.refine_texture if n is None else n)(R, t)
-
     def query_features(self, split: str, name: str, rgb: np.ndarray):
         feat = self.query_cache.get(f"{split}/{name}")
         if feat is None:
@@ -212,11 +207,9 @@ class Localizer:
         if not top:
             return stages.select_pose(poses, order, errors)
         js = order[top]
-        anchors = None
-        if cfg.refine_anchors:
-            inl = np.stack([stages.inlier_mask(corr, j, poses.R[j], poses.t[j], self.K, cfg.pnp_threshold_px)
-                            for j in js])
-            anchors = (corr.uv[js], np.nan_to_num(corr.X[js]), inl)
+        pnp_inliers = np.stack([stages.inlier_mask(corr, j, poses.R[j], poses.t[j], self.K, cfg.pnp_threshold_px)
+                                for j in js])
+        anchors = (corr.uv[js], np.nan_to_num(corr.X[js]), pnp_inliers) if cfg.refine_anchors else None
         ref = stages.refine_candidates(self.renderer, rgb, dynamic, poses.R[js], poses.t[js], self.K, self.size,
                                        RefineConfig(features=cfg.refine_features), anchors=anchors,
                                        texture_views=self._views(cfg.refine_texture))
@@ -227,8 +220,8 @@ class Localizer:
         new_errors = stages.score_candidates(self.scorer, rgb, dynamic, renders, gate_renders)
         R, t, errs = poses.R.copy(), poses.t.copy(), np.array(errors, np.float64)
         for n, (i, j) in enumerate(zip(top, js)):
-            inl_before, inl_after = (stages.count_inliers(corr, j, R_, t_, self.K, cfg.pnp_threshold_px)
-                                     for R_, t_ in ((poses.R[j], poses.t[j]), (ref.R[n], ref.t[n])))
+            inl_before = int(pnp_inliers[n].sum())
+            inl_after = stages.count_inliers(corr, j, ref.R[n], ref.t[n], self.K, cfg.pnp_threshold_px)
             accepted = bool(ref.success[n] and np.isfinite(new_errors[n])
                             and new_errors[n] < errors[i] + cfg.refine_score_tolerance
                             and inl_after >= cfg.refine_keep_inliers * inl_before)

@@ -271,9 +271,8 @@ def refine_pose(R: Float[Array, "3 3"], t: Float[Array, "3"], K: Float[Array, "3
         k_ref, _ = _bilinear(kr[..., None].astype(dt), uv_level)
         w_point = (valid & inside & (k_ref[:, 0] > 0.99)).astype(dt)
         sx_q, sy_q = fq.shape[1] / W, fq.shape[0] / H
-        uv_level = jnp.stack([(anchor_uv[:, 0] + 0.5) * sx_q - 0.5, (anchor_uv[:, 1] + 0.5) * sy_q - 0.5], 1)
-        anchors = (uv_level.astype(dt),
-                   anchor_X.astype(dt), anchor_valid.astype(dt), cfg.anchor_sigma_px * sx_q)
+        uv_anchor = jnp.stack([(anchor_uv[:, 0] + 0.5) * sx_q - 0.5, (anchor_uv[:, 1] + 0.5) * sy_q - 0.5], 1)
+        anchors = (uv_anchor.astype(dt), anchor_X.astype(dt), anchor_valid.astype(dt), cfg.anchor_sigma_px * sx_q)
         Rc, tc, c0, c1, steps, n0 = _level(Rc, tc, K_l, X, f_ref, w_point, fq, kq, cfg, anchors)
         ok = ok & (n0 >= cfg.min_points)
         total_steps = total_steps + steps

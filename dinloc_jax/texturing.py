@@ -13,14 +13,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
-
-def _sample_bilinear(image: Float[Array, "H W C"], u: Float[Array, "N"], v: Float[Array, "N"]) -> Float[Array, "N C"]:
-    H, W = image.shape[:2]
-    u, v = jnp.clip(u, 0, W - 1.001), jnp.clip(v, 0, H - 1.001)
-    u0, v0 = jnp.floor(u).astype(jnp.int32), jnp.floor(v).astype(jnp.int32)
-    a, b = (u - u0)[:, None], (v - v0)[:, None]
-    return (image[v0, u0] * (1 - a) * (1 - b) + image[v0, u0 + 1] * a * (1 - b)
-            + image[v0 + 1, u0] * (1 - a) * b + image[v0 + 1, u0 + 1] * a * b)
+from dinloc_jax.refine import _bilinear
 
 
 def project_colours(render_rgb: Float[Array, "h w C"], render_depth: Float[Array, "h w"], K: Float[Array, "3 3"],
@@ -60,7 +53,7 @@ def project_colours(render_rgb: Float[Array, "h w C"], render_depth: Float[Array
         sees = inside & (measured > 0) & (jnp.abs(measured - zi) <= tolerance_m + relative * zi)
         ray_i = X + (R_i.T @ t_i)
         cos = jnp.sum(ray * ray_i, 1) / jnp.maximum(jnp.linalg.norm(ray_i, axis=1), 1e-9)
-        return _sample_bilinear(img, ui, vi), sees, cos
+        return _bilinear(img, jnp.stack([ui, vi], 1))[0], sees, cos
 
     cols, sees, cos = [], [], []
     for i in range(images.shape[0]):                           # n is small (a few views)

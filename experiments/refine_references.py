@@ -104,10 +104,8 @@ def run(data: Path, map_dir: Path, split: str, queries: int, meters: float, degr
         rgb_gt, dep_gt, _ = renderer.render_views(K, [(R_gt, t_gt)], W, H)
         rgb_0, dep_0, _ = renderer.render_views(K, [(R0, t0)], W, H)
         rgb_h, dep_h, _ = renderer.render_views(K_half, [(R0, t0)], W // 2, H // 2)
-        # Nearest by position plus 2 cm a degree of viewing direction (a sweep's 36 cutouts share a centre).
-        angle = np.degrees(np.arccos(np.clip(db.R[:, 2] @ R_gt[2], -1, 1)))
-        near = np.argsort(np.linalg.norm(db.centers - C, axis=1) + 0.02 * angle, kind="stable")
-        j = int(near[0])
+        # Nearest to the truth by position plus 2 cm a degree of viewing direction (a sweep's cutouts share a centre).
+        j = int(nearest_views(db.R, db.t, R_gt, t_gt, 1)[0])
         # Texture from the database views nearest the start pose (as the pipeline does).
         tex_views = nearest_views(db.R, db.t, R0, t0, textures)
         tex = [(ds.read_rgb("db", db.names[k]), ds.read_depth("db", db.names[k]), db.R[k], db.t[k])

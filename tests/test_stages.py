@@ -299,7 +299,7 @@ def test_textured_and_anchored_refinement_brings_perturbed_poses_closer(loc, see
         t0 = -np.einsum("nij,j->ni", R0, C_gt + 0.1 * d / np.linalg.norm(d))
         for valid in (ok, np.zeros_like(ok)):
             out = stages.refine_candidates(loc.renderer, rgb, None, R0, t0, loc.K, loc.size, RefineConfig(),
-                                           texture_views=loc.texture_views,
+                                           texture_views=loc.db_images.nearest(3),
                                            anchors=(uv[None], X[None], valid[None]))
             assert np.all(np.isfinite(out.R)) and np.all(out.rounds >= 1)
             if valid.any():
@@ -318,7 +318,7 @@ def test_textured_verification_renders_are_closer_to_the_photo(loc):
     poses = stages.PoseCandidates(sp.R[:4], sp.t[:4], np.zeros(4, int), np.ones(4, bool))
     plain = stages.render_candidates(loc.renderer, poses, order, loc.K, loc.size, 0.5, 5)
     textured = stages.render_candidates(loc.renderer, poses, order, loc.K, loc.size, 0.5, 5,
-                                        texture_views=loc.texture_views)
+                                        texture_views=loc.db_images.nearest(3))
     assert textured.grey.shape == plain.grey.shape == (5, *plain.grey.shape[1:]) and textured.count == 4
     assert np.all(textured.grey[4] == 0)
     h, w = plain.grey.shape[1:]
