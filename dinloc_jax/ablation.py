@@ -36,7 +36,8 @@ from dinloc_jax import masks, stages
 from dinloc_jax.pipeline import LocalizeConfig
 from dinloc_jax.threads import single_threaded_blas
 
-GRID_FIELDS = ("gamma", "delta", "min_track_length", "pnp_threshold_px", "candidates", "pnp_hypotheses")
+GRID_FIELDS = ("gamma", "delta", "min_track_length", "pnp_threshold_px", "candidates", "pnp_hypotheses",
+               "selection_tolerance")
 DEFAULT_GRID = {"gamma": (100, 400, 1600, 6400), "delta": (1e-9, 1e-6, 3e-5, 1e-3),
                 "pnp_threshold_px": (4.0, 8.0, 12.0)}
 METRIC_COLUMNS = ("pct_0.25m_10deg", "pct_0.5m_10deg", "pct_1m_10deg", "median_pos_m", "median_rot_deg")
@@ -83,7 +84,7 @@ def parse_grid(items: list[str] | None) -> dict[str, tuple]:
             raise AblationError(f"--grid {item!r}: expected FIELD=V1,V2,... with FIELD one of {', '.join(GRID_FIELDS)}")
         if name not in GRID_FIELDS:
             raise AblationError(f"--grid {item!r}: unknown field {name!r}; choose from {', '.join(GRID_FIELDS)}")
-        kind = type(defaults[name])
+        kind = float if name == "selection_tolerance" else type(defaults[name])
         try:
             vals = tuple(kind(float(v)) if kind is int else kind(v) for v in values.split(","))
         except ValueError:
@@ -285,9 +286,14 @@ def run_query_grid(loc, q: QueryInputs, rgb: np.ndarray, index: int, settings: l
             out.append(SettingResult(None, None, "no_consensus", 0))
             continue
         poses, order, slots = entry
-        best = stages.select_pose(poses, order, errors[slots])
+        best = stages.select_pose(poses, order, errors[slots], _tolerance(loc, s))
         out.append(SettingResult(best.R, best.t, "", best.num_inliers))
     return out
+
+
+def _tolerance(loc, setting: LocalizeConfig) -> float:
+    """The setting's selection tolerance (None: the scorer's resolution)."""
+    return loc.scorer.resolution if setting.selection_tolerance is None else float(setting.selection_tolerance)
 
 
 def _score_poses(loc, rgb, dynamic, poses: list, batch: int) -> np.ndarray:
@@ -330,7 +336,7 @@ def run_query_loop(loc, q: QueryInputs, rgb: np.ndarray, index: int, settings: l
                                                          s.verification_scale, s.candidates)
         errors = stages.score_candidates(loc.scorer, rgb, q.dynamic if var.masks_in_verification else None, renders,
                                          gate_renders)
-        best = stages.select_pose(poses, order, errors)
+        best = stages.select_pose(poses, order, errors, _tolerance(loc, s))
         out.append(SettingResult(best.R, best.t, "", best.num_inliers))
     return out
 

@@ -43,7 +43,7 @@ def _cmd_localize(args) -> int:
                          refine_texture=args.refine_texture, refine_features=args.refine_features,
                          refine_keep_inliers=args.refine_keep_inliers,
                          verification_texture=args.verification_texture,
-                         scorer_checkpoint=args.scorer_checkpoint)
+                         selection_tolerance=args.selection_tolerance, scorer_checkpoint=args.scorer_checkpoint)
     summary = localize(args.map, args.dataset, args.split, args.out, cfg, limit=args.limit, workers=args.workers,
                        ray_address=args.ray_address)
     print(f"{args.out}: {summary['localized']} of {summary['queries']} queries localized")
@@ -183,6 +183,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="with --refine: share of the PnP pose's inliers a refined pose must keep")
     lo.add_argument("--refine-features", default="intensity", choices=("intensity", "dsift"),
                     help="with --refine: dense features (standardised intensity + gradients, or dense RootSIFT)")
+    lo.add_argument("--selection-tolerance", type=float, default=None,
+                    help="verification errors within this of the lowest are ties, broken by most PnP inliers "
+                         "(default: the scorer's resolution, 0.005 for dense RootSIFT; 0: by error alone)")
     lo.add_argument("--verification-texture", type=int, default=0,
                     help="database images whose values are projected onto the verification renders (0: the mesh's "
                          "vertex colours)")

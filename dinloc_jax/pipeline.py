@@ -39,10 +39,11 @@ class LocalizeConfig:
     pnp_confidence: float = 0.999
     max_correspondences: int = 2048  # padded size of each PnP problem
     verification_scale: float = 1 / 3
+    selection_tolerance: float | None = None  # errors this close to the lowest tie -> most inliers (None: scorer's)
     segmenter: str = "oracle"
     scorer_checkpoint: str | None = None   # the learned scorers' checkpoint (None: the one shipped)
     refine: bool = False             # featuremetric refinement of the best candidates (dinloc_jax.refine)
-    refine_top: int = 1              # candidates refined, by verification error (1: the selected one)
+    refine_top: int = 1              # candidates refined, in selection order (1: the selected one)
     refine_keep_inliers: float = 0.95  # a refined pose must keep this share of its PnP pose's inliers
     refine_score_tolerance: float = 0.01  # a refined pose may score this much worse (the scorer's noise at cm scale)
     refine_anchors: bool = True      # the PnP inliers' reprojection cost joins the refinement's (refine.refine_pose)
@@ -98,6 +99,8 @@ class Localizer:
         self.segmenter = make_segmenter(config.segmenter)
         self.renderer = ColoredMeshRenderer(map_.mesh_vertices, map_.mesh_faces, map_.mesh_colors)
         self.scorer = make_scorer(self.variant.scorer, config.scorer_checkpoint)
+        self.selection_tolerance = (self.scorer.resolution if config.selection_tolerance is None
+                                    else float(config.selection_tolerance))
         self.db_names = [str(n) for n in map_.db_names]
         self._db_features: dict[int, object] = {}
         self.db_images = stages.DatabaseImages(self.map_ds, self.db_names, map_.R, map_.t)
@@ -182,7 +185,7 @@ class Localizer:
         tick("render")
         errors = stages.score_candidates(self.scorer, rgb, masks.dynamic if var.masks_in_verification else None,
                                          renders, gate_renders)
-        best = stages.select_pose(poses, order, errors)
+        best = stages.select_pose(poses, order, errors, self.selection_tolerance)
         tick("verification")
         rec.candidates = [Candidate(self.db_names[int(retrieved.indices[j])], int(poses.num_inliers[j]),
                                     float(e) if np.isfinite(e) else None, poses.R[j].tolist(), poses.t[j].tolist())
@@ -203,9 +206,10 @@ class Localizer:
         from dinloc_jax.refine import RefineConfig
 
         cfg = self.config
-        top = [int(i) for i in np.argsort(errors, kind="stable")[:cfg.refine_top] if np.isfinite(errors[i])]
+        ranking = stages.selection_ranking(errors, poses.num_inliers[order], self.selection_tolerance)
+        top = [int(i) for i in ranking[:cfg.refine_top]]
         if not top:
-            return stages.select_pose(poses, order, errors)
+            return stages.select_pose(poses, order, errors, self.selection_tolerance)
         js = order[top]
         pnp_inliers = np.stack([stages.inlier_mask(corr, j, poses.R[j], poses.t[j], self.K, cfg.pnp_threshold_px)
                                 for j in js])
@@ -232,7 +236,8 @@ class Localizer:
                                    "inliers_after": inl_after, "R": ref.R[n].tolist(), "t": ref.t[n].tolist()})
             if accepted:
                 R[j], t[j], errs[i] = ref.R[n], ref.t[n], min(errors[i], new_errors[n])
-        return stages.select_pose(stages.PoseCandidates(R, t, poses.num_inliers, poses.success), order, errs)
+        return stages.select_pose(stages.PoseCandidates(R, t, poses.num_inliers, poses.success), order, errs,
+                                  self.selection_tolerance)
 
 
 def _num(x) -> float | None:

@@ -32,13 +32,15 @@ from dinloc_jax import dsift
 class Scorer:
     """fn scores renders at `size` (or the verification scale); with `gate` (another Scorer), the
     candidates the gate predicts above `threshold` are dropped first (`gated_errors`), the gate
-    scoring its own renders (at its own size)."""
+    scoring its own renders (at its own size). `resolution`: error differences below it are
+    ties of this scorer (the selection breaks them by PnP inliers, `stages.selection_ranking`)."""
     name: str
     fn: Callable
     colour: bool = False
     size: tuple[int, int] | None = None
     gate: Scorer | None = None
     threshold: float = float("inf")
+    resolution: float = 0.0
 
 
 @jax.jit
@@ -71,11 +73,16 @@ def _learned(name: str, checkpoint: str | Path | None) -> Scorer:
     scorer = Scorer("learned", learned, colour=True, size=(cfg.width, cfg.height))
     if name == "learned":
         return scorer
-    return Scorer(name, dsift_scorer, gate=scorer, threshold=float(prov.get("gate_threshold", 0.18)))
+    return Scorer(name, dsift_scorer, gate=scorer, threshold=float(prov.get("gate_threshold", 0.18)),
+                  resolution=DSIFT_RESOLUTION)
 
+
+# Dense RootSIFT on the 1/3-scale mesh renders cannot rank poses a few cm apart: its error moves
+# by 0.000-0.005 between a 9 cm and a 1 cm pose (README, "Featuremetric refinement").
+DSIFT_RESOLUTION = 0.005
 
 SCORERS: dict[str, Callable[[str | Path | None], Scorer]] = {
-    "dsift": lambda checkpoint=None: Scorer("dsift", dsift_scorer),
+    "dsift": lambda checkpoint=None: Scorer("dsift", dsift_scorer, resolution=DSIFT_RESOLUTION),
     "learned": lambda checkpoint=None: _learned("learned", checkpoint),
     "learned+dsift": lambda checkpoint=None: _learned("learned+dsift", checkpoint),
 }

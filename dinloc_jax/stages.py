@@ -579,9 +579,26 @@ def count_inliers(corr: Correspondences, row: int, R: np.ndarray, t: np.ndarray,
     return int(np.sum(inlier_mask(corr, row, R, t, K, threshold_px)))
 
 
-def select_pose(poses: PoseCandidates, order: np.ndarray, errors: np.ndarray) -> Selection:
-    """The candidate with the lowest error (line 37; sort_poses_ascending, first); when no
-    candidate could be scored, the one with most inliers."""
-    i = int(np.argmin(errors)) if np.isfinite(errors).any() else 0
+def selection_ranking(errors: np.ndarray, inliers: np.ndarray, tolerance: float = 0.0) -> np.ndarray:
+    """Candidate indices (into `errors`, (C,)) best first: those scored within `tolerance` of the
+    lowest error are ties of the scorer and come first by most PnP `inliers` (C,) (then lower
+    error), the other scored ones follow by error; unscored (inf / NaN) ones are left out.
+    tolerance 0: by error alone (paper line 37, sort_poses_ascending)."""
+    errors = np.asarray(errors, np.float64)
+    scored = np.flatnonzero(np.isfinite(errors))
+    if scored.size == 0:
+        return scored
+    tied = errors[scored] <= errors[scored].min() + tolerance
+    key_inliers = np.where(tied, -np.asarray(inliers, np.float64)[scored], 0.0)
+    return scored[np.lexsort((errors[scored], key_inliers, ~tied))]
+
+
+def select_pose(poses: PoseCandidates, order: np.ndarray, errors: np.ndarray, tolerance: float = 0.0) -> Selection:
+    """The first of `selection_ranking` over the shortlisted candidates (`order` (C,) indexes
+    `poses`; errors (C,)): the lowest error, or with `tolerance` > 0 the one with most inliers
+    among those within it of the lowest; when no candidate could be scored, the one with most
+    inliers (the shortlist's first)."""
+    ranking = selection_ranking(errors, poses.num_inliers[np.asarray(order)], tolerance)
+    i = int(ranking[0]) if ranking.size else 0
     j = int(order[i])
     return Selection(i, poses.R[j], poses.t[j], int(poses.num_inliers[j]))

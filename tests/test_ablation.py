@@ -14,6 +14,7 @@ from dinloc_jax.ablation import (
     grid_settings,
     parse_grid,
     run_ablation,
+    run_query_grid,
     run_query_loop,
 )
 from dinloc_jax.pipeline import LocalizeConfig, Localizer, localize
@@ -33,6 +34,7 @@ def test_parse_grid_names_the_bad_argument():
     with pytest.raises(AblationError, match="must be floats"):
         parse_grid(["delta=a,b"])
     assert len(grid_settings(parse_grid(None), LocalizeConfig())) == 48
+    assert parse_grid(["selection_tolerance=0,0.005"]) == {"selection_tolerance": (0.0, 0.005)}
 
 
 @pytest.fixture(scope="module")
@@ -88,6 +90,25 @@ def test_batched_grid_equals_the_loop(ablation, tiny_map, tiny_dataset):
                 assert np.array_equal(a.R, b.R) and np.array_equal(a.t, b.t)
                 distinct.add(a.t.tobytes())
     assert len(distinct) > 1          # the grid changes answers: the test can tell settings apart
+
+
+def test_selection_tolerance_as_a_grid_field_equals_the_loop(ablation, tiny_map, tiny_dataset):
+    from dataclasses import replace
+
+    from dinloc_jax.dataset import load
+    from dinloc_jax.mapping import load_map
+
+    out, res, _ = ablation
+    ds = load(tiny_dataset, splits=(SPLIT,), check_files=False)
+    loc = Localizer(load_map(tiny_map), ds, LocalizeConfig(variant="d-inloc"), progress=False)
+    settings = [replace(res.settings[0], selection_tolerance=v) for v in (None, 0.0, 0.005, 1.0)]
+    for inp in cached_inputs(loc, SPLIT, res.names[:3], out / "cache" / SPLIT, progress=False):
+        rgb, index = ds.read_rgb(SPLIT, inp.name), ds[SPLIT].index(inp.name)
+        grid, loop = run_query_grid(loc, inp, rgb, index, settings), run_query_loop(loc, inp, rgb, index, settings)
+        for a, b in zip(grid, loop):
+            assert a.failure == b.failure and (a.R is None or np.array_equal(a.R, b.R))
+        if grid[0].R is not None:
+            assert np.array_equal(grid[0].R, grid[2].R)            # None is the scorer's resolution, 0.005
 
 
 def test_outputs_written(ablation):

@@ -228,6 +228,51 @@ def test_render_score_select_prefers_the_true_pose(loc):
     assert fallback.index == 0 and fallback.num_inliers == 90
 
 
+def test_selection_ranking_matches_a_brute_force_reference(seed):
+    """Ties within the tolerance go to most inliers (then lower error), the rest follow by error;
+    unscored candidates are left out; tolerance 0 is plain argmin."""
+    rng = np.random.default_rng(seed)
+    for _ in range(200):
+        c = int(rng.integers(1, 12))
+        errors = rng.uniform(0.4, 0.7, c).round(3)           # rounded: exact ties happen
+        errors[rng.random(c) < 0.2] = rng.choice([np.inf, np.nan])
+        inliers = rng.integers(0, 500, c)
+        tol = float(rng.choice([0.0, 0.002, 0.01, 0.1]))
+        ranking = stages.selection_ranking(errors, inliers, tol)
+        scored = [i for i in range(c) if np.isfinite(errors[i])]
+        if not scored:
+            assert ranking.size == 0
+            continue
+        best = min(errors[i] for i in scored)
+        tied = sorted((i for i in scored if errors[i] <= best + tol), key=lambda i: (-inliers[i], errors[i], i))
+        rest = sorted((i for i in scored if errors[i] > best + tol), key=lambda i: (errors[i], i))
+        assert ranking.tolist() == tied + rest, (errors, inliers, tol)
+        if tol == 0.0:
+            assert errors[ranking[0]] == best
+
+
+def test_select_pose_with_a_tolerance_takes_the_most_inliers_among_ties():
+    poses = stages.PoseCandidates(np.stack([np.eye(3) * (i + 1) for i in range(4)]), np.zeros((4, 3)),
+                                  np.array([300, 200, 900, 50]), np.ones(4, bool))
+    order = np.array([2, 0, 1, 3])                          # the shortlist: by inliers
+    errors = np.array([0.603, 0.601, 0.600, np.inf])        # scored in shortlist order
+    assert stages.select_pose(poses, order, errors).index == 2                       # by error alone
+    tied = stages.select_pose(poses, order, errors, tolerance=0.005)
+    assert tied.index == 0 and tied.num_inliers == 900
+    assert stages.select_pose(poses, order, errors, tolerance=0.0015).index == 1     # 0.603 is not a tie
+    none = stages.select_pose(poses, order, np.full(4, np.inf), tolerance=0.005)
+    assert none.index == 0 and none.num_inliers == 900      # nothing scored: the shortlist's first
+
+
+def test_the_localizer_takes_the_scorers_resolution_unless_told(loc, tiny_map, tiny_dataset):
+    from dinloc_jax.scoring import DSIFT_RESOLUTION
+
+    assert loc.scorer.resolution == DSIFT_RESOLUTION > 0 and loc.selection_tolerance == DSIFT_RESOLUTION
+    plain = Localizer(load_map(tiny_map), load(tiny_dataset, check_files=False),
+                      LocalizeConfig(variant="d-inloc", selection_tolerance=0.0), progress=False)
+    assert plain.selection_tolerance == 0.0
+
+
 def test_unexpected_exception_is_an_error_record(tiny_map, tiny_dataset, tmp_path, monkeypatch):
     def broken(*args, **kwargs):
         raise RuntimeError("boom")
