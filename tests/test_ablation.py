@@ -117,8 +117,10 @@ def test_outputs_written(ablation):
         rows = list(csv.DictReader(f))
     assert len(rows) == 8
     head = list(rows[0])
-    assert head[:6] == ["gamma", "delta", "min_track_length", "pnp_threshold_px", "candidates", "pnp_hypotheses"]
-    assert head[6:11] == list(METRIC_COLUMNS)
+    assert head[:7] == ["gamma", "delta", "min_track_length", "pnp_threshold_px", "candidates", "pnp_hypotheses",
+                        "selection_tolerance"]
+    assert head[7:12] == list(METRIC_COLUMNS)
+    assert rows[0]["selection_tolerance"] == ""            # not gridded: None, the scorer's resolution
     for a, b in (("gamma", "delta"), ("gamma", "pnp_threshold_px"), ("delta", "pnp_threshold_px")):
         assert (out / f"heatmap_{a}_{b}.png").stat().st_size > 1000
     assert (out / "ablation.md").read_text().count("\n") >= 9
