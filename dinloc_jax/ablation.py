@@ -286,14 +286,9 @@ def run_query_grid(loc, q: QueryInputs, rgb: np.ndarray, index: int, settings: l
             out.append(SettingResult(None, None, "no_consensus", 0))
             continue
         poses, order, slots = entry
-        best = stages.select_pose(poses, order, errors[slots], _tolerance(loc, s))
+        best = stages.select_pose(poses, order, errors[slots], s.tolerance_for(loc.scorer))
         out.append(SettingResult(best.R, best.t, "", best.num_inliers))
     return out
-
-
-def _tolerance(loc, setting: LocalizeConfig) -> float:
-    """The setting's selection tolerance (None: the scorer's resolution)."""
-    return loc.scorer.resolution if setting.selection_tolerance is None else float(setting.selection_tolerance)
 
 
 def _score_poses(loc, rgb, dynamic, poses: list, batch: int) -> np.ndarray:
@@ -336,7 +331,7 @@ def run_query_loop(loc, q: QueryInputs, rgb: np.ndarray, index: int, settings: l
                                                          s.verification_scale, s.candidates)
         errors = stages.score_candidates(loc.scorer, rgb, q.dynamic if var.masks_in_verification else None, renders,
                                          gate_renders)
-        best = stages.select_pose(poses, order, errors, _tolerance(loc, s))
+        best = stages.select_pose(poses, order, errors, s.tolerance_for(loc.scorer))
         out.append(SettingResult(best.R, best.t, "", best.num_inliers))
     return out
 

@@ -55,6 +55,11 @@ class LocalizeConfig:
     def __post_init__(self):
         get_variant(self.variant)
 
+    def tolerance_for(self, scorer) -> float:
+        """The selection tolerance in force with `scorer` (a `scoring.Scorer`): `selection_tolerance`,
+        or the scorer's resolution when it is None."""
+        return scorer.resolution if self.selection_tolerance is None else float(self.selection_tolerance)
+
 
 class LocalizeError(ValueError):
     """The query dataset does not fit the map (message names the file)."""
@@ -99,8 +104,7 @@ class Localizer:
         self.segmenter = make_segmenter(config.segmenter)
         self.renderer = ColoredMeshRenderer(map_.mesh_vertices, map_.mesh_faces, map_.mesh_colors)
         self.scorer = make_scorer(self.variant.scorer, config.scorer_checkpoint)
-        self.selection_tolerance = (self.scorer.resolution if config.selection_tolerance is None
-                                    else float(config.selection_tolerance))
+        self.selection_tolerance = config.tolerance_for(self.scorer)
         self.db_names = [str(n) for n in map_.db_names]
         self._db_features: dict[int, object] = {}
         self.db_images = stages.DatabaseImages(self.map_ds, self.db_names, map_.R, map_.t)
