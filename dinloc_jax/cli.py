@@ -104,10 +104,15 @@ def _cmd_train_scorer(args) -> int:
     cfg = ScorerConfig(head=args.head, width=args.width, height=args.height, frozen_blocks=args.frozen_blocks)
     sources = sources_from_arguments(args.dataset, args.map, args.splits, args.hard_negatives or [])
     r = train_scorer(sources, args.out, cfg, limit=args.limit, epochs=args.epochs, lr=args.lr, batch=args.batch,
-                     seed=args.seed)
+                     seed=args.seed, ranking_weight=args.ranking_weight, selection_tolerance=args.selection_tolerance)
     print(f"pairs: {r['pairs']['images']} images, {r['pairs']['pairs']} pairs ({r['pairs']['hard']} hard negatives)")
     print(f"held out ({r['test_pairs']} pairs, {len(r['test_places'])} places): MSE {r['mse']:.4f}, "
-          f"MAE {r['mae']:.4f}, Spearman {r['spearman']:.3f}; gate threshold {r['gate_threshold']:.3f}")
+          f"MAE {r['mae']:.4f}, Spearman {r['spearman']:.3f} (within an image's renders "
+          f"{r['query_spearman']:.3f}); gate threshold {r['gate_threshold']:.3f}")
+    if r.get("gate_calibration"):
+        g = r["gate_calibration"]
+        print(f"gate calibrated on {g['queries']} held-out queries: chosen within (0.25 m, 10 deg) "
+              f"{100 * g['accuracy_without_gate']:.1f} % without, {100 * g['accuracy_with_gate']:.1f} % with the gate")
     if r.get("hard_negatives"):
         h = r["hard_negatives"]
         print(f"held-out hard negatives: MSE {h['mse']:.4f}, MAE {h['mae']:.4f}, Spearman {h['spearman']:.3f}")
@@ -244,6 +249,11 @@ def build_parser() -> argparse.ArgumentParser:
     ts.add_argument("--batch", type=int, default=16)
     ts.add_argument("--limit", type=int, default=None, help="first N images of each split only")
     ts.add_argument("--seed", type=int, default=0)
+    ts.add_argument("--ranking-weight", type=float, default=0.0,
+                    help="add this weight x a pairwise ranking loss over each training query's renders (0: MSE only)")
+    ts.add_argument("--selection-tolerance", type=float, default=None,
+                    help="calibrate the gate for this selection tolerance (default: dense RootSIFT's resolution, "
+                         "as `localize` uses)")
     ts.set_defaults(func=_cmd_train_scorer)
 
     r = sub.add_parser("report", help="static HTML page of a results file: tables, curves, per-query images, 3D view")

@@ -41,6 +41,8 @@ SCHEDULE = ((0.3, 15.0, 4), (0.3, 30.0, 1), (0.5, 15.0, 3), (0.5, 30.0, 1), (1.0
 PLACE_CELL_M = 3.0
 GATE_CORRECT = (0.25, 10.0)       # (m, deg): held-out pairs this close define the gate threshold
 GATE_RECALL = 0.95                # share of those that pass the gate
+RANK_MARGIN = 0.05                # target gap below which two candidates are not ordered by the ranking loss
+RANK_TEMPERATURE = 0.05
 
 
 def perturbations(rng: np.random.Generator, schedule=SCHEDULE) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -68,15 +70,16 @@ def pose_errors(R_est: np.ndarray, t_est: np.ndarray, R: np.ndarray, t: np.ndarr
     return float(dpos), float(np.degrees(np.arccos(cos)))
 
 
-def _hard_negatives(results: list[str | Path]) -> dict[str, list[tuple[np.ndarray, np.ndarray, float]]]:
-    """{query name: [(R, t, dense RootSIFT error or +inf)]} of the verified candidates in results files."""
+def _hard_negatives(results: list[str | Path]) -> dict[str, list[tuple[np.ndarray, np.ndarray, float, int]]]:
+    """{query name: [(R, t, dense RootSIFT error or +inf, PnP inliers)]} of the verified candidates
+    in results files."""
     from dinloc_jax.records import read_records
 
     out: dict[str, list] = {}
     for path in results:
         for name, rec in read_records(Path(str(path) + ".jsonl")).items():
-            out.setdefault(name, []).extend((np.array(c.R), np.array(c.t), np.inf if c.error is None else c.error)
-                                            for c in rec.candidates)
+            out.setdefault(name, []).extend((np.array(c.R), np.array(c.t), np.inf if c.error is None else c.error,
+                                             int(c.inliers)) for c in rec.candidates)
     return out
 
 
@@ -87,7 +90,8 @@ def make_pairs(dataset_root: str | Path, map_root: str | Path, cfg: ScorerConfig
     queries, "q_painted" (Q, h, w, C) the same with dynamic pixels painted white, "s_feat"
     (Q, P, h, w, C) of the renders, "valid" (Q, P) bool (P = 15 + max_hard, hard negatives
     padded), "hard" (Q, P) bool, "dsift" (Q, P) the hard negatives' dense RootSIFT errors in their
-    results file (+inf when none could be computed, NaN for the other pairs), "pos" / "rot" (Q, P)
+    results file (+inf when none could be computed, NaN for the other pairs), "inliers" (Q, P) their
+    PnP inliers (0 for the other pairs), "pos" / "rot" (Q, P)
     errors (m, deg), "target" (Q, P),
     "place" (Q,) str}. `hard_negatives` {split: [results files]} of `dinloc localize` runs."""
     import cv2
@@ -114,7 +118,8 @@ def make_pairs(dataset_root: str | Path, map_root: str | Path, cfg: ScorerConfig
     rng = np.random.default_rng(seed)
     tag = f"{Path(dataset_root).name}/"
     P = 1 + sum(n for *_, n in SCHEDULE) + max_hard
-    out = {key: [] for key in ("q_feat", "q_painted", "s_feat", "valid", "hard", "dsift", "pos", "rot", "place")}
+    out = {key: [] for key in ("q_feat", "q_painted", "s_feat", "valid", "hard", "dsift", "inliers", "pos", "rot",
+                                   "place")}
     gamma = LocalizeConfig().gamma
     for split in splits:
         hard = _hard_negatives((hard_negatives or {}).get(split, []))
@@ -125,15 +130,16 @@ def make_pairs(dataset_root: str | Path, map_root: str | Path, cfg: ScorerConfig
             i = sp.index(name)
             R, t = sp.R[i], sp.t[i]
             C = -R.T @ t
-            poses, kinds, dsift = [], [], []
+            poses, kinds, dsift, inliers = [], [], [], []
             for rv, dt in perturbations(rng):
                 R_p = Rotation.from_rotvec(rv).as_matrix() @ R
                 poses.append((R_p, -R_p @ (C + dt)))
                 kinds.append(False)
-            for R_h, t_h, d_h in hard.get(name, [])[:max_hard]:
+            for R_h, t_h, d_h, n_h in hard.get(name, [])[:max_hard]:
                 poses.append((R_h, t_h))
                 kinds.append(True)
                 dsift.append(d_h)
+                inliers.append(n_h)
             errs = np.array([pose_errors(R_p, t_p, R, t) for R_p, t_p in poses])
             rgb_full = ds.read_rgb(split, name)
             try:
@@ -157,6 +163,7 @@ def make_pairs(dataset_root: str | Path, map_root: str | Path, cfg: ScorerConfig
             out["valid"].append(np.arange(P) < n)
             out["hard"].append(np.concatenate([kinds, pad]).astype(bool))
             out["dsift"].append(np.concatenate([np.full(n - len(dsift), np.nan), dsift, np.full(P - n, np.nan)]))
+            out["inliers"].append(np.concatenate([np.zeros(n - len(inliers)), inliers, pad]).astype(np.int32))
             out["pos"].append(np.concatenate([errs[:, 0], pad]))
             out["rot"].append(np.concatenate([errs[:, 1], pad]))
             out["place"].append(place_of(C, tag))
@@ -205,28 +212,48 @@ def calibrate_gate(pred: np.ndarray, pos: np.ndarray, rot: np.ndarray) -> float:
 
 
 def gated_selection_accuracy(threshold: float, pred: list[np.ndarray], dsift: list[np.ndarray],
-                             good: list[np.ndarray]) -> float:
+                             good: list[np.ndarray], inliers: list[np.ndarray] | None = None,
+                             tolerance: float = 0.0) -> float:
     """Share of queries whose gated choice is good: per query, the candidates predicted within
-    `threshold` (all when none is) ranked by their dense RootSIFT error (scoring.gated_errors)."""
+    `threshold` (all when none is, scoring.gated_errors) ranked as the pipeline ranks them,
+    `stages.selection_ranking` of their dense RootSIFT errors with PnP `inliers` and `tolerance`
+    (0: lowest error wins)."""
+    from dinloc_jax.stages import selection_ranking
+
     hits = []
-    for p, d, g in zip(pred, dsift, good):
+    for i, (p, d, g) in enumerate(zip(pred, dsift, good)):
         passed = p <= threshold
         errors = np.where(passed, d, np.inf) if passed.any() else d
-        hits.append(bool(np.isfinite(errors).any() and g[int(np.argmin(errors))]))
+        ranking = selection_ranking(errors, np.zeros(len(d)) if inliers is None else inliers[i], tolerance)
+        hits.append(bool(ranking.size and g[int(ranking[0])]))
     return float(np.mean(hits)) if hits else 0.0
 
 
-def calibrate_gate_by_selection(pred: list[np.ndarray], dsift: list[np.ndarray], good: list[np.ndarray]
+def calibrate_gate_by_selection(pred: list[np.ndarray], dsift: list[np.ndarray], good: list[np.ndarray],
+                                inliers: list[np.ndarray] | None = None, tolerance: float = 0.0
                                 ) -> tuple[float, dict]:
     """The gate threshold that maximises `gated_selection_accuracy` on held-out training queries
     (their pipeline candidates: predicted errors, dense RootSIFT errors, whether each is within
-    GATE_CORRECT); among equals the largest (the gate that drops least). Returns it and
-    {"queries", "accuracy_without_gate", "accuracy_with_gate"}."""
+    GATE_CORRECT, PnP inliers, the selection's tolerance); among equals the largest (the gate that
+    drops least). Returns it and {"queries", "accuracy_without_gate", "accuracy_with_gate",
+    "tolerance"}."""
     grid = np.unique(np.concatenate(pred + [np.array([np.inf])]))
-    acc = np.array([gated_selection_accuracy(float(t), pred, dsift, good) for t in grid])
+    acc = np.array([gated_selection_accuracy(float(t), pred, dsift, good, inliers, tolerance) for t in grid])
     best = float(grid[np.flatnonzero(acc == acc.max())[-1]])
-    return best, {"queries": len(pred), "accuracy_without_gate": gated_selection_accuracy(np.inf, pred, dsift, good),
+    return best, {"queries": len(pred), "tolerance": tolerance,
+                  "accuracy_without_gate": gated_selection_accuracy(np.inf, pred, dsift, good, inliers, tolerance),
                   "accuracy_with_gate": float(acc.max())}
+
+
+def pairwise_ranking_loss(pred, target, valid, margin: float = RANK_MARGIN, temperature: float = RANK_TEMPERATURE):
+    """Ranking loss of one query's candidates, pred / target / valid (P,): over the ordered pairs
+    (i, j) of valid candidates with target_j - target_i > margin, the mean of
+    temperature * softplus((pred_i - pred_j) / temperature) (a smooth hinge: ~0 when j is
+    predicted worse than i by a few temperatures, ~pred_i - pred_j when the order is wrong); 0
+    when no pair qualifies."""
+    order = (target[None, :] - target[:, None] > margin) & valid[:, None] & valid[None, :]
+    terms = temperature * jax.nn.softplus((pred[:, None] - pred[None, :]) / temperature)
+    return jnp.sum(jnp.where(order, terms, 0.0)) / jnp.maximum(order.sum(), 1)
 
 
 def predict_from_prefix(cfg: ScorerConfig, params: dict, fq, fs):
@@ -239,10 +266,15 @@ def predict_from_prefix(cfg: ScorerConfig, params: dict, fq, fs):
 
 
 def train(pairs: dict, cfg: ScorerConfig, *, epochs: int = 10, lr: float = 1e-4, batch: int = 16, seed: int = 0,
-          progress: bool = True) -> tuple[dict, dict]:
+          ranking_weight: float = 0.0, progress: bool = True) -> tuple[dict, dict]:
     """Fine-tunes the scorer on `make_pairs` output; returns (params, report) with held-out
-    "mse", "mae", "spearman" (all pairs and the hard negatives alone), "gate_threshold", the split
-    sizes and "seconds"."""
+    "mse", "mae", "spearman" (all pairs and the hard negatives alone), "query_spearman" (the rank
+    correlation within each held-out image's renders, averaged: the order the selection needs),
+    "gate_threshold", the split sizes and "seconds"; the best epoch by MAE, or by query_spearman
+    when ranking. With `ranking_weight` > 0, each epoch also passes once over the training
+    queries that have hard negatives, one query's renders a step (interleaved with the MSE
+    batches): MSE + ranking_weight * `pairwise_ranking_loss` over all its renders (the selection
+    ranks a query's candidates; the MSE alone does not ask for that order)."""
     from scipy.stats import spearmanr
     from tqdm import tqdm
 
@@ -267,6 +299,17 @@ def train(pairs: dict, cfg: ScorerConfig, *, epochs: int = 10, lr: float = 1e-4,
         upd, state = _adam(g, state, lr)
         return jax.tree_util.tree_map(jnp.add, tp, upd), state, val
 
+    def group_loss(tp, fq, fs, y, ok):
+        pred = jax.vmap(predict, in_axes=(None, None, 0))(tp, fq, fs)
+        mse = jnp.sum(jnp.where(ok, (pred - y) ** 2, 0.0)) / jnp.maximum(ok.sum(), 1)
+        return mse + ranking_weight * pairwise_ranking_loss(pred, y, ok)
+
+    @jax.jit
+    def group_step(tp, state, fq, fs, y, ok):
+        val, g = jax.value_and_grad(group_loss)(tp, fq, fs, y, ok)
+        upd, state = _adam(g, state, lr)
+        return jax.tree_util.tree_map(jnp.add, tp, upd), state, val
+
     train_q, test_q = split_by_place(pairs["place"], seed=seed, must_hold=pairs["hard"].any(1))
     if not test_q.any() or not train_q.any():
         raise ValueError("need images from at least two places to hold some out")
@@ -281,21 +324,42 @@ def train(pairs: dict, cfg: ScorerConfig, *, epochs: int = 10, lr: float = 1e-4,
                                                    pairs["s_feat"][idx[c:c + 32, 0], idx[c:c + 32, 1]]))
                                for c in range(0, len(idx), 32)])
 
+    def rank_correlation(pred, y):
+        return float(spearmanr(pred, y).statistic) if len(y) > 1 and np.ptp(y) > 0 and np.ptp(pred) > 0 \
+            else float("nan")
+
     def metrics(pred, idx):
         y = pairs["target"][idx[:, 0], idx[:, 1]]
-        rho = spearmanr(pred, y).statistic if len(y) > 1 and np.ptp(y) > 0 and np.ptp(pred) > 0 else float("nan")
+        per_query = [rank_correlation(pred[idx[:, 0] == q], y[idx[:, 0] == q]) for q in np.unique(idx[:, 0])]
         return {"mse": float(np.mean((pred - y) ** 2)), "mae": float(np.mean(np.abs(pred - y))),
-                "spearman": float(rho)}
+                "spearman": rank_correlation(pred, y),
+                "query_spearman": float(np.nanmean(per_query)) if np.isfinite(per_query).any() else float("nan")}
+
+    def better(m, than):                    # the best epoch: by MAE, or by the within-query order when ranking
+        if than is None:
+            return True
+        if ranking_weight > 0 and np.isfinite(m["query_spearman"]):
+            return m["query_spearman"] > than["query_spearman"]
+        return m["mae"] < than["mae"]
 
     state = (jax.tree_util.tree_map(jnp.zeros_like, trainable), jax.tree_util.tree_map(jnp.zeros_like, trainable),
              jnp.zeros((), jnp.int32))
     rng = np.random.default_rng(seed)
     best, best_tp, history = None, trainable, []
+    groups = np.flatnonzero(train_q & pairs["hard"].any(1)) if ranking_weight > 0 else np.zeros(0, int)
+    n_batches = -(-len(idx_train) // batch)
     t0 = time.perf_counter()
-    bar = tqdm(total=epochs * (-(-len(idx_train) // batch)), desc="train scorer", unit="step", disable=not progress)
+    bar = tqdm(total=epochs * (n_batches + len(groups)), desc="train scorer", unit="step", disable=not progress)
     for epoch in range(epochs):
         order = rng.permutation(len(idx_train))
+        group_at: dict[int, list[int]] = {}
+        for at, g in zip(np.linspace(0, n_batches, len(groups), endpoint=False).astype(int), rng.permutation(groups)):
+            group_at.setdefault(int(at), []).append(int(g))
         for c in range(0, len(order), batch):
+            for g in group_at.get(c // batch, []):
+                trainable, state, _ = group_step(trainable, state, q_all[rng.integers(0, 2), g], pairs["s_feat"][g],
+                                                 jnp.asarray(pairs["target"][g], jnp.float32), pairs["valid"][g])
+                bar.update(1)
             b = idx_train[order[c:c + batch]]
             painted = rng.integers(0, 2, len(b))
             trainable, state, val = step(trainable, state, q_all[painted, b[:, 0]], pairs["s_feat"][b[:, 0], b[:, 1]],
@@ -304,7 +368,7 @@ def train(pairs: dict, cfg: ScorerConfig, *, epochs: int = 10, lr: float = 1e-4,
         m = metrics(predictions(trainable, idx_test, 0), idx_test)
         history.append(m)
         bar.set_postfix(epoch=epoch, mae=f"{m['mae']:.4f}", rho=f"{m['spearman']:.3f}")
-        if best is None or m["mae"] < best["mae"]:
+        if better(m, best):
             best, best_tp = m, trainable
     bar.close()
     seconds = {"training": time.perf_counter() - t0}
@@ -317,7 +381,8 @@ def train(pairs: dict, cfg: ScorerConfig, *, epochs: int = 10, lr: float = 1e-4,
     report = {**best, "hard_negatives": metrics(pred[hard], idx_test[hard]) if hard.sum() > 1 else None,
               "gate_threshold": gate, "history": history, "train_pairs": int(len(idx_train)),
               "test_pairs": int(len(idx_test)), "test_places": sorted(set(pairs["place"][test_q].tolist())),
-              "seconds": seconds, "config": asdict(cfg), "epochs": epochs, "lr": lr, "batch": batch, "seed": seed}
+              "seconds": seconds, "config": asdict(cfg), "epochs": epochs, "lr": lr, "batch": batch, "seed": seed,
+              "ranking_weight": ranking_weight}
     return params, report
 
 
@@ -325,7 +390,7 @@ def _pairs_cached(source: dict, cfg: ScorerConfig, cache_dir: Path, seed: int, l
                   progress: bool) -> dict:
     """`make_pairs` of one source {"dataset", "map", "splits", "hard_negatives"}, cached on disk
     under a key of everything it depends on."""
-    key = json.dumps({"version": 2, "dataset": str(Path(source["dataset"]).resolve()),
+    key = json.dumps({"version": 3, "dataset": str(Path(source["dataset"]).resolve()),
                       "map": str(Path(source["map"]).resolve()),
                       "splits": list(source.get("splits", ("db",))),
                       "hard": {s: [str(Path(p).resolve()) for p in v]
@@ -346,21 +411,22 @@ def _pairs_cached(source: dict, cfg: ScorerConfig, cache_dir: Path, seed: int, l
     return pairs
 
 
-def _calibrate_on_held_out_queries(params: dict, cfg: ScorerConfig, pairs: dict, seed: int
+def _calibrate_on_held_out_queries(params: dict, cfg: ScorerConfig, pairs: dict, seed: int, tolerance: float
                                    ) -> tuple[float | None, dict]:
-    """`calibrate_gate_by_selection` on the held-out places' query images with hard negatives
-    (None when there are none)."""
+    """`calibrate_gate_by_selection` on the held-out places' query images with hard negatives,
+    selected with the pipeline's tie rule at `tolerance` (None when there are none)."""
     _, test_q = split_by_place(pairs["place"], seed=seed, must_hold=pairs["hard"].any(1))
     predict = jax.jit(jax.vmap(lambda fq, fs: predict_from_prefix(cfg, params, fq, fs), in_axes=(None, 0)))
-    preds, ds_err, good = [], [], []
+    preds, ds_err, good, inliers = [], [], [], []
     for i in np.flatnonzero(test_q & pairs["hard"].any(1)):
         cols = np.flatnonzero(pairs["hard"][i])
         preds.append(np.asarray(predict(pairs["q_feat"][i], pairs["s_feat"][i, cols]), np.float64))
         ds_err.append(pairs["dsift"][i, cols])
+        inliers.append(pairs["inliers"][i, cols])
         good.append((pairs["pos"][i, cols] <= GATE_CORRECT[0]) & (pairs["rot"][i, cols] <= GATE_CORRECT[1]))
     if not preds:
         return None, {}
-    return calibrate_gate_by_selection(preds, ds_err, good)
+    return calibrate_gate_by_selection(preds, ds_err, good, inliers, tolerance)
 
 
 def sources_from_arguments(datasets: list[str], maps: list[str], splits: list[str],
@@ -388,26 +454,32 @@ def sources_from_arguments(datasets: list[str], maps: list[str], splits: list[st
 
 def train_scorer(sources: list[dict], out: str | Path, cfg: ScorerConfig = ScorerConfig(), *,
                  limit: int | None = None, epochs: int = 10, lr: float = 1e-4, batch: int = 16, seed: int = 0,
+                 ranking_weight: float = 0.0, selection_tolerance: float | None = None,
                  progress: bool = True) -> dict:
     """Builds (or reuses, next to `out`) the pairs of each source {"dataset", "map", "splits",
     "hard_negatives": {split: [results files]}}, trains, writes the checkpoint `out`.npz +
     `out`.json (config, shapes, the training datasets, their seeds and a hash of the pairs, the
-    held-out metrics, the gate threshold) and returns the report."""
+    held-out metrics, the gate threshold) and returns the report. The gate is calibrated for the
+    selection at `selection_tolerance` (None: the one `learned+dsift` uses by default, dense
+    RootSIFT's resolution)."""
     from dinloc_jax.learned import save_checkpoint
+    from dinloc_jax.scoring import DSIFT_RESOLUTION
 
     out = Path(out).with_suffix("")
     t0 = time.perf_counter()
     parts = [_pairs_cached(s, cfg, out.parent / "scorer_pairs", seed, limit, progress) for s in sources]
     pairs = concatenate_pairs(parts)
     pair_seconds = time.perf_counter() - t0
-    params, report = train(pairs, cfg, epochs=epochs, lr=lr, batch=batch, seed=seed, progress=progress)
+    params, report = train(pairs, cfg, epochs=epochs, lr=lr, batch=batch, seed=seed, ranking_weight=ranking_weight,
+                           progress=progress)
     report["seconds"] = {"pairs_and_frozen_features": pair_seconds, **report["seconds"]}
     datasets = []
     for s in sources:
         summary = Path(s["dataset"]) / "summary.json"
         datasets.append({"dataset": str(Path(s["dataset"]).resolve()), "splits": list(s.get("splits", ("db",))),
                          "seed": json.loads(summary.read_text()).get("seed") if summary.exists() else None})
-    gate, how = _calibrate_on_held_out_queries(params, cfg, pairs, seed)
+    tolerance = DSIFT_RESOLUTION if selection_tolerance is None else selection_tolerance
+    gate, how = _calibrate_on_held_out_queries(params, cfg, pairs, seed, tolerance)
     if gate is not None:
         report["gate_threshold_recall"] = report["gate_threshold"]
         report["gate_threshold"], report["gate_calibration"] = gate, how

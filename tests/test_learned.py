@@ -239,3 +239,72 @@ def test_gate_calibration_by_selection_picks_the_threshold_that_helps(seed):
     d = [rng.uniform(size=4) for _ in range(5)]
     g = [x == x.min() for x in d]                                         # dense RootSIFT is always right
     assert calibrate_gate_by_selection(p, d, g)[0] == np.inf
+
+
+def test_gate_calibration_follows_the_pipelines_tie_rule(seed):
+    """With the selection's tolerance the candidate with most inliers among the near-ties wins, as
+    in `localize`: a query that argmin gets wrong is right without a gate, so no gate is needed."""
+    from dinloc_jax.train_scorer import calibrate_gate_by_selection, gated_selection_accuracy
+
+    pred = [np.array([0.2, 0.6, 0.4])]
+    dsift = [np.array([0.302, 0.300, 0.5])]                    # the wrong one is 0.002 lower
+    good = [np.array([True, False, False])]
+    inliers = [np.array([400, 80, 900])]
+    assert gated_selection_accuracy(np.inf, pred, dsift, good) == 0.0                 # argmin: wrong
+    assert gated_selection_accuracy(np.inf, pred, dsift, good, inliers, 0.005) == 1.0  # tie rule: right
+    t, how = calibrate_gate_by_selection(pred, dsift, good, inliers, 0.005)
+    assert t == np.inf and how["accuracy_without_gate"] == 1.0 and how["tolerance"] == 0.005
+    t0, how0 = calibrate_gate_by_selection(pred, dsift, good)                           # argmin needs a gate
+    assert 0.2 <= t0 < 0.6 and how0["accuracy_with_gate"] == 1.0 and how0["accuracy_without_gate"] == 0.0
+    rng = np.random.default_rng(seed)                 # the pipeline's ranking itself, on random candidates
+    from dinloc_jax.stages import selection_ranking
+    for _ in range(20):
+        d, n = rng.uniform(0.2, 0.21, 6), rng.integers(10, 500, 6)
+        g = np.zeros(6, bool)
+        g[selection_ranking(d, n, 0.004)[0]] = True
+        assert gated_selection_accuracy(np.inf, [rng.uniform(size=6)], [d], [g], [n], 0.004) == 1.0
+
+
+def test_pairwise_ranking_loss_against_a_loop(seed):
+    from dinloc_jax.train_scorer import pairwise_ranking_loss
+
+    rng = np.random.default_rng(seed)
+    for _ in range(5):
+        P = int(rng.integers(2, 12))
+        pred, y = rng.uniform(0, 1, P), rng.uniform(0, 1, P)
+        ok = rng.uniform(size=P) < 0.8
+        terms = [0.05 * np.logaddexp(0.0, (pred[i] - pred[j]) / 0.05) for i in range(P) for j in range(P)
+                 if ok[i] and ok[j] and y[j] - y[i] > 0.05]
+        want = np.mean(terms) if terms else 0.0
+        got = float(pairwise_ranking_loss(jnp.asarray(pred), jnp.asarray(y), jnp.asarray(ok)))
+        assert abs(got - want) < 1e-5 * max(1.0, want), (got, want)
+    y = jnp.array([0.1, 0.5, 0.9])                  # a right order by a wide margin costs ~0, the reverse ~its gap
+    assert float(pairwise_ranking_loss(y, y, jnp.ones(3, bool))) < 1e-3
+    assert abs(float(pairwise_ranking_loss(-y, y, jnp.ones(3, bool))) - np.mean([0.4, 0.8, 0.4])) < 1e-2
+    assert float(pairwise_ranking_loss(y, jnp.full(3, 0.4), jnp.ones(3, bool))) == 0.0     # nothing to order
+
+
+def test_training_with_the_ranking_loss_takes_group_steps(seed):
+    """Synthetic frozen features (a render's drift from its query grows with its target): the
+    ranking loss's group steps run (the result differs from MSE alone with the same seed) and the
+    report has the within-image rank correlation that picks the best epoch."""
+    from dinloc_jax.train_scorer import train
+
+    cfg = ScorerConfig(head="spatial", width=64, height=32)
+    rng = np.random.default_rng(seed)
+    print("seed", seed)
+    Q, P, shape = 12, 8, (1, 2, 320)
+    q = rng.normal(0, 1, (Q,) + shape)
+    target = rng.uniform(0, 1, (Q, P))
+    s = q[:, None] + target[..., None, None, None] * rng.normal(0, 2, (Q, P) + shape)
+    pairs = {"q_feat": q.astype(np.float16), "q_painted": q.astype(np.float16), "s_feat": s.astype(np.float16),
+             "valid": np.ones((Q, P), bool), "hard": np.tile(np.arange(P) >= 4, (Q, 1)),
+             "dsift": np.full((Q, P), np.nan), "inliers": np.zeros((Q, P), np.int32),
+             "pos": np.zeros((Q, P)), "rot": target * 50, "target": target.astype(np.float32),
+             "place": np.array([f"p{i % 4}" for i in range(Q)])}
+    runs = [train(pairs, cfg, epochs=2, lr=1e-3, batch=8, seed=1, ranking_weight=w, progress=False) for w in (0, 1)]
+    (p0, r0), (p1, r1) = runs
+    assert r1["ranking_weight"] == 1.0 and len(r1["history"]) == 2
+    assert all(np.isfinite(h["query_spearman"]) and -1 <= h["query_spearman"] <= 1 for h in r1["history"])
+    w0, w1 = np.asarray(p0["head"]["w"]), np.asarray(p1["head"]["w"])
+    assert np.isfinite(w1).all() and not np.allclose(w0, w1)
