@@ -211,11 +211,11 @@ def calibrate_gate(pred: np.ndarray, pos: np.ndarray, rot: np.ndarray) -> float:
     return float(np.quantile(pred[good], GATE_RECALL)) if good.any() else 0.18
 
 
-def gated_selection_accuracy(threshold: float, pred: list[np.ndarray], dsift: list[np.ndarray],
-                             good: list[np.ndarray], inliers: list[np.ndarray] | None = None,
-                             tolerance: float = 0.0) -> float:
-    """Share of queries whose gated choice is good: per query, the candidates predicted within
-    `threshold` (all when none is, scoring.gated_errors) ranked as the pipeline ranks them,
+def gated_selection_hits(threshold: float, pred: list[np.ndarray], dsift: list[np.ndarray],
+                         good: list[np.ndarray], inliers: list[np.ndarray] | None = None,
+                         tolerance: float = 0.0) -> np.ndarray:
+    """(Q,) bool: whether each query's gated choice is good. Per query, the candidates predicted
+    within `threshold` (all when none is, scoring.gated_errors) ranked as the pipeline ranks them,
     `stages.selection_ranking` of their dense RootSIFT errors with PnP `inliers` and `tolerance`
     (0: lowest error wins)."""
     from dinloc_jax.stages import selection_ranking
@@ -226,23 +226,41 @@ def gated_selection_accuracy(threshold: float, pred: list[np.ndarray], dsift: li
         errors = np.where(passed, d, np.inf) if passed.any() else d
         ranking = selection_ranking(errors, np.zeros(len(d)) if inliers is None else inliers[i], tolerance)
         hits.append(bool(ranking.size and g[int(ranking[0])]))
-    return float(np.mean(hits)) if hits else 0.0
+    return np.array(hits, bool)
+
+
+def gated_selection_accuracy(threshold: float, pred: list[np.ndarray], dsift: list[np.ndarray],
+                             good: list[np.ndarray], inliers: list[np.ndarray] | None = None,
+                             tolerance: float = 0.0) -> float:
+    """Share of queries whose gated choice is good (`gated_selection_hits`; 0 for no query)."""
+    hits = gated_selection_hits(threshold, pred, dsift, good, inliers, tolerance)
+    return float(hits.mean()) if hits.size else 0.0
 
 
 def calibrate_gate_by_selection(pred: list[np.ndarray], dsift: list[np.ndarray], good: list[np.ndarray],
-                                inliers: list[np.ndarray] | None = None, tolerance: float = 0.0
-                                ) -> tuple[float, dict]:
+                                inliers: list[np.ndarray] | None = None, tolerance: float = 0.0,
+                                require_significant: bool = True) -> tuple[float, dict]:
     """The gate threshold that maximises `gated_selection_accuracy` on held-out training queries
     (their pipeline candidates: predicted errors, dense RootSIFT errors, whether each is within
     GATE_CORRECT, PnP inliers, the selection's tolerance); among equals the largest (the gate that
-    drops least). Returns it and {"queries", "accuracy_without_gate", "accuracy_with_gate",
-    "tolerance"}."""
+    drops least). With `require_significant`, a gate is adopted only when its gain over no gate is
+    significant (paired bootstrap 95 % interval above 0): a gain of a query or two on a few dozen
+    held-out queries is noise, and a gate that drops the good candidate loses the query. Returns
+    the threshold (+inf when not adopted) and {"queries", "tolerance", "accuracy_without_gate",
+    "accuracy_with_gate", "best_threshold", "gain_pp", "gain_ci_pp", "won", "lost", "adopted"}."""
+    from dinloc_jax.statistics import paired_comparison
+
     grid = np.unique(np.concatenate(pred + [np.array([np.inf])]))
     acc = np.array([gated_selection_accuracy(float(t), pred, dsift, good, inliers, tolerance) for t in grid])
     best = float(grid[np.flatnonzero(acc == acc.max())[-1]])
-    return best, {"queries": len(pred), "tolerance": tolerance,
-                  "accuracy_without_gate": gated_selection_accuracy(np.inf, pred, dsift, good, inliers, tolerance),
-                  "accuracy_with_gate": float(acc.max())}
+    without = gated_selection_hits(np.inf, pred, dsift, good, inliers, tolerance)
+    gain = paired_comparison(without, gated_selection_hits(best, pred, dsift, good, inliers, tolerance))
+    adopted = bool(np.isfinite(best) and (not require_significant or gain.ci95[0] > 0))
+    return (best if adopted else float("inf")), {
+        "queries": len(pred), "tolerance": tolerance,
+        "accuracy_without_gate": float(without.mean()) if len(pred) else 0.0,
+        "accuracy_with_gate": float(acc.max()), "best_threshold": best, "gain_pp": gain.difference,
+        "gain_ci_pp": list(gain.ci95), "won": gain.won, "lost": gain.lost, "adopted": adopted}
 
 
 def pairwise_ranking_loss(pred, target, valid, margin: float = RANK_MARGIN, temperature: float = RANK_TEMPERATURE):

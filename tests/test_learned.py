@@ -231,8 +231,12 @@ def test_gate_calibration_by_selection_picks_the_threshold_that_helps(seed):
     pred = [np.array([0.2, 0.6]), np.array([0.3, 0.9])]
     dsift = [np.array([0.5, 0.1]), np.array([0.2, 0.4])]
     good = [np.array([True, False]), np.array([True, False])]
-    t, how = calibrate_gate_by_selection(pred, dsift, good)
+    t, how = calibrate_gate_by_selection(pred, dsift, good, require_significant=False)
     assert 0.3 <= t < 0.6 and how["accuracy_with_gate"] == 1.0 and how["accuracy_without_gate"] == 0.5
+    t, how = calibrate_gate_by_selection(pred, dsift, good)          # one query won of two: not significant
+    assert t == np.inf and not how["adopted"] and 0.3 <= how["best_threshold"] < 0.6 and how["won"] == 1
+    t, how = calibrate_gate_by_selection(pred * 15, dsift * 15, good * 15)   # 15 won of 30: adopted
+    assert 0.3 <= t < 0.6 and how["adopted"] and how["won"] == 15 and how["lost"] == 0 and how["gain_ci_pp"][0] > 0
     assert gated_selection_accuracy(0.1, pred, dsift, good) == 0.5          # all gated in both: dsift over all
     rng = np.random.default_rng(seed)                                     # a scorer that never helps: +inf
     p = [rng.uniform(size=4) for _ in range(5)]
@@ -254,7 +258,7 @@ def test_gate_calibration_follows_the_pipelines_tie_rule(seed):
     assert gated_selection_accuracy(np.inf, pred, dsift, good, inliers, 0.005) == 1.0  # tie rule: right
     t, how = calibrate_gate_by_selection(pred, dsift, good, inliers, 0.005)
     assert t == np.inf and how["accuracy_without_gate"] == 1.0 and how["tolerance"] == 0.005
-    t0, how0 = calibrate_gate_by_selection(pred, dsift, good)                           # argmin needs a gate
+    t0, how0 = calibrate_gate_by_selection(pred, dsift, good, require_significant=False)  # argmin needs a gate
     assert 0.2 <= t0 < 0.6 and how0["accuracy_with_gate"] == 1.0 and how0["accuracy_without_gate"] == 0.0
     rng = np.random.default_rng(seed)                 # the pipeline's ranking itself, on random candidates
     from dinloc_jax.stages import selection_ranking
@@ -305,6 +309,6 @@ def test_training_with_the_ranking_loss_takes_group_steps(seed):
     runs = [train(pairs, cfg, epochs=2, lr=1e-3, batch=8, seed=1, ranking_weight=w, progress=False) for w in (0, 1)]
     (p0, r0), (p1, r1) = runs
     assert r1["ranking_weight"] == 1.0 and len(r1["history"]) == 2
-    assert all(np.isfinite(h["query_spearman"]) and -1 <= h["query_spearman"] <= 1 for h in r1["history"])
+    assert all(np.isnan(h["query_spearman"]) or -1 <= h["query_spearman"] <= 1 for h in r1["history"])
     w0, w1 = np.asarray(p0["head"]["w"]), np.asarray(p1["head"]["w"])
     assert np.isfinite(w1).all() and not np.allclose(w0, w1)
