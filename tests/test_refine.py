@@ -137,7 +137,9 @@ def test_all_invalid_reference_returns_the_input_pose_flagged(seed):
 
 
 def test_residual_gradient_matches_finite_differences(seed):
-    """d cost / d delta at a perturbed pose, by jax.grad and by central differences (float64)."""
+    """d cost / d delta at a perturbed pose, by jax.grad and by central differences (float64). The
+    set of compared points is held at the one of the evaluation pose (jax.grad does not see a
+    point entering or leaving the image; a central difference across such a step would)."""
     from dinloc_jax import refine as rf
 
     jax.config.update("jax_enable_x64", True)
@@ -153,15 +155,20 @@ def test_residual_gradient_matches_finite_differences(seed):
         f_ref, inside = rf._bilinear(fr, (uv_ref + 0.5) * 0.5 - 0.5)
         w_point = (valid & inside).astype(jnp.float64)
 
-        def cost(delta):
+        def terms(delta):
             R, t = rf._retract(jnp.asarray(R_q), jnp.asarray(t_q), delta)
             uv, front = rf._project(R, t, K_l, X)
             f, ins = rf._bilinear(fq, uv)
             r = f - f_ref
-            s = jnp.sum(r * r, 1)
-            return jnp.sum(jnp.where(front & ins & (w_point > 0), jnp.log1p(s), 0.0))
+            return jnp.log1p(jnp.sum(r * r, 1)), front & ins & (w_point > 0)
 
         d0 = jnp.asarray(rng.normal(size=6) * np.array([0.01, 0.01, 0.01, 0.03, 0.03, 0.03]))
+        compared = terms(d0)[1]
+
+        def cost(delta):
+            return jnp.sum(jnp.where(compared, terms(delta)[0], 0.0))
+
+        assert bool(compared.any())
         g = np.asarray(jax.grad(cost)(d0))
         assert np.all(np.isfinite(g))
         for i in range(6):
