@@ -250,11 +250,12 @@ def calibrate_gate_by_selection(pred: list[np.ndarray], dsift: list[np.ndarray],
     "accuracy_with_gate", "best_threshold", "gain_pp", "gain_ci_pp", "won", "lost", "adopted"}."""
     from dinloc_jax.statistics import paired_comparison
 
-    grid = np.unique(np.concatenate(pred + [np.array([np.inf])]))
-    acc = np.array([gated_selection_accuracy(float(t), pred, dsift, good, inliers, tolerance) for t in grid])
-    best = float(grid[np.flatnonzero(acc == acc.max())[-1]])
-    without = gated_selection_hits(np.inf, pred, dsift, good, inliers, tolerance)
-    gain = paired_comparison(without, gated_selection_hits(best, pred, dsift, good, inliers, tolerance))
+    grid = np.unique(np.concatenate(pred + [np.array([np.inf])]))           # ascending: +inf (no gate) last
+    hits = [gated_selection_hits(float(t), pred, dsift, good, inliers, tolerance) for t in grid]
+    acc = np.array([h.mean() if h.size else 0.0 for h in hits])
+    i_best = int(np.flatnonzero(acc == acc.max())[-1])
+    best, without = float(grid[i_best]), hits[-1]
+    gain = paired_comparison(without, hits[i_best])
     adopted = bool(np.isfinite(best) and (not require_significant or gain.ci95[0] > 0))
     return (best if adopted else float("inf")), {
         "queries": len(pred), "tolerance": tolerance,
