@@ -198,9 +198,17 @@ def test_ransac_edge_cases(case, seed):
         assert not bool(r.success) and int(r.num_inliers) == 0 and not np.asarray(r.inliers).any()
 
 
+def _rounds_needed(inlier_ratio, confidence=0.999, round_size=64, max_samples=512):
+    """Samples the adaptive path draws for an inlier ratio: whole rounds until 1 - (1 - w^3)^n >= confidence."""
+    n = np.log(1 - confidence) / np.log1p(-inlier_ratio ** 3)
+    return int(min(max_samples, round_size * np.ceil(n / round_size)))
+
+
 def test_adaptive_ransac_stops_early_and_matches_the_fixed_path(seed):
-    """At 50 % outliers the 0.999 bound needs ~52 samples: one round of 64 of the adaptive path;
-    at 75 % outliers it runs to the maximum. Both paths find the true pose."""
+    """At 50 % inliers the 0.999 bound needs ~52 samples (1-2 rounds of 64 of the adaptive path);
+    at ~25 % it needs 5-7 rounds (~440 samples at exactly 25 %). The drawn share of inliers varies
+    (+-1.6 / 1.4 points), so the bound is checked from the inliers found, which the loop's own
+    ratio (before local optimisation) is within 10 % of. Both paths find the true pose."""
     rng = np.random.default_rng(seed)
     K = jnp.asarray(K_SMALL, jnp.float32)
     for outliers in (0.5, 0.75):
@@ -211,12 +219,16 @@ def test_adaptive_ransac_stops_early_and_matches_the_fixed_path(seed):
             r = jax.jit(lambda *a, ad=adaptive: ransac_pnp(*a, num_hypotheses=512, adaptive=ad))(*args)
             assert bool(r.success), (outliers, adaptive)
             assert np.linalg.norm(-np.asarray(r.R).T @ np.asarray(r.t) - C) < 0.05, (outliers, adaptive)
+            w = int(r.num_inliers) / len(obs)
+            print(f"outliers {outliers}, adaptive {adaptive}: inlier ratio {w:.3f}, {int(r.num_samples)} samples")
             if not adaptive:
                 assert int(r.num_samples) == 512
-            elif outliers == 0.5:
-                assert int(r.num_samples) == 64          # ceil(52 / 64) rounds
+                continue
+            assert _rounds_needed(1.1 * w) <= int(r.num_samples) <= _rounds_needed(0.9 * w), (w, r.num_samples)
+            if outliers == 0.5:
+                assert int(r.num_samples) <= 128      # 1 round at >= 48 % inliers, 2 below
             else:
-                assert int(r.num_samples) >= 384          # ~440 samples needed at 25 % inliers
+                assert int(r.num_samples) > 64
 
 
 def test_adaptive_ransac_edge_cases(seed):
