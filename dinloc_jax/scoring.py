@@ -13,7 +13,7 @@ Registered:
   calibrated threshold are dropped and the rest ranked by dense RootSIFT (on the usual renders at
   the verification scale; the learned scorer on its own renders); when every candidate is gated
   out, dense RootSIFT ranks them all (their code fell back to index 0). With an infinite
-  threshold it is exactly `dsift`.
+  threshold it is exactly `dsift`, and the learned scorer is not run (`Scorer.active_gate`).
 """
 
 from __future__ import annotations
@@ -41,6 +41,13 @@ class Scorer:
     gate: Scorer | None = None
     threshold: float = float("inf")
     resolution: float = 0.0
+
+    @property
+    def active_gate(self) -> Scorer | None:
+        """The gate when it can change the ranking; None without a gate or with an infinite threshold
+        (every candidate passes, so the gate's renders and encoder are skipped: `gated_errors`
+        would return the errors unchanged)."""
+        return self.gate if self.gate is not None and self.threshold != float("inf") else None
 
 
 @jax.jit

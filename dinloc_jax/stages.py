@@ -398,15 +398,17 @@ def score_candidates(scorer, rgb: np.ndarray, dynamic: np.ndarray | None, render
     """Errors (count,) of the rendered candidates against the query, lower = better, +inf when
     nothing could be compared (line 35). `dynamic` (H, W) bool: query pixels left out
     (D-InLoc); None compares every pixel. `scorer`: a `scoring.Scorer` (`make_scorer`); one with a
-    `gate` needs the same candidates rendered at the gate's size as `gate_renders`."""
+    `gate` needs the same candidates rendered at the gate's size as `gate_renders` (unless its
+    threshold is infinite: then the gate cannot change the errors and is not run)."""
     from dinloc_jax.scoring import gated_errors
 
     errors = _score(scorer, rgb, dynamic, renders)
-    if scorer.gate is None:
+    gate = scorer.active_gate
+    if gate is None:
         return errors
     if gate_renders is None:
-        raise ValueError(f"scorer {scorer.name!r} has a gate: pass the candidates rendered at {scorer.gate.size}")
-    pred = _score(scorer.gate, rgb, dynamic, gate_renders)
+        raise ValueError(f"scorer {scorer.name!r} has a gate: pass the candidates rendered at {gate.size}")
+    pred = _score(gate, rgb, dynamic, gate_renders)
     return np.asarray(gated_errors(jnp.asarray(pred), jnp.asarray(errors), jnp.float32(scorer.threshold)))
 
 
@@ -431,11 +433,13 @@ def render_for_scorer(renderer, scorer, poses: PoseCandidates, order: np.ndarray
                       size: tuple[int, int], scale: float, pad_to: int, texture_views=None
                       ) -> tuple[Renders, Renders | None]:
     """`render_candidates` for a scorer: at its own size (or `scale`), and for a gated scorer also
-    at the gate's size; returns (renders, gate renders or None)."""
+    at the gate's size when the gate is active (`Scorer.active_gate`); returns (renders, gate
+    renders or None)."""
     renders = render_candidates(renderer, poses, order, K, size, scale, pad_to, scorer.size, texture_views)
-    gate = None if scorer.gate is None else render_candidates(renderer, poses, order, K, size, scale, pad_to,
-                                                              scorer.gate.size)
-    return renders, gate
+    gate = scorer.active_gate
+    gate_renders = None if gate is None else render_candidates(renderer, poses, order, K, size, scale, pad_to,
+                                                               gate.size)
+    return renders, gate_renders
 
 
 def nearest_views(R_db: np.ndarray, t_db: np.ndarray, R: np.ndarray, t: np.ndarray, n: int,

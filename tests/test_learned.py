@@ -219,6 +219,9 @@ def test_learned_scorer_in_the_scoring_stage(tmp_path, seed):
     passed = np.asarray(ref) <= 0.3
     expect = np.where(passed, plain, np.inf) if passed.any() else plain
     assert np.array_equal(gated, expect)
+    off = make_scorer("learned+dsift", save_checkpoint(tmp_path / "off", cfg, params, {"gate_threshold": float("inf")}))
+    assert off.gate is not None and off.active_gate is None and gate.active_gate is gate.gate
+    assert np.array_equal(stages.score_candidates(off, rgb, dyn, grey_renders), plain)    # no gate renders needed
     with pytest.raises(CheckpointError, match="nothing.npz does not exist"):
         make_scorer("learned", tmp_path / "nothing.npz")
 
