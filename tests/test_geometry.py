@@ -52,11 +52,13 @@ def test_camera_center_and_pose_error(seed):
         assert abs(float(dpos) - np.linalg.norm(C2 - C)) < 1e-4
 
 
+def _skew(c):
+    return np.array([[0, -c[2], c[1]], [c[2], 0, -c[0]], [-c[1], c[0], 0]])
+
+
 def _fundamental_np(K1, R1, t1, K2, R2, t2):
     C1, C2 = -R1.T @ t1, -R2.T @ t2
-    c = C2 - C1
-    sk = np.array([[0, -c[2], c[1]], [c[2], 0, -c[0]], [-c[1], c[0], 0]])
-    F = np.linalg.inv(K2).T @ R2 @ sk @ R1.T @ np.linalg.inv(K1)
+    F = np.linalg.inv(K2).T @ R2 @ _skew(C2 - C1) @ R1.T @ np.linalg.inv(K1)
     return F / np.linalg.norm(F)
 
 
@@ -69,7 +71,12 @@ def test_fundamental_matches_float64_and_exact_correspondences(seed):
                                                          for a in (K1, R1, t1, K2, R2, t2))))
         ref = _fundamental_np(K1, R1, t1, K2, R2, t2)
         sign = np.sign(np.sum(F * ref))
-        np.testing.assert_allclose(sign * F, ref, atol=2e-5)
+        # float32 conditioning of F = K2^-T E K1^-1 (unit norm): |error| <~ eps |K2^-T| |E| |K1^-1| / |F|
+        # (measured: at most 1.04e-7 x that over 6 000 cases; the worst cases cancel ~1 000-fold)
+        E = R2 @ _skew(-R2.T @ t2 + R1.T @ t1) @ R1.T
+        K1i, K2i = np.linalg.inv(K1), np.linalg.inv(K2)
+        cond = np.linalg.norm(np.abs(K2i.T) @ np.abs(E) @ np.abs(K1i)) / np.linalg.norm(K2i.T @ E @ K1i)
+        np.testing.assert_allclose(sign * F, ref, atol=1e-6 * cond)
         # exact correspondences of points in front of both cameras
         X = -R1.T @ t1 + (R1.T @ np.column_stack([rng.uniform(-1, 1, (200, 2)), rng.uniform(2, 8, 200)]).T).T
         x1 = (K1 @ (R1 @ X.T + t1[:, None])).T

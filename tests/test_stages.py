@@ -405,9 +405,12 @@ def test_count_inliers_agrees_with_opencv(seed):
     K = np.array([[500.0, 0, 320], [0, 510.0, 240], [0, 0, 1]])
     R = Rotation.from_rotvec(rng.normal(size=3) * 0.2).as_matrix()
     t = rng.normal(size=3)
-    X = rng.uniform(-3, 3, size=(2, 300, 3)) + np.array([0, 0, 4.0])
+    # The reference sees the stage's float32 inputs: a point a few mm in front of the camera
+    # projects to ~1e6 px, where float32 rounding of X alone moves it by more than the threshold.
+    X = (rng.uniform(-3, 3, size=(2, 300, 3)) + np.array([0, 0, 4.0])).astype(np.float32).astype(np.float64)
     uv_true, _ = cv2.projectPoints(X[0], cv2.Rodrigues(R)[0], t, K, None)
     uv = np.stack([uv_true[:, 0], uv_true[:, 0]]) + rng.normal(scale=6.0, size=(2, 300, 2))
+    uv = uv.astype(np.float32).astype(np.float64)
     valid = rng.random((2, 300)) < 0.8
     corr = stages.Correspondences(uv.astype(np.float32), X.astype(np.float32), valid, valid.sum(1))
     z = (X[0] @ R.T + t)[:, 2]

@@ -69,7 +69,15 @@ def test_projected_colours_match_the_analytic_texture(seed):
                                        (np.stack([v[0] for v in views]), np.stack([v[1] for v in views]),
                                         np.stack([r for r, _ in db]), np.stack([s for _, s in db]))))
     out, seen = np.asarray(out, np.float64), np.asarray(seen)
-    assert seen.mean() > 0.3, seen.mean()
+    # which render pixels some database camera sees (float64 projection; the floor occludes nothing)
+    expected = np.zeros(seen.shape, bool)
+    for R_i, t_i in db:
+        xc = X @ R_i.T + t_i
+        z = xc[..., 2]
+        uv = xc[..., :2] / np.where(z > 1e-3, z, 1.0)[..., None] * np.diag(K)[:2] + K[:2, 2]
+        expected |= (z > 1e-3) & np.all((uv >= 0) & (uv <= np.array([W - 1, H - 1])), -1)
+    expected &= depth > 0
+    assert seen.mean() > 0.05 and np.mean(seen != expected) < 0.01, (seen.mean(), np.mean(seen != expected))
     err = np.abs(out[seen] - _colour(X)[seen])
     assert np.median(err) < 1.0 and np.percentile(err, 99) < 6.0, (np.median(err), np.percentile(err, 99))
     assert np.all(out[~seen] == 7.0)
