@@ -284,6 +284,16 @@ def predict_from_prefix(cfg: ScorerConfig, params: dict, fq, fs):
     return apply_head(cfg, params["head"], f)
 
 
+def _adam_step(loss, lr: float):
+    """jit-ed (trainable, adam state, *inputs) -> (trainable, state, loss value): one Adam step on `loss`."""
+    @jax.jit
+    def step(tp, state, *inputs):
+        val, g = jax.value_and_grad(loss)(tp, *inputs)
+        upd, state = _adam(g, state, lr)
+        return jax.tree_util.tree_map(jnp.add, tp, upd), state, val
+    return step
+
+
 def train(pairs: dict, cfg: ScorerConfig, *, epochs: int = 10, lr: float = 1e-4, batch: int = 16, seed: int = 0,
           ranking_weight: float = 0.0, progress: bool = True) -> tuple[dict, dict]:
     """Fine-tunes the scorer on `make_pairs` output; returns (params, report) with held-out
@@ -312,22 +322,12 @@ def train(pairs: dict, cfg: ScorerConfig, *, epochs: int = 10, lr: float = 1e-4,
     def loss(tp, fq, fs, y):
         return jnp.mean((batched(tp, fq, fs) - y) ** 2)
 
-    @jax.jit
-    def step(tp, state, fq, fs, y):
-        val, g = jax.value_and_grad(loss)(tp, fq, fs, y)
-        upd, state = _adam(g, state, lr)
-        return jax.tree_util.tree_map(jnp.add, tp, upd), state, val
-
     def group_loss(tp, fq, fs, y, ok):
         pred = jax.vmap(predict, in_axes=(None, None, 0))(tp, fq, fs)
         mse = jnp.sum(jnp.where(ok, (pred - y) ** 2, 0.0)) / jnp.maximum(ok.sum(), 1)
         return mse + ranking_weight * pairwise_ranking_loss(pred, y, ok)
 
-    @jax.jit
-    def group_step(tp, state, fq, fs, y, ok):
-        val, g = jax.value_and_grad(group_loss)(tp, fq, fs, y, ok)
-        upd, state = _adam(g, state, lr)
-        return jax.tree_util.tree_map(jnp.add, tp, upd), state, val
+    step, group_step = _adam_step(loss, lr), _adam_step(group_loss, lr)
 
     train_q, test_q = split_by_place(pairs["place"], seed=seed, must_hold=pairs["hard"].any(1))
     if not test_q.any() or not train_q.any():

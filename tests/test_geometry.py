@@ -56,9 +56,12 @@ def _skew(c):
     return np.array([[0, -c[2], c[1]], [c[2], 0, -c[0]], [-c[1], c[0], 0]])
 
 
+def _essential_np(R1, t1, R2, t2):
+    return R2 @ _skew(-R2.T @ t2 + R1.T @ t1) @ R1.T
+
+
 def _fundamental_np(K1, R1, t1, K2, R2, t2):
-    C1, C2 = -R1.T @ t1, -R2.T @ t2
-    F = np.linalg.inv(K2).T @ R2 @ _skew(C2 - C1) @ R1.T @ np.linalg.inv(K1)
+    F = np.linalg.inv(K2).T @ _essential_np(R1, t1, R2, t2) @ np.linalg.inv(K1)
     return F / np.linalg.norm(F)
 
 
@@ -73,7 +76,7 @@ def test_fundamental_matches_float64_and_exact_correspondences(seed):
         sign = np.sign(np.sum(F * ref))
         # float32 conditioning of F = K2^-T E K1^-1 (unit norm): |error| <~ eps |K2^-T| |E| |K1^-1| / |F|
         # (measured: at most 1.04e-7 x that over 6 000 cases; the worst cases cancel ~1 000-fold)
-        E = R2 @ _skew(-R2.T @ t2 + R1.T @ t1) @ R1.T
+        E = _essential_np(R1, t1, R2, t2)
         K1i, K2i = np.linalg.inv(K1), np.linalg.inv(K2)
         cond = np.linalg.norm(np.abs(K2i.T) @ np.abs(E) @ np.abs(K1i)) / np.linalg.norm(K2i.T @ E @ K1i)
         np.testing.assert_allclose(sign * F, ref, atol=1e-6 * cond)
