@@ -48,7 +48,13 @@ def test_matches_torch(nets, seed, size):
 
 
 def test_gradient_matches_finite_differences(nets, seed):
-    """Checked in float64 (central differences in float32 through ReLU6 are too noisy to judge)."""
+    """Checked in float64 (differences in float32 are too noisy to judge).
+
+    The encoder is piecewise linear (ReLU6 clips), so a difference whose step crosses a kink measures another
+    piece's slope: the central difference failed for about 1 coordinate in 130. The gradient is the slope of the
+    piece the input lies on, so it must equal the forward or the backward difference (kinks on both sides within
+    1e-5 of the input: not seen in 400 coordinates).
+    """
     _, (spec, params) = nets
     rng = np.random.default_rng(seed)
     with jax.enable_x64(True):
@@ -61,9 +67,11 @@ def test_gradient_matches_finite_differences(nets, seed):
 
         g = jax.grad(loss)(x)
         assert np.isfinite(np.asarray(g)).all()
+        at_x = float(loss(x))
         for _ in range(4):
             i = tuple(int(rng.integers(s)) for s in x.shape)
             h = 1e-5
             e = jnp.zeros_like(x).at[i].set(h)
-            fd = (loss(x + e) - loss(x - e)) / (2 * h)
-            assert abs(float(fd) - float(g[i])) <= 1e-4 * abs(float(fd)) + 1e-6, (fd, g[i])
+            forward, backward = (float(loss(x + e)) - at_x) / h, (at_x - float(loss(x - e))) / h
+            error = min(abs(forward - float(g[i])), abs(backward - float(g[i])))
+            assert error <= 1e-6 * abs(float(g[i])) + 1e-8, (forward, backward, g[i])
