@@ -59,7 +59,7 @@ def test_dynamic_pixels_are_ignored(scorer, seed):
 
 
 def test_gradients_finite_and_match_finite_differences(scorer, seed):
-    """d score / d render and d score / d head bias against central differences (float64), and
+    """d score / d render (one-sided differences) and d score / d head bias (central) in float64, and
     a finite gradient for every encoder weight (float32)."""
     cfg, params = scorer
     rng = np.random.default_rng(seed)
@@ -74,11 +74,14 @@ def test_gradients_finite_and_match_finite_differences(scorer, seed):
         g_img, g_b = jax.jit(jax.grad(f, argnums=(0, 1)))(s[0], p64["head"]["b"])
         assert np.isfinite(np.asarray(g_img)).all() and np.abs(np.asarray(g_img)).max() > 0
         b0 = p64["head"]["b"]
-        for _ in range(2):
+        at_s = float(f_jit(s[0], b0))
+        for _ in range(2):             # the encoder is piecewise linear: the slope of one side must match
             i = tuple(int(rng.integers(n)) for n in s[0].shape)
             e = jnp.zeros_like(s[0]).at[i].set(1e-3)
-            fd = (f_jit(s[0] + e, b0) - f_jit(s[0] - e, b0)) / 2e-3
-            assert abs(float(fd) - float(g_img[i])) <= 1e-3 * abs(float(fd)) + 1e-8, (fd, g_img[i])
+            forward = (float(f_jit(s[0] + e, b0)) - at_s) / 1e-3
+            backward = (at_s - float(f_jit(s[0] - e, b0))) / 1e-3
+            error = min(abs(forward - float(g_img[i])), abs(backward - float(g_img[i])))
+            assert error <= 1e-3 * abs(float(g_img[i])) + 1e-8, (forward, backward, g_img[i])
         fd_b = (f_jit(s[0], b0 + 1e-5) - f_jit(s[0], b0 - 1e-5)) / 2e-5
         assert float(g_b) == pytest.approx(float(fd_b), rel=1e-4, abs=1e-8)
     q, s = _images(rng, 1)
