@@ -233,7 +233,10 @@ def gated_selection_accuracy(threshold: float, pred: list[np.ndarray], dsift: li
                              good: list[np.ndarray], inliers: list[np.ndarray] | None = None,
                              tolerance: float = 0.0) -> float:
     """Share of queries whose gated choice is good (`gated_selection_hits`; 0 for no query)."""
-    hits = gated_selection_hits(threshold, pred, dsift, good, inliers, tolerance)
+    return _hit_rate(gated_selection_hits(threshold, pred, dsift, good, inliers, tolerance))
+
+
+def _hit_rate(hits: np.ndarray) -> float:
     return float(hits.mean()) if hits.size else 0.0
 
 
@@ -252,7 +255,7 @@ def calibrate_gate_by_selection(pred: list[np.ndarray], dsift: list[np.ndarray],
 
     grid = np.unique(np.concatenate(pred + [np.array([np.inf])]))           # ascending: +inf (no gate) last
     hits = [gated_selection_hits(float(t), pred, dsift, good, inliers, tolerance) for t in grid]
-    acc = np.array([h.mean() if h.size else 0.0 for h in hits])
+    acc = np.array([_hit_rate(h) for h in hits])
     i_best = int(np.flatnonzero(acc == acc.max())[-1])
     best, without = float(grid[i_best]), hits[-1]
     gain = paired_comparison(without, hits[i_best])

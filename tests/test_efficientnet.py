@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from piecewise import one_sided_slopes
 
 from dinloc_jax.efficientnet import encode, from_torch
 
@@ -70,8 +71,6 @@ def test_gradient_matches_finite_differences(nets, seed):
         at_x = float(loss(x))
         for _ in range(4):
             i = tuple(int(rng.integers(s)) for s in x.shape)
-            h = 1e-5
-            e = jnp.zeros_like(x).at[i].set(h)
-            forward, backward = (float(loss(x + e)) - at_x) / h, (at_x - float(loss(x - e))) / h
+            forward, backward = one_sided_slopes(loss, x, at_x, i, 1e-5)
             error = min(abs(forward - float(g[i])), abs(backward - float(g[i])))
             assert error <= 1e-6 * abs(float(g[i])) + 1e-8, (forward, backward, g[i])

@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from piecewise import one_sided_slopes
 
 from dinloc_jax.learned import (
     CheckpointError,
@@ -77,9 +78,7 @@ def test_gradients_finite_and_match_finite_differences(scorer, seed):
         at_s = float(f_jit(s[0], b0))
         for _ in range(2):             # the encoder is piecewise linear: the slope of one side must match
             i = tuple(int(rng.integers(n)) for n in s[0].shape)
-            e = jnp.zeros_like(s[0]).at[i].set(1e-3)
-            forward = (float(f_jit(s[0] + e, b0)) - at_s) / 1e-3
-            backward = (at_s - float(f_jit(s[0] - e, b0))) / 1e-3
+            forward, backward = one_sided_slopes(lambda v: f_jit(v, b0), s[0], at_s, i, 1e-3)
             error = min(abs(forward - float(g_img[i])), abs(backward - float(g_img[i])))
             assert error <= 1e-3 * abs(float(g_img[i])) + 1e-8, (forward, backward, g_img[i])
         fd_b = (f_jit(s[0], b0 + 1e-5) - f_jit(s[0], b0 - 1e-5)) / 2e-5
