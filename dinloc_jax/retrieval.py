@@ -92,9 +92,25 @@ def describe_split(describer: GlobalDescriptor, dataset, split: str, names: list
         return np.stack([f[f"{split}/{n}"][()] for n in names]) if names else np.zeros((0, 1280), np.float32)
 
 
+def cosine_similarity(query: np.ndarray, database: np.ndarray) -> np.ndarray:
+    """Similarities (Q, N) float64 of unit descriptors query (Q, D) and database (N, D).
+
+    Computed without BLAS: float32 x float32 products are exact in float64 and NumPy's float64
+    sum along the last axis has a fixed order, so the values (and the rankings made from them) do
+    not depend on the CPU's BLAS kernels or thread count (OpenBLAS's threaded and single-threaded
+    products differ in the last bits on some CPUs). Chunked over Q to ~64 MB of products at a time."""
+    q, d = np.asarray(query, np.float64), np.asarray(database, np.float64)
+    chunk = max(1, (1 << 23) // max(1, d.size))
+    out = np.empty((q.shape[0], d.shape[0]), np.float64)
+    for s in range(0, q.shape[0], chunk):
+        out[s:s + chunk] = (q[s:s + chunk, None, :] * d[None, :, :]).sum(-1)
+    return out
+
+
 def top_k(query: np.ndarray, database: np.ndarray, k: int, exclude_self: bool = False) -> np.ndarray:
-    """Indices (Q, k) of the most similar database descriptors (cosine), best first; ties by index."""
-    sim = query @ database.T
+    """Indices (Q, k) of the most similar database descriptors (cosine, `cosine_similarity`), best
+    first; ties by index."""
+    sim = cosine_similarity(query, database)
     if exclude_self:
         np.fill_diagonal(sim, -np.inf)
     k = min(k, database.shape[0] - int(exclude_self))

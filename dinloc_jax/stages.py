@@ -255,11 +255,11 @@ def query_keypoints(features: Features, query_masks: QueryMasks | None, pad_to: 
 def retrieve(describer, rgb: np.ndarray, keep: np.ndarray | None, database_desc: np.ndarray, k: int) -> Retrieved:
     """Top-k database images by the global descriptor (line 16); `keep` (H, W) bool leaves the
     other pixels out of the query's descriptor (None: the whole image)."""
-    from dinloc_jax.retrieval import top_k
+    from dinloc_jax.retrieval import cosine_similarity, top_k
 
     g = describer(rgb, keep)[None]
     idx = top_k(g, database_desc, k)[0]
-    return Retrieved(idx, (g @ database_desc[idx].T)[0].astype(np.float32))
+    return Retrieved(idx, cosine_similarity(g, database_desc[idx])[0].astype(np.float32))
 
 
 def match_2d3d(extractor, query: Features, retrieved: Retrieved, db_features: list[Features], map_, *,
