@@ -22,11 +22,11 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-from dinloc_jax.ablation import cached_inputs, grid_settings, parse_grid, run_query_grid, run_query_loop
-from dinloc_jax.dataset import load
+from dinloc_jax.data.dataset import load
+from dinloc_jax.evaluation.ablation import cached_inputs, grid_settings, parse_grid, run_query_grid, run_query_loop
 from dinloc_jax.jax_setup import enable_compilation_cache
-from dinloc_jax.mapping import load_map
-from dinloc_jax.pipeline import LocalizeConfig, Localizer
+from dinloc_jax.localization.mapping import load_map
+from dinloc_jax.localization.pipeline import LocalizeConfig, Localizer
 from dinloc_jax.threads import single_threaded_blas
 
 

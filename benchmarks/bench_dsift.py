@@ -20,8 +20,8 @@ from kornia.feature import DenseSIFTDescriptor
 from rich.console import Console
 from rich.table import Table
 
-from dinloc_jax import dsift
 from dinloc_jax.jax_setup import enable_compilation_cache
+from dinloc_jax.scoring import dsift
 
 enable_compilation_cache()
 

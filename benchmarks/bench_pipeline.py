@@ -23,10 +23,10 @@ from rich.console import Console
 from rich.table import Table
 from tqdm import tqdm
 
-from dinloc_jax.dataset import load
+from dinloc_jax.data.dataset import load
 from dinloc_jax.jax_setup import enable_compilation_cache
-from dinloc_jax.mapping import MapError, build_map, load_map
-from dinloc_jax.pipeline import LocalizeConfig, Localizer
+from dinloc_jax.localization.mapping import MapError, build_map, load_map
+from dinloc_jax.localization.pipeline import LocalizeConfig, Localizer
 
 enable_compilation_cache()
 STAGES = ("segmentation", "features", "retrieval", "matching", "pnp", "render", "verification")

@@ -21,8 +21,8 @@ from rich.console import Console
 from rich.table import Table
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tests"))
+from dinloc_jax.geometry.ransac import ransac_pnp  # noqa: E402
 from dinloc_jax.jax_setup import enable_compilation_cache  # noqa: E402
-from dinloc_jax.pnp import ransac_pnp  # noqa: E402
 
 from test_pnp import K_SMALL, make_problem  # noqa: E402
 

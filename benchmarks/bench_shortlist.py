@@ -16,11 +16,11 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-from dinloc_jax.dataset import load
-from dinloc_jax.evaluate import pose_errors
+from dinloc_jax.data.dataset import load
+from dinloc_jax.evaluation.evaluate import pose_errors
 from dinloc_jax.jax_setup import enable_compilation_cache
-from dinloc_jax.pipeline import LocalizeConfig, localize
-from dinloc_jax.records import read_records
+from dinloc_jax.localization.pipeline import LocalizeConfig, localize
+from dinloc_jax.localization.records import read_records
 
 THRESHOLDS = ((0.25, 10.0), (1.0, 10.0))
 

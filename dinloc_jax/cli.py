@@ -19,7 +19,7 @@ def _cmd_generate(args) -> int:
 
 def _cmd_build_map(args) -> int:
     from dinloc_jax.jax_setup import enable_compilation_cache
-    from dinloc_jax.mapping import MapConfig, build_map
+    from dinloc_jax.localization.mapping import MapConfig, build_map
 
     enable_compilation_cache()
     m = build_map(args.dataset, args.out, MapConfig(features=args.features, pairs_per_image=args.pairs,
@@ -35,7 +35,7 @@ def _cmd_build_map(args) -> int:
 
 def _cmd_localize(args) -> int:
     from dinloc_jax.jax_setup import enable_compilation_cache
-    from dinloc_jax.pipeline import LocalizeConfig, localize
+    from dinloc_jax.localization.pipeline import LocalizeConfig, localize
 
     enable_compilation_cache()
     cfg = LocalizeConfig(variant=args.variant, retrieval_k=args.k, candidates=args.candidates, seed=args.seed,
@@ -54,7 +54,7 @@ def _cmd_localize(args) -> int:
 
 
 def _cmd_evaluate(args) -> int:
-    from dinloc_jax.evaluate import evaluate
+    from dinloc_jax.evaluation.evaluate import evaluate
 
     labels = args.labels or [Path(r).name.removesuffix(".txt") for r in args.results]
     comparisons = []
@@ -69,7 +69,7 @@ def _cmd_evaluate(args) -> int:
 
 
 def _cmd_report(args) -> int:
-    from dinloc_jax.report import build_report
+    from dinloc_jax.evaluation.report import build_report
 
     index = build_report(args.results, args.map, args.dataset, args.split, args.out, label=args.label, seed=args.seed)
     size = sum(f.stat().st_size for f in Path(args.out).rglob("*") if f.is_file())
@@ -78,7 +78,7 @@ def _cmd_report(args) -> int:
 
 
 def _cmd_convert(args) -> int:
-    from dinloc_jax.convert import convert_7scenes, convert_tum
+    from dinloc_jax.data.convert import convert_7scenes, convert_tum
 
     rule = {"split_every": args.split_every, "query_blocks": args.query_blocks, "queries": args.queries}
     if args.format == "tum":
@@ -97,8 +97,8 @@ def _cmd_convert(args) -> int:
 
 def _cmd_train_scorer(args) -> int:
     from dinloc_jax.jax_setup import enable_compilation_cache
-    from dinloc_jax.learned import ScorerConfig
-    from dinloc_jax.train_scorer import sources_from_arguments, train_scorer
+    from dinloc_jax.scoring.learned import ScorerConfig
+    from dinloc_jax.scoring.training import sources_from_arguments, train_scorer
 
     enable_compilation_cache()
     cfg = ScorerConfig(head=args.head, width=args.width, height=args.height, frozen_blocks=args.frozen_blocks)
@@ -136,8 +136,8 @@ def _add_ray_arguments(p) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from dinloc_jax.segmentation import SEGMENTERS
-    from dinloc_jax.variants import VARIANTS
+    from dinloc_jax.localization.variants import VARIANTS
+    from dinloc_jax.masks.segmenters import SEGMENTERS
 
     p = argparse.ArgumentParser(prog="dinloc", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -178,7 +178,7 @@ def build_parser() -> argparse.ArgumentParser:
     lo.add_argument("--candidates", type=int, default=10, help="poses verified by rendering")
     lo.add_argument("--seed", type=int, default=0)
     lo.add_argument("--refine", action="store_true",
-                    help="refine the best candidates featuremetrically against renders of the map (dinloc_jax.refine)")
+                    help="refine the best candidates featuremetrically against renders of the map")
     lo.add_argument("--refine-top", type=int, default=1,
                     help="with --refine: candidates refined, best verified first")
     lo.add_argument("--refine-texture", type=int, default=3,
@@ -277,13 +277,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from dinloc_jax.convert import ConvertError
-    from dinloc_jax.dataset import DatasetError
-    from dinloc_jax.evaluate import EvaluateError
-    from dinloc_jax.features import FeatureError
-    from dinloc_jax.learned import CheckpointError
-    from dinloc_jax.mapping import MapError
-    from dinloc_jax.pipeline import LocalizeError
+    from dinloc_jax.data.convert import ConvertError
+    from dinloc_jax.data.dataset import DatasetError
+    from dinloc_jax.evaluation.evaluate import EvaluateError
+    from dinloc_jax.features.local import FeatureError
+    from dinloc_jax.localization.mapping import MapError
+    from dinloc_jax.localization.pipeline import LocalizeError
+    from dinloc_jax.scoring.learned import CheckpointError
     from render.generate import GenerateError
 
     try:

@@ -1,4 +1,4 @@
-"""Batched ablation of Algorithm 1's online settings (`dinloc_jax.ablation`): every setting of a
+"""Batched ablation of Algorithm 1's online settings (`dinloc_jax.evaluation.ablation`): every setting of a
 grid evaluated on inputs computed once per query, the filter settings in one vmap, the PnP
 samples solved once per distinct problem and finished once per RANSAC threshold.
 
@@ -18,10 +18,10 @@ import argparse
 import sys
 from pathlib import Path
 
-from dinloc_jax.ablation import GRID_FIELDS, AblationError, format_rows, parse_grid, run_ablation
+from dinloc_jax.evaluation.ablation import GRID_FIELDS, AblationError, format_rows, parse_grid, run_ablation
 from dinloc_jax.jax_setup import enable_compilation_cache
-from dinloc_jax.pipeline import LocalizeConfig
-from dinloc_jax.variants import VARIANTS
+from dinloc_jax.localization.pipeline import LocalizeConfig
+from dinloc_jax.localization.variants import VARIANTS
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -27,8 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
-from dinloc_jax.dataset import load
-from dinloc_jax.evaluate import (
+from dinloc_jax.data.dataset import load
+from dinloc_jax.evaluation.evaluate import (
     THRESHOLDS,
     comparisons_json,
     evaluate,
@@ -41,10 +41,10 @@ from dinloc_jax.evaluate import (
     summarize,
     threshold_key,
 )
+from dinloc_jax.evaluation.statistics import paired_comparison
 from dinloc_jax.jax_setup import enable_compilation_cache
-from dinloc_jax.mapping import MapError, build_map, load_map
-from dinloc_jax.pipeline import LocalizeConfig, localize
-from dinloc_jax.statistics import paired_comparison
+from dinloc_jax.localization.mapping import MapError, build_map, load_map
+from dinloc_jax.localization.pipeline import LocalizeConfig, localize
 
 
 def run_seed(preset: str, seed: int, args, log: list[str]) -> dict:

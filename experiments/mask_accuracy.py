@@ -18,10 +18,10 @@ from pathlib import Path
 
 import numpy as np
 
-from dinloc_jax import masks
-from dinloc_jax.dataset import load
-from dinloc_jax.segmentation import SEGMENTERS, make_segmenter, segment_compact
-from dinloc_jax.statistics import bootstrap_mean_ci
+from dinloc_jax.data.dataset import load
+from dinloc_jax.evaluation.statistics import bootstrap_mean_ci
+from dinloc_jax.masks import criteria as masks
+from dinloc_jax.masks.segmenters import SEGMENTERS, make_segmenter, segment_compact
 
 
 def image_scores(gt_inst, gt_cat, pr_inst, pr_cat) -> dict:

@@ -17,9 +17,9 @@ from pathlib import Path
 
 import numpy as np
 
-from dinloc_jax.dataset import load
-from dinloc_jax.evaluate import hits_at, pose_errors, read_results
-from dinloc_jax.statistics import bootstrap_ci
+from dinloc_jax.data.dataset import load
+from dinloc_jax.evaluation.evaluate import hits_at, pose_errors, read_results
+from dinloc_jax.evaluation.statistics import bootstrap_ci
 
 
 def occupancy_table(results: list[Path], labels: list[str], dataset: Path, split: str, bins: list[float],

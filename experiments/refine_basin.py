@@ -19,12 +19,12 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 from tqdm import tqdm
 
-from dinloc_jax import stages
-from dinloc_jax.dataset import load
+from dinloc_jax.data.dataset import load
 from dinloc_jax.jax_setup import enable_compilation_cache
-from dinloc_jax.mapping import load_map
-from dinloc_jax.refine import RefineConfig
-from dinloc_jax.rendering import ColoredMeshRenderer
+from dinloc_jax.localization import stages
+from dinloc_jax.localization.mapping import load_map
+from dinloc_jax.localization.refine import RefineConfig
+from dinloc_jax.rendering.mesh import ColoredMeshRenderer
 
 SUCCESS_M, SUCCESS_DEG = 0.05, 1.0
 

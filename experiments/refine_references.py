@@ -4,7 +4,7 @@ the query's own image and depth at the truth (the method alone), a render of the
 true pose and at the start pose (full and half resolution: the pipeline's renders), and the
 nearest database RGB-D image (plain, and with the points it sees occluded from the query dropped
 by the mesh's depth at the start pose), the render at the start with the colours of the
-`--textures` database images nearest it projected onto it (`dinloc_jax.texturing`, full and half
+`--textures` database images nearest it projected onto it (`dinloc_jax.rendering.texturing`, full and half
 resolution, only the pixels they see lifted), and the query's own colours on the mesh's depth
 (which separates the mesh's colours from its geometry).
 
@@ -30,14 +30,14 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 from tqdm import tqdm
 
-from dinloc_jax.dataset import load
-from dinloc_jax.geometry import scale_intrinsics
+from dinloc_jax.data.dataset import load
+from dinloc_jax.geometry.pose import scale_intrinsics
 from dinloc_jax.jax_setup import enable_compilation_cache
-from dinloc_jax.mapping import load_map
-from dinloc_jax.refine import RefineConfig, refine_pose
-from dinloc_jax.rendering import ColoredMeshRenderer
-from dinloc_jax.stages import nearest_views
-from dinloc_jax.texturing import project_colours
+from dinloc_jax.localization.mapping import load_map
+from dinloc_jax.localization.refine import RefineConfig, refine_pose
+from dinloc_jax.localization.stages import nearest_views
+from dinloc_jax.rendering.mesh import ColoredMeshRenderer
+from dinloc_jax.rendering.texturing import project_colours
 
 REFERENCES = ("own image at the truth", "mesh render at the truth", "mesh render at the start",
               "mesh render at the start, half resolution", "nearest database image",

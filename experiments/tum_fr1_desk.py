@@ -16,8 +16,8 @@ import argparse
 import sys
 from pathlib import Path
 
-from dinloc_jax.convert import convert_tum
-from dinloc_jax.realdata import add_experiment_arguments, run_experiment
+from dinloc_jax.data.convert import convert_tum
+from dinloc_jax.evaluation.realdata import add_experiment_arguments, run_experiment
 
 ROOT = Path(__file__).resolve().parents[1]
 

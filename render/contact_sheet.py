@@ -12,7 +12,7 @@ import sys
 import cv2
 import numpy as np
 
-from dinloc_jax.dataset import load
+from dinloc_jax.data.dataset import load
 
 COLORS = {"dynamic": (230, 40, 40), "unknown": (240, 200, 30), "static": (40, 90, 230)}
 

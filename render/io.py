@@ -8,7 +8,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from dinloc_jax.geometry import format_pose_line  # noqa: F401  (one writer for pose lines)
+from dinloc_jax.geometry.pose import format_pose_line  # noqa: F401  (one writer for pose lines)
 
 
 def write_rgb(path: Path, rgb: np.ndarray) -> None:

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from dinloc_jax.rendering import camera_rays, init_mitsuba  # noqa: F401  (shared with the library)
+from dinloc_jax.rendering.mesh import camera_rays, init_mitsuba  # noqa: F401  (shared with the library)
 
 
 @dataclass

@@ -23,7 +23,7 @@ def tiny_dataset(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="session")
 def tiny_map(tiny_dataset, tmp_path_factory) -> Path:
-    from dinloc_jax.mapping import build_map
+    from dinloc_jax.localization.mapping import build_map
 
     out = tmp_path_factory.mktemp("map") / "tiny_map"
     build_map(tiny_dataset, out, progress=False)

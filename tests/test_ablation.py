@@ -7,7 +7,7 @@ import csv
 import numpy as np
 import pytest
 
-from dinloc_jax.ablation import (
+from dinloc_jax.evaluation.ablation import (
     METRIC_COLUMNS,
     AblationError,
     cached_inputs,
@@ -17,7 +17,7 @@ from dinloc_jax.ablation import (
     run_query_grid,
     run_query_loop,
 )
-from dinloc_jax.pipeline import LocalizeConfig, Localizer, localize
+from dinloc_jax.localization.pipeline import LocalizeConfig, Localizer, localize
 
 SPLIT = "query_dynamic"
 QUERIES = 6
@@ -48,9 +48,9 @@ def ablation(tiny_map, tiny_dataset, tmp_path_factory):
 
 
 def test_default_row_is_the_pipeline(ablation, tiny_dataset):
-    from dinloc_jax.dataset import load
-    from dinloc_jax.evaluate import pose_errors, read_results, summarize
-    from dinloc_jax.records import read_records
+    from dinloc_jax.data.dataset import load
+    from dinloc_jax.evaluation.evaluate import pose_errors, read_results, summarize
+    from dinloc_jax.localization.records import read_records
 
     out, res, pipe = ablation
     j = next(i for i, s in enumerate(res.settings) if s == LocalizeConfig(variant="d-inloc"))
@@ -74,8 +74,8 @@ def test_default_row_is_the_pipeline(ablation, tiny_dataset):
 
 
 def test_batched_grid_equals_the_loop(ablation, tiny_map, tiny_dataset):
-    from dinloc_jax.dataset import load
-    from dinloc_jax.mapping import load_map
+    from dinloc_jax.data.dataset import load
+    from dinloc_jax.localization.mapping import load_map
 
     out, res, _ = ablation
     ds = load(tiny_dataset, splits=(SPLIT,), check_files=False)
@@ -95,8 +95,8 @@ def test_batched_grid_equals_the_loop(ablation, tiny_map, tiny_dataset):
 def test_selection_tolerance_as_a_grid_field_equals_the_loop(ablation, tiny_map, tiny_dataset):
     from dataclasses import replace
 
-    from dinloc_jax.dataset import load
-    from dinloc_jax.mapping import load_map
+    from dinloc_jax.data.dataset import load
+    from dinloc_jax.localization.mapping import load_map
 
     out, res, _ = ablation
     ds = load(tiny_dataset, splits=(SPLIT,), check_files=False)

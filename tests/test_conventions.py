@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from dinloc_jax.geometry import (
+from dinloc_jax.geometry.pose import (
     Pose,
     PoseFileError,
     format_pose_line,

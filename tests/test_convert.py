@@ -9,8 +9,8 @@ import cv2
 import numpy as np
 import pytest
 
-from dinloc_jax.convert import ConvertError, convert_7scenes, convert_tum, tum_camera, undistort_maps
-from dinloc_jax.dataset import load
+from dinloc_jax.data.convert import ConvertError, convert_7scenes, convert_tum, tum_camera, undistort_maps
+from dinloc_jax.data.dataset import load
 
 from conftest import SHARED
 
@@ -152,7 +152,7 @@ def test_cli_convert(tmp_path, capsys):
 def test_depth_moved_to_the_colour_time(seed):
     """A fronto-parallel plane at 2 m: an unchanged pose leaves the depth as it is; a sideways move of
     the camera by dx shifts it by fx dx / z pixels, depth unchanged."""
-    from dinloc_jax.convert import register_depth_in_time
+    from dinloc_jax.data.convert import register_depth_in_time
 
     rng = np.random.default_rng(seed)
     cam = tum_camera("fr3")

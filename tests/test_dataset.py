@@ -6,7 +6,7 @@ import shutil
 
 import pytest
 
-from dinloc_jax import dataset as dsm
+from dinloc_jax.data import dataset as dsm
 
 
 @pytest.fixture()

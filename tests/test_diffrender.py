@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from dinloc_jax.diffrender import DifferentiableMeshRenderer, PhotometricConfig, refine_photometric
+from dinloc_jax.rendering.diffrender import DifferentiableMeshRenderer, PhotometricConfig, refine_photometric
 
 W, H = 128, 96
 K = np.array([[120.0, 0, 63.5 + 7.0], [0, 120.0, 47.5 - 4.0], [0, 0, 1]])
@@ -40,7 +40,7 @@ def _perturbed(seed, metres=0.05, degrees=1.0):
 
 
 def test_forward_render_matches_the_ray_cast_renderer(renderer):
-    from dinloc_jax.rendering import ColoredMeshRenderer
+    from dinloc_jax.rendering.mesh import ColoredMeshRenderer
 
     R, t = Rotation.from_rotvec(np.radians([3.0, -4.0, 2.0])).as_matrix(), np.array([0.1, -0.05, 0.2])
     ours = renderer.render(R, t)

@@ -29,7 +29,7 @@ def test_generate_with_two_workers_gives_the_same_bytes(tiny_dataset, tmp_path):
 
 
 def test_build_map_with_two_workers_gives_the_same_map(tiny_dataset, tiny_map, tmp_path):
-    from dinloc_jax.mapping import build_map, load_map
+    from dinloc_jax.localization.mapping import build_map, load_map
 
     m2 = build_map(tiny_dataset, tmp_path / "map", progress=False, workers=2)
     m1 = load_map(tiny_map)
@@ -42,8 +42,8 @@ def test_build_map_with_two_workers_gives_the_same_map(tiny_dataset, tiny_map, t
 
 def test_localize_with_two_workers_and_a_killed_worker_gives_the_same_results(tiny_dataset, tiny_map, tmp_path,
                                                                                monkeypatch):
-    from dinloc_jax.pipeline import LocalizeConfig, localize
-    from dinloc_jax.records import read_records
+    from dinloc_jax.localization.pipeline import LocalizeConfig, localize
+    from dinloc_jax.localization.records import read_records
 
     cfg = LocalizeConfig(variant="d-inloc")
     one = localize(tiny_map, tiny_dataset, "query_dynamic", tmp_path / "w1.txt", cfg, progress=False, limit=5)

@@ -11,7 +11,7 @@ import torch
 from kornia.feature import DenseSIFTDescriptor
 from PIL import Image
 
-from dinloc_jax import dsift
+from dinloc_jax.scoring import dsift
 
 from conftest import SHARED
 

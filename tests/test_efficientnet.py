@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from piecewise import one_sided_slopes
 
-from dinloc_jax.efficientnet import encode, from_torch
+from dinloc_jax.features.efficientnet import encode, from_torch
 
 jax.config.update("jax_default_matmul_precision", "highest")
 

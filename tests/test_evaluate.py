@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from dinloc_jax.evaluate import EvaluateError, pose_errors, read_results, summarize
+from dinloc_jax.evaluation.evaluate import EvaluateError, pose_errors, read_results, summarize
 
 
 def _line(name, R, t):
@@ -57,8 +57,8 @@ def test_malformed_results_name_the_line(tmp_path):
 def test_miss_causes_and_picked_best_on_known_records(seed):
     """Two queries with three candidates each: one picks its best candidate (by rot + 10 pos),
     one picks a worse one that misses while a good one was there (a selection miss)."""
-    from dinloc_jax.evaluate import miss_analysis
-    from dinloc_jax.records import Candidate, QueryRecord
+    from dinloc_jax.evaluation.evaluate import miss_analysis
+    from dinloc_jax.localization.records import Candidate, QueryRecord
 
     rng = np.random.default_rng(seed)
     R_gt = np.stack([np.eye(3), np.eye(3)])

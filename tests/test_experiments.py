@@ -47,7 +47,7 @@ def test_occupancy(curves, tiny_dataset, tmp_path):
     assert code == 0
     table = json.loads((tmp_path / "occupancy.json").read_text())
     assert set(table) == {"inloc", "d-inloc"}
-    from dinloc_jax.dataset import load
+    from dinloc_jax.data.dataset import load
 
     n = len(load(tiny_dataset, splits=("query_dynamic",), check_files=False)["query_dynamic"].names)
     assert sum(r["queries"] for r in table["inloc"]) == n

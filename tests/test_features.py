@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dinloc_jax.features import BACKENDS, Extractor, FeatureCache, Features, mutual_nearest_neighbours
+from dinloc_jax.features.local import BACKENDS, Extractor, FeatureCache, Features, mutual_nearest_neighbours
 
 from tum import K_FR1, read_depth, read_rgb, tum_frames
 
@@ -88,7 +88,7 @@ def test_feature_cache_round_trip_and_corrupt_file(tmp_path, seed):
 
 @pytest.mark.parametrize("mode", ["similarity", "ratio"])
 def test_batched_mnn_equals_one_image_calls(mode, seed):
-    from dinloc_jax.features import batched_mutual_nearest_neighbours
+    from dinloc_jax.features.local import batched_mutual_nearest_neighbours
 
     rng = np.random.default_rng(seed)
     a = np.abs(rng.normal(size=(400, 32))).astype(np.float32)

@@ -13,7 +13,7 @@ import pytest
 import trimesh
 from shapely.geometry import Polygon
 
-from dinloc_jax import dataset as dsm
+from dinloc_jax.data import dataset as dsm
 from render import generate as gen
 
 

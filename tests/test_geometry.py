@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from dinloc_jax import camera, epipolar
+from dinloc_jax.geometry import camera, epipolar
 
 jax.config.update("jax_default_matmul_precision", "highest")
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from piecewise import one_sided_slopes
 
-from dinloc_jax.learned import (
+from dinloc_jax.scoring.learned import (
     CheckpointError,
     ScorerConfig,
     init_params,
@@ -120,9 +120,9 @@ def test_train_scorer_end_to_end(tiny_dataset, tiny_map, tmp_path, capsys):
     hard negatives), one short epoch at a small size, held-out metrics by place, a checkpoint that
     reloads, and the checkpoint used by `localize --variant d-inloc++`."""
     from dinloc_jax.cli import main
-    from dinloc_jax.dataset import load
-    from dinloc_jax.records import read_records
-    from dinloc_jax.train_scorer import perturbations, place_of, split_by_place
+    from dinloc_jax.data.dataset import load
+    from dinloc_jax.localization.records import read_records
+    from dinloc_jax.scoring.training import perturbations, place_of, split_by_place
 
     rng = np.random.default_rng(0)
     p = perturbations(rng)
@@ -159,7 +159,7 @@ def test_train_scorer_end_to_end(tiny_dataset, tiny_map, tmp_path, capsys):
 
 
 def test_score_many_equals_score_per_candidate(scorer, seed):
-    from dinloc_jax.learned import score_many
+    from dinloc_jax.scoring.learned import score_many
 
     cfg, params = scorer
     rng = np.random.default_rng(seed)
@@ -171,7 +171,7 @@ def test_score_many_equals_score_per_candidate(scorer, seed):
 
 
 def test_gate_keeps_passing_candidates_and_falls_back_to_dsift_over_all(seed):
-    from dinloc_jax.scoring import gated_errors
+    from dinloc_jax.scoring.scorer import gated_errors
 
     rng = np.random.default_rng(seed)
     d = jnp.asarray(rng.uniform(0, 1, 6), jnp.float32)
@@ -189,9 +189,9 @@ def test_learned_scorer_in_the_scoring_stage(tmp_path, seed):
     output equal to score_many, padded views never chosen; a missing checkpoint named in the error."""
     import cv2
 
-    from dinloc_jax import stages
-    from dinloc_jax.learned import score_many
-    from dinloc_jax.scoring import make_scorer
+    from dinloc_jax.localization import stages
+    from dinloc_jax.scoring.learned import score_many
+    from dinloc_jax.scoring.scorer import make_scorer
 
     cfg = ScorerConfig(head="spatial", **SMALL)
     params = init_params(jax.random.PRNGKey(2), cfg)
@@ -231,7 +231,7 @@ def test_learned_scorer_in_the_scoring_stage(tmp_path, seed):
 def test_gate_calibration_by_selection_picks_the_threshold_that_helps(seed):
     """Query 0: dense RootSIFT prefers a wrong candidate that the scorer predicts badly, so a gate
     below 0.6 fixes it; query 1 needs the gate above 0.3 (its good candidate is predicted 0.3)."""
-    from dinloc_jax.train_scorer import calibrate_gate_by_selection, gated_selection_accuracy
+    from dinloc_jax.scoring.training import calibrate_gate_by_selection, gated_selection_accuracy
 
     pred = [np.array([0.2, 0.6]), np.array([0.3, 0.9])]
     dsift = [np.array([0.5, 0.1]), np.array([0.2, 0.4])]
@@ -253,7 +253,7 @@ def test_gate_calibration_by_selection_picks_the_threshold_that_helps(seed):
 def test_gate_calibration_follows_the_pipelines_tie_rule(seed):
     """With the selection's tolerance the candidate with most inliers among the near-ties wins, as
     in `localize`: a query that argmin gets wrong is right without a gate, so no gate is needed."""
-    from dinloc_jax.train_scorer import calibrate_gate_by_selection, gated_selection_accuracy
+    from dinloc_jax.scoring.training import calibrate_gate_by_selection, gated_selection_accuracy
 
     pred = [np.array([0.2, 0.6, 0.4])]
     dsift = [np.array([0.302, 0.300, 0.5])]                    # the wrong one is 0.002 lower
@@ -266,7 +266,7 @@ def test_gate_calibration_follows_the_pipelines_tie_rule(seed):
     t0, how0 = calibrate_gate_by_selection(pred, dsift, good, require_significant=False)  # argmin needs a gate
     assert 0.2 <= t0 < 0.6 and how0["accuracy_with_gate"] == 1.0 and how0["accuracy_without_gate"] == 0.0
     rng = np.random.default_rng(seed)                 # the pipeline's ranking itself, on random candidates
-    from dinloc_jax.stages import selection_ranking
+    from dinloc_jax.localization.stages import selection_ranking
     for _ in range(20):
         d, n = rng.uniform(0.2, 0.21, 6), rng.integers(10, 500, 6)
         g = np.zeros(6, bool)
@@ -275,7 +275,7 @@ def test_gate_calibration_follows_the_pipelines_tie_rule(seed):
 
 
 def test_pairwise_ranking_loss_against_a_loop(seed):
-    from dinloc_jax.train_scorer import pairwise_ranking_loss
+    from dinloc_jax.scoring.training import pairwise_ranking_loss
 
     rng = np.random.default_rng(seed)
     for _ in range(5):
@@ -297,7 +297,7 @@ def test_training_with_the_ranking_loss_takes_group_steps(seed):
     """Synthetic frozen features (a render's drift from its query grows with its target): the
     ranking loss's group steps run (the result differs from MSE alone with the same seed) and the
     report has the within-image rank correlation that picks the best epoch."""
-    from dinloc_jax.train_scorer import train
+    from dinloc_jax.scoring.training import train
 
     cfg = ScorerConfig(head="spatial", width=64, height=32)
     rng = np.random.default_rng(seed)

@@ -6,7 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dinloc_jax.masks import (
+from dinloc_jax.masks.criteria import (
     DYNAMIC,
     STATIC,
     UNKNOWN,

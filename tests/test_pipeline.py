@@ -10,9 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dinloc_jax.evaluate import evaluate, read_results
-from dinloc_jax.mapping import MapError, build_map, load_map
-from dinloc_jax.pipeline import LocalizeConfig, localize
+from dinloc_jax.evaluation.evaluate import evaluate, read_results
+from dinloc_jax.localization.mapping import MapError, build_map, load_map
+from dinloc_jax.localization.pipeline import LocalizeConfig, localize
 
 
 def test_map_has_tracks_mesh_and_reloads_exactly(tiny_map, tiny_dataset):
@@ -133,9 +133,9 @@ def test_wrong_size_depth_is_a_clear_error_before_any_work(tiny_dataset, tmp_pat
 def test_map_holds_database_masks_with_gamma(tiny_map, tiny_dataset):
     """The map's per-keypoint instance ids, mask sizes and categories equal what segmenting the
     database image gives, and the small-mask reassignment (gamma) is applied to them."""
-    from dinloc_jax.dataset import load
-    from dinloc_jax.masks import NUM_INSTANCES, STATIC, UNKNOWN
-    from dinloc_jax.segmentation import OracleSegmenter, segment_compact
+    from dinloc_jax.data.dataset import load
+    from dinloc_jax.masks.criteria import NUM_INSTANCES, STATIC, UNKNOWN
+    from dinloc_jax.masks.segmenters import OracleSegmenter, segment_compact
 
     m = load_map(tiny_map)
     ds = load(tiny_dataset, splits=("db",))

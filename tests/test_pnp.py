@@ -10,7 +10,8 @@ import poselib
 import pytest
 from scipy.spatial.transform import Rotation
 
-from dinloc_jax.pnp import p3p, ransac_pnp
+from dinloc_jax.geometry.p3p import p3p
+from dinloc_jax.geometry.ransac import ransac_pnp
 
 jax.config.update("jax_default_matmul_precision", "highest")
 K_SMALL = np.array([[517.0, 0, 335.5], [0, 517.0, 188.5], [0, 0, 1]])
@@ -58,7 +59,7 @@ def test_p3p_recovers_true_pose_in_float32(seed):
 
 
 def test_eigh_sym3_matches_numpy_float64(seed):
-    from dinloc_jax.pnp import eigh_sym3
+    from dinloc_jax.geometry.p3p import eigh_sym3
 
     rng = np.random.default_rng(seed)
     A = rng.normal(size=(500, 3, 3))

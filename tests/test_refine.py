@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from dinloc_jax.refine import RefineConfig, refine_pose
+from dinloc_jax.localization.refine import RefineConfig, refine_pose
 
 jax.config.update("jax_default_matmul_precision", "highest")
 
@@ -88,7 +88,7 @@ def test_a_half_resolution_reference_refines_as_well_as_a_full_one(seed):
     """The pipeline renders its references at half the query's size: the reference's features must
     be taken at the query level's pixel size (same smoothing, gradients in the same units), or
     the cost's minimum moves away from the truth."""
-    from dinloc_jax.geometry import scale_intrinsics
+    from dinloc_jax.geometry.pose import scale_intrinsics
 
     rng = np.random.default_rng(seed)
     phases, (R_ref, t_ref, ref_grey, ref_depth), (R_q, t_q, q_grey) = _scene(rng)
@@ -140,7 +140,7 @@ def test_residual_gradient_matches_finite_differences(seed):
     """d cost / d delta at a perturbed pose, by jax.grad and by central differences (float64). The
     set of compared points is held at the one of the evaluation pose (jax.grad does not see a
     point entering or leaving the image; a central difference across such a step would)."""
-    from dinloc_jax import refine as rf
+    from dinloc_jax.localization import refine as rf
 
     jax.config.update("jax_enable_x64", True)
     try:

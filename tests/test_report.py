@@ -24,7 +24,7 @@ class _Refs(HTMLParser):
 
 
 def test_report_references_resolve(tiny_map, tiny_dataset, tmp_path, capsys):
-    from dinloc_jax.pipeline import LocalizeConfig, localize
+    from dinloc_jax.localization.pipeline import LocalizeConfig, localize
 
     results = tmp_path / "d-inloc.txt"
     localize(tiny_map, tiny_dataset, "query_dynamic", results, LocalizeConfig(variant="d-inloc"), progress=False,
@@ -41,7 +41,7 @@ def test_report_references_resolve(tiny_map, tiny_dataset, tmp_path, capsys):
     assert not missing, missing
     assert any(r.endswith("plotly.min.js") for r in local) and any(r.endswith("curves.png") for r in local)
     # every query of the split has a section and its anchors point at one
-    from dinloc_jax.dataset import load
+    from dinloc_jax.data.dataset import load
 
     names = load(tiny_dataset, splits=("query_dynamic",), check_files=False)["query_dynamic"].names
     assert sorted(parser.sections) == sorted(f"q-{n}" for n in names)

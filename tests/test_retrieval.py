@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dinloc_jax.retrieval import GlobalDescriptor, recall_at_k, top_k
+from dinloc_jax.features.retrieval import GlobalDescriptor, recall_at_k, top_k
 
 from tum import read_rgb, tum_frames
 

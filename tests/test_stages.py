@@ -10,13 +10,13 @@ import jax
 import numpy as np
 import pytest
 
-from dinloc_jax import stages
-from dinloc_jax.dataset import load
-from dinloc_jax.features import Features
-from dinloc_jax.mapping import load_map
-from dinloc_jax.masks import DYNAMIC, STATIC, UNKNOWN
-from dinloc_jax.pipeline import LocalizeConfig, Localizer, localize
-from dinloc_jax.segmentation import OracleSegmenter
+from dinloc_jax.data.dataset import load
+from dinloc_jax.features.local import Features
+from dinloc_jax.localization import stages
+from dinloc_jax.localization.mapping import load_map
+from dinloc_jax.localization.pipeline import LocalizeConfig, Localizer, localize
+from dinloc_jax.masks.criteria import DYNAMIC, STATIC, UNKNOWN
+from dinloc_jax.masks.segmenters import OracleSegmenter
 
 jax.config.update("jax_default_matmul_precision", "highest")
 
@@ -138,7 +138,7 @@ def _correspondences(loc, split, name, masked):
 
 
 def test_correspondences_reproject_at_the_true_pose_and_avoid_dynamic_pixels(loc):
-    from dinloc_jax.camera import project
+    from dinloc_jax.geometry.camera import project
 
     split = "query_dynamic"
     sp = loc.ds[split]
@@ -265,7 +265,7 @@ def test_select_pose_with_a_tolerance_takes_the_most_inliers_among_ties():
 
 
 def test_the_localizer_takes_the_scorers_resolution_unless_told(loc, tiny_map, tiny_dataset):
-    from dinloc_jax.scoring import DSIFT_RESOLUTION
+    from dinloc_jax.scoring.scorer import DSIFT_RESOLUTION
 
     assert loc.scorer.resolution == DSIFT_RESOLUTION > 0 and loc.selection_tolerance == DSIFT_RESOLUTION
     plain = Localizer(load_map(tiny_map), load(tiny_dataset, check_files=False),
@@ -299,7 +299,7 @@ def test_refine_candidates_runs_batched_and_improves_some_perturbed_poses(loc, s
     (mesh colours only: on blank walls it may not converge, see the README basin)."""
     from scipy.spatial.transform import Rotation
 
-    from dinloc_jax.refine import RefineConfig
+    from dinloc_jax.localization.refine import RefineConfig
 
     rng = np.random.default_rng(seed)
     split = "query_static"
@@ -325,7 +325,7 @@ def test_textured_and_anchored_refinement_brings_perturbed_poses_closer(loc, see
     nearer the truth; with the anchors marked invalid it still runs (texture alone)."""
     from scipy.spatial.transform import Rotation
 
-    from dinloc_jax.refine import RefineConfig
+    from dinloc_jax.localization.refine import RefineConfig
 
     print("seed", seed)
     rng = np.random.default_rng(seed)
@@ -378,7 +378,7 @@ def test_textured_verification_renders_are_closer_to_the_photo(loc):
 
 
 def test_localize_with_refine_records_the_trace(tiny_map, tiny_dataset, tmp_path):
-    from dinloc_jax.records import read_records
+    from dinloc_jax.localization.records import read_records
 
     out = tmp_path / "r.txt"
     s = localize(tiny_map, tiny_dataset, "query_static", out, LocalizeConfig(variant="inloc", refine=True),

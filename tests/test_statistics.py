@@ -4,7 +4,7 @@ check: the data's true rate is known), the paired comparison on hand-built cases
 import numpy as np
 import pytest
 
-from dinloc_jax.statistics import bootstrap_ci, paired_comparison
+from dinloc_jax.evaluation.statistics import bootstrap_ci, paired_comparison
 
 
 @pytest.mark.parametrize("rate, queries", [(0.7, 48), (0.5, 180)])

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from dinloc_jax.stages import nearest_views
-from dinloc_jax.texturing import project_colours
+from dinloc_jax.localization.stages import nearest_views
+from dinloc_jax.rendering.texturing import project_colours
 
 jax.config.update("jax_default_matmul_precision", "highest")
 

@@ -8,7 +8,7 @@ ranks with `retrieval.cosine_similarity`, which uses no BLAS.)"""
 import numpy as np
 from threadpoolctl import threadpool_info
 
-from dinloc_jax.retrieval import cosine_similarity, top_k
+from dinloc_jax.features.retrieval import cosine_similarity, top_k
 from dinloc_jax.threads import single_threaded_blas
 
 

@@ -121,7 +121,7 @@ def _imread(path: Path, channels: int, dtype=np.uint8) -> np.ndarray:
 
 def read_poses(path: Path) -> tuple[list[str], np.ndarray, np.ndarray]:
     """Reads `name qw qx qy qz tx ty tz` lines -> names, R (N, 3, 3), t (N, 3)."""
-    from dinloc_jax.geometry import PoseFileError, read_pose_file
+    from dinloc_jax.geometry.pose import PoseFileError, read_pose_file
 
     try:
         poses = read_pose_file(path)

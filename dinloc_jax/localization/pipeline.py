@@ -18,11 +18,11 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from dinloc_jax import stages
-from dinloc_jax.geometry import Pose, write_pose_file
-from dinloc_jax.records import Candidate, QueryRecord, read_records
+from dinloc_jax.geometry.pose import Pose, write_pose_file
+from dinloc_jax.localization import stages
+from dinloc_jax.localization.records import Candidate, QueryRecord, read_records
+from dinloc_jax.localization.variants import VARIANTS, get_variant
 from dinloc_jax.threads import single_threaded_blas
-from dinloc_jax.variants import VARIANTS, get_variant
 
 
 @dataclass(frozen=True)
@@ -42,7 +42,7 @@ class LocalizeConfig:
     selection_tolerance: float | None = None  # errors this close to the lowest tie -> most inliers (None: scorer's)
     segmenter: str = "oracle"
     scorer_checkpoint: str | None = None   # the learned scorers' checkpoint (None: the one shipped)
-    refine: bool = False             # featuremetric refinement of the best candidates (dinloc_jax.refine)
+    refine: bool = False             # featuremetric refinement of the best candidates (dinloc_jax.localization.refine)
     refine_top: int = 1              # candidates refined, in selection order (1: the selected one)
     refine_keep_inliers: float = 0.95  # a refined pose must keep this share of its PnP pose's inliers
     refine_score_tolerance: float = 0.01  # a refined pose may score this much worse (the scorer's noise at cm scale)
@@ -74,13 +74,13 @@ class Localizer:
         self.write_caches = write_caches
         self.fresh: dict = {}
         # Lazy: torch (features, retrieval) and Mitsuba (rendering) take seconds to import.
-        from dinloc_jax.dataset import load
-        from dinloc_jax.features import Extractor, FeatureCache
-        from dinloc_jax.mapping import cache_dir
-        from dinloc_jax.rendering import ColoredMeshRenderer
-        from dinloc_jax.retrieval import GlobalDescriptor
-        from dinloc_jax.scoring import make_scorer
-        from dinloc_jax.segmentation import make_segmenter
+        from dinloc_jax.data.dataset import load
+        from dinloc_jax.features.local import Extractor, FeatureCache
+        from dinloc_jax.features.retrieval import GlobalDescriptor
+        from dinloc_jax.localization.mapping import cache_dir
+        from dinloc_jax.masks.segmenters import make_segmenter
+        from dinloc_jax.rendering.mesh import ColoredMeshRenderer
+        from dinloc_jax.scoring.scorer import make_scorer
 
         self.map, self.ds, self.config, self.progress = map_, dataset, config, progress
         self.variant = VARIANTS[config.variant]
@@ -207,7 +207,7 @@ class Localizer:
         `refine_keep_inliers` of its PnP pose's inliers (the 2D-3D matches anchor it: a render-based
         cost alone lets a pose drift along the mesh's blur); then selects again. The trace goes to
         `rec.refinement`."""
-        from dinloc_jax.refine import RefineConfig
+        from dinloc_jax.localization.refine import RefineConfig
 
         cfg = self.config
         ranking = stages.selection_ranking(errors, poses.num_inliers[order], self.selection_tolerance)
@@ -250,7 +250,7 @@ def _num(x) -> float | None:
 
 
 def _localizer_on_worker(map_, dataset_root: str, split: str, config: LocalizeConfig):
-    from dinloc_jax.dataset import load
+    from dinloc_jax.data.dataset import load
 
     ds = load(dataset_root, splits=(split,), check_files=False)
     return Localizer(map_, ds, config, progress=False, write_caches=False), split
@@ -284,8 +284,8 @@ def _records(map_, ds, split: str, config: LocalizeConfig, todo: list[tuple[int,
         for k, name in tqdm(todo, desc=desc, unit="query", disable=not progress):
             yield _localize_or_record_error(loc, split, k, name)
         return
-    from dinloc_jax.features import FeatureCache
-    from dinloc_jax.mapping import cache_dir
+    from dinloc_jax.features.local import FeatureCache
+    from dinloc_jax.localization.mapping import cache_dir
 
     backend = map_.config.features
     caches = {c.path: c for c in (FeatureCache(cache_dir(map_.root, ds.root), backend),
@@ -310,8 +310,8 @@ def localize(map_root: str | Path, dataset_root: str | Path, split: str, out: st
     their timings and their order in the jsonl) are the same as with one worker (each query's
     RANSAC key comes from its index, not its worker)."""
 
-    from dinloc_jax.dataset import load
-    from dinloc_jax.mapping import load_map
+    from dinloc_jax.data.dataset import load
+    from dinloc_jax.localization.mapping import load_map
 
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)

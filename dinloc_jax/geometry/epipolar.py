@@ -6,7 +6,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
-from dinloc_jax.camera import camera_center, skew
+from dinloc_jax.geometry.camera import camera_center, skew
 
 
 def fundamental_from_poses(K1: Float[Array, "3 3"], R1: Float[Array, "3 3"], t1: Float[Array, "3"],

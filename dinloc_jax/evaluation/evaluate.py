@@ -5,7 +5,7 @@ to queries whose dynamic occupancy exceeds 30 % (the paper's figure). A query mi
 results file (failed) counts as not localized, with infinite error.
 
 Every percentage comes with a 95 % percentile-bootstrap interval over queries (seeded;
-`dinloc_jax.statistics`), two methods on the same queries with a paired comparison. With the
+`dinloc_jax.evaluation.statistics`), two methods on the same queries with a paired comparison. With the
 per-query records beside a results file (`<results>.jsonl`), evaluation also gives the
 oracle-among-candidates ceiling (the rate if verification always picked the best verified
 candidate) and, for each miss, where it was lost: `failed` (no pose: the record's failure code),
@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dinloc_jax.statistics import PairedComparison, bootstrap_ci, paired_comparison
+from dinloc_jax.evaluation.statistics import PairedComparison, bootstrap_ci, paired_comparison
 
 THRESHOLDS = ((0.25, 10.0), (0.5, 10.0), (1.0, 10.0))
 MISS_CAUSES = ("failed", "retrieval", "pose", "selection")
@@ -46,7 +46,7 @@ class EvaluateError(ValueError):
 
 def read_results(path: str | Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """`name qw qx qy qz tx ty tz` lines -> {name: (R (3, 3), t (3,))}."""
-    from dinloc_jax.geometry import PoseFileError, read_pose_file
+    from dinloc_jax.geometry.pose import PoseFileError, read_pose_file
 
     path = Path(path)
     if not path.exists():
@@ -170,8 +170,8 @@ def evaluate(results: list[str | Path], dataset_root: str | Path, split: str, ou
     `comparisons`, the paired comparison of B against A in `out`/comparisons.json. Returns
     {"rows": {label: summary, and `label (occupancy > 30%)`}, "analysis": {label: miss analysis},
     "comparisons": {"B vs A": {threshold: PairedComparison}}, "text": the markdown of table.md}."""
-    from dinloc_jax.dataset import load
-    from dinloc_jax.records import read_records
+    from dinloc_jax.data.dataset import load
+    from dinloc_jax.localization.records import read_records
 
     out = Path(out)
     labels = labels or [Path(r).name.removesuffix(".txt") for r in results]

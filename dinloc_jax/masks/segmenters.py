@@ -11,7 +11,7 @@ from typing import Protocol
 
 import numpy as np
 
-from dinloc_jax.masks import DYNAMIC, STATIC, UNKNOWN
+from dinloc_jax.masks.criteria import DYNAMIC, STATIC, UNKNOWN
 
 CATEGORY_IDS = {"static": STATIC, "dynamic": DYNAMIC, "unknown": UNKNOWN}
 # The paper's table for COCO classes: person dynamic; background, tv, refrigerator static; the rest unknown.
@@ -51,7 +51,7 @@ class NoSegmenter:
 
 # Segmenters by name (`LocalizeConfig.segmenter`); a real segmenter registers a factory here.
 def _yolo():
-    from dinloc_jax.yolo import YoloSegmenter, checkpoint_path
+    from dinloc_jax.masks.yolo import YoloSegmenter, checkpoint_path
 
     checkpoint_path()          # fails now, with how to install the extra, rather than at the first image
     return YoloSegmenter()
@@ -89,7 +89,7 @@ def segment_compact(segmenter: Segmenter, dataset, split: str, name: str, rgb: n
     """Segments one image and relabels it: (instances (H, W) uint8 compact ids, 0 = background,
     category (num_instances,) int32 before any reassignment). Raises SegmentationError naming
     the image when its masks cannot be made or do not have the image's size."""
-    from dinloc_jax.dataset import DatasetError
+    from dinloc_jax.data.dataset import DatasetError
 
     try:
         inst, table = segmenter(dataset, split, name, rgb)

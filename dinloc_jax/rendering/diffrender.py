@@ -21,7 +21,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from dinloc_jax.rendering import init_mitsuba
+from dinloc_jax.rendering.mesh import init_mitsuba
 
 
 @dataclass(frozen=True)

@@ -8,7 +8,7 @@ scorer (the learned scorer's input size); otherwise the pipeline's verification 
 
 Registered:
 - `dsift`: dense RootSIFT median distance (InLoc's DensePV; D-InLoc passes query_keep = not dynamic);
-- `learned`: the learned scorer's predicted pose error (`dinloc_jax.learned`, InLoc++ / D-InLoc++);
+- `learned`: the learned scorer's predicted pose error (`dinloc_jax.scoring.learned`, InLoc++ / D-InLoc++);
 - `learned+dsift`: the authors' gate: candidates whose predicted error exceeds the checkpoint's
   calibrated threshold are dropped and the rest ranked by dense RootSIFT (on the usual renders at
   the verification scale; the learned scorer on its own renders); when every candidate is gated
@@ -25,7 +25,7 @@ from typing import Callable
 import jax
 import jax.numpy as jnp
 
-from dinloc_jax import dsift
+from dinloc_jax.scoring import dsift
 
 
 @dataclass(frozen=True)
@@ -65,7 +65,7 @@ def gated_errors(predicted, dsift_errors, threshold):
 
 
 def _learned(name: str, checkpoint: str | Path | None) -> Scorer:
-    from dinloc_jax.learned import load_default_or, score_many
+    from dinloc_jax.scoring.learned import load_default_or, score_many
 
     cfg, params, prov = load_default_or(checkpoint)
 

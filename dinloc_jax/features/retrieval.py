@@ -11,7 +11,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from dinloc_jax.features import FeatureError
+from dinloc_jax.features.local import FeatureError
 
 
 class GlobalDescriptor:

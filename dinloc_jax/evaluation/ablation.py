@@ -32,8 +32,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dinloc_jax import masks, stages
-from dinloc_jax.pipeline import LocalizeConfig
+from dinloc_jax.localization import stages
+from dinloc_jax.localization.pipeline import LocalizeConfig
+from dinloc_jax.masks import criteria as masks
 from dinloc_jax.threads import single_threaded_blas
 
 GRID_FIELDS = ("gamma", "delta", "min_track_length", "pnp_threshold_px", "candidates", "pnp_hypotheses",
@@ -359,9 +360,9 @@ def run_ablation(map_root: str | Path, dataset_root: str | Path, split: str, out
 
     from tqdm import tqdm
 
-    from dinloc_jax.dataset import load
-    from dinloc_jax.mapping import load_map
-    from dinloc_jax.pipeline import Localizer
+    from dinloc_jax.data.dataset import load
+    from dinloc_jax.localization.mapping import load_map
+    from dinloc_jax.localization.pipeline import Localizer
 
     if mode not in ("batched", "loop"):
         raise AblationError(f"mode {mode!r}: choose 'batched' or 'loop'")
@@ -404,7 +405,7 @@ def _ground_truth(ds, split, names):
 
 
 def _metrics_row(setting: LocalizeConfig, answers: list[SettingResult], R_gt, t_gt, seed: int) -> dict:
-    from dinloc_jax.evaluate import THRESHOLDS, pose_errors, summarize, threshold_key
+    from dinloc_jax.evaluation.evaluate import THRESHOLDS, pose_errors, summarize, threshold_key
 
     names = list(range(len(answers)))
     found = {i: (a.R, a.t) for i, a in enumerate(answers) if a.R is not None}

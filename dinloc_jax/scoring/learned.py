@@ -1,5 +1,5 @@
 """The learned pose scorer of InLoc++ / D-InLoc++ (paper section 4): a siamese EfficientNet-Lite0
-(`dinloc_jax.efficientnet`, shared weights) that predicts the pose error of a rendered candidate
+(`dinloc_jax.features.efficientnet`, shared weights) that predicts the pose error of a rendered candidate
 from the query photo and the render, as a pure function of a parameter pytree.
 
     cfg = ScorerConfig(head="spatial")
@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float
 
-from dinloc_jax.efficientnet import Lite0Spec, encode, load_lite0, normalise
+from dinloc_jax.features.efficientnet import Lite0Spec, encode, load_lite0, normalise
 
 CHECKPOINT_VERSION = 1
 HEADS = ("global", "spatial")

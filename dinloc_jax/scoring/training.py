@@ -1,4 +1,4 @@
-"""Training the learned scorer (`dinloc_jax.learned`) on pairs rendered from a map.
+"""Training the learned scorer (`dinloc_jax.scoring.learned`) on pairs rendered from a map.
 
 Pairs (`make_pairs`): each training image (database cutouts and query images of a training-seed
 dataset, true pose known) against renders of the map mesh at its true pose and at perturbed poses,
@@ -34,7 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dinloc_jax.learned import ScorerConfig, apply_head, encoder_spec, init_params, prepare, target_error
+from dinloc_jax.scoring.learned import ScorerConfig, apply_head, encoder_spec, init_params, prepare, target_error
 
 SCHEDULE = ((0.3, 15.0, 4), (0.3, 30.0, 1), (0.5, 15.0, 3), (0.5, 30.0, 1), (1.0, 15.0, 2), (1.0, 30.0, 1),
             (2.0, 180.0, 2))
@@ -73,7 +73,7 @@ def pose_errors(R_est: np.ndarray, t_est: np.ndarray, R: np.ndarray, t: np.ndarr
 def _hard_negatives(results: list[str | Path]) -> dict[str, list[tuple[np.ndarray, np.ndarray, float, int]]]:
     """{query name: [(R, t, dense RootSIFT error or +inf, PnP inliers)]} of the verified candidates
     in results files."""
-    from dinloc_jax.records import read_records
+    from dinloc_jax.localization.records import read_records
 
     out: dict[str, list] = {}
     for path in results:
@@ -98,14 +98,14 @@ def make_pairs(dataset_root: str | Path, map_root: str | Path, cfg: ScorerConfig
     from scipy.spatial.transform import Rotation
     from tqdm import tqdm
 
-    from dinloc_jax.dataset import load
-    from dinloc_jax.efficientnet import encode
-    from dinloc_jax.geometry import scale_intrinsics
-    from dinloc_jax.mapping import load_map
-    from dinloc_jax.pipeline import LocalizeConfig
-    from dinloc_jax.rendering import ColoredMeshRenderer
-    from dinloc_jax.segmentation import NoSegmenter, OracleSegmenter
-    from dinloc_jax.stages import StageFailure, segment_query
+    from dinloc_jax.data.dataset import load
+    from dinloc_jax.features.efficientnet import encode
+    from dinloc_jax.geometry.pose import scale_intrinsics
+    from dinloc_jax.localization.mapping import load_map
+    from dinloc_jax.localization.pipeline import LocalizeConfig
+    from dinloc_jax.localization.stages import StageFailure, segment_query
+    from dinloc_jax.masks.segmenters import NoSegmenter, OracleSegmenter
+    from dinloc_jax.rendering.mesh import ColoredMeshRenderer
 
     ds = load(dataset_root, splits=splits, check_files=False)
     m = load_map(map_root)
@@ -218,7 +218,7 @@ def gated_selection_hits(threshold: float, pred: list[np.ndarray], dsift: list[n
     within `threshold` (all when none is, scoring.gated_errors) ranked as the pipeline ranks them,
     `stages.selection_ranking` of their dense RootSIFT errors with PnP `inliers` and `tolerance`
     (0: lowest error wins)."""
-    from dinloc_jax.stages import selection_ranking
+    from dinloc_jax.localization.stages import selection_ranking
 
     hits = []
     for i, (p, d, g) in enumerate(zip(pred, dsift, good)):
@@ -251,7 +251,7 @@ def calibrate_gate_by_selection(pred: list[np.ndarray], dsift: list[np.ndarray],
     held-out queries is noise, and a gate that drops the good candidate loses the query. Returns
     the threshold (+inf when not adopted) and {"queries", "tolerance", "accuracy_without_gate",
     "accuracy_with_gate", "best_threshold", "gain_pp", "gain_ci_pp", "won", "lost", "adopted"}."""
-    from dinloc_jax.statistics import paired_comparison
+    from dinloc_jax.evaluation.statistics import paired_comparison
 
     grid = np.unique(np.concatenate(pred + [np.array([np.inf])]))           # ascending: +inf (no gate) last
     hits = [gated_selection_hits(float(t), pred, dsift, good, inliers, tolerance) for t in grid]
@@ -281,7 +281,7 @@ def pairwise_ranking_loss(pred, target, valid, margin: float = RANK_MARGIN, temp
 def predict_from_prefix(cfg: ScorerConfig, params: dict, fq, fs):
     """The scorer's prediction from the cached frozen-prefix features of a query and a render
     (the outputs of block frozen_blocks - 1)."""
-    from dinloc_jax.efficientnet import encode
+    from dinloc_jax.features.efficientnet import encode
 
     f = encode(encoder_spec(), params["encoder"], jnp.stack([fq, fs]).astype(jnp.float32), start=cfg.frozen_blocks)
     return apply_head(cfg, params["head"], f)
@@ -484,8 +484,8 @@ def train_scorer(sources: list[dict], out: str | Path, cfg: ScorerConfig = Score
     held-out metrics, the gate threshold) and returns the report. The gate is calibrated for the
     selection at `selection_tolerance` (None: the one `learned+dsift` uses by default, dense
     RootSIFT's resolution)."""
-    from dinloc_jax.learned import save_checkpoint
-    from dinloc_jax.scoring import DSIFT_RESOLUTION
+    from dinloc_jax.scoring.learned import save_checkpoint
+    from dinloc_jax.scoring.scorer import DSIFT_RESOLUTION
 
     out = Path(out).with_suffix("")
     t0 = time.perf_counter()

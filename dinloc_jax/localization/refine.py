@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
-from dinloc_jax.camera import so3_exp
+from dinloc_jax.geometry.camera import so3_exp
 
 
 @dataclass(frozen=True)
@@ -90,7 +90,7 @@ def feature_map(grey: Float[Array, "H W"], keep: Bool[Array, "H W"], scale: floa
     g = jax.image.resize(grey, shape, method="linear", antialias=True)
     k = jax.image.resize(keep.astype(grey.dtype), shape, method="linear", antialias=True) > 0.99
     if kind == "dsift":
-        from dinloc_jax.dsift import dense_rootsift
+        from dinloc_jax.scoring.dsift import dense_rootsift
 
         desc, valid = dense_rootsift(g, bin_size=dsift_bin, step=1)
         b = 3 * dsift_bin // 2

@@ -5,7 +5,7 @@
 
 (correspondences_2d3d = match_2d3d, the mask-independent matches, then
 correspondences_from_matches, the mask filter and packing; an ablation over the filter's and
-PnP's settings calls the halves separately, see `dinloc_jax.ablation`.)
+PnP's settings calls the halves separately, see `dinloc_jax.evaluation.ablation`.)
 
 Each takes and returns small typed values (NamedTuples of NumPy arrays; shapes below) so a
 stage can be called, tested or replaced on its own. A stage that cannot go on raises
@@ -23,9 +23,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dinloc_jax import masks, pnp
-from dinloc_jax.features import Features, match_many
-from dinloc_jax.geometry import scale_intrinsics
+from dinloc_jax.features.local import Features, match_many
+from dinloc_jax.geometry import ransac as pnp
+from dinloc_jax.geometry.pose import scale_intrinsics
+from dinloc_jax.masks import criteria as masks
 
 FAILURE_CODES = ("unreadable_image", "wrong_size", "no_masks", "too_few_keypoints", "no_consensus", "error")
 
@@ -190,7 +191,7 @@ def _pnp_kernel(threshold_px: float, num_hypotheses: int, confidence: float):
 
 @lru_cache(maxsize=None)
 def _refine_kernel(cfg):
-    from dinloc_jax.refine import refine_pose
+    from dinloc_jax.localization.refine import refine_pose
 
     return jax.jit(jax.vmap(lambda R, t, K, q, keep, g, d, K_r, R_r, t_r, a_uv, a_X, a_v: refine_pose(
         R, t, K, q, keep, g, d, K_r, R_r, t_r, cfg, a_uv, a_X, a_v),
@@ -199,7 +200,7 @@ def _refine_kernel(cfg):
 
 @lru_cache(maxsize=None)
 def _texture_kernel(tolerance_m: float):
-    from dinloc_jax.texturing import project_colours
+    from dinloc_jax.rendering.texturing import project_colours
 
     return jax.jit(jax.vmap(lambda c, d, K, R, t, im, dp, K_db, R_db, t_db: project_colours(
         c, d, K, R, t, im, dp, K_db, R_db, t_db, tolerance_m), in_axes=(0, 0, None, 0, 0, 0, 0, None, 0, 0)))
@@ -209,7 +210,7 @@ def _texture_kernel(tolerance_m: float):
 def read_query(dataset, split: str, name: str, size: tuple[int, int]) -> np.ndarray:
     """The query photo (H, W, 3) uint8; size = (W, H) the map's. Fails with `unreadable_image`
     or `wrong_size`."""
-    from dinloc_jax.dataset import DatasetError
+    from dinloc_jax.data.dataset import DatasetError
 
     try:
         rgb = dataset.read_rgb(split, name)
@@ -224,7 +225,7 @@ def segment_query(segmenter, dataset, split: str, name: str, rgb: np.ndarray, ga
                   num_instances: int = masks.NUM_INSTANCES) -> QueryMasks:
     """Instance masks of the query (Algorithm 1, lines 13-14): segment, relabel compactly, small
     unknown masks (< gamma px) made static. Fails with `no_masks`."""
-    from dinloc_jax.segmentation import SegmentationError, segment_compact
+    from dinloc_jax.masks.segmenters import SegmentationError, segment_compact
 
     try:
         inst, cat = segment_compact(segmenter, dataset, split, name, rgb, num_instances)
@@ -255,7 +256,7 @@ def query_keypoints(features: Features, query_masks: QueryMasks | None, pad_to: 
 def retrieve(describer, rgb: np.ndarray, keep: np.ndarray | None, database_desc: np.ndarray, k: int) -> Retrieved:
     """Top-k database images by the global descriptor (line 16); `keep` (H, W) bool leaves the
     other pixels out of the query's descriptor (None: the whole image)."""
-    from dinloc_jax.retrieval import cosine_similarity, top_k
+    from dinloc_jax.features.retrieval import cosine_similarity, top_k
 
     g = describer(rgb, keep)[None]
     idx = top_k(g, database_desc, k)[0]
@@ -400,7 +401,7 @@ def score_candidates(scorer, rgb: np.ndarray, dynamic: np.ndarray | None, render
     (D-InLoc); None compares every pixel. `scorer`: a `scoring.Scorer` (`make_scorer`); one with a
     `gate` needs the same candidates rendered at the gate's size as `gate_renders` (unless its
     threshold is infinite: then the gate cannot change the errors and is not run)."""
-    from dinloc_jax.scoring import gated_errors
+    from dinloc_jax.scoring.scorer import gated_errors
 
     errors = _score(scorer, rgb, dynamic, renders)
     gate = scorer.active_gate
@@ -487,7 +488,7 @@ class DatabaseImages:
 
 def texture_renders(images: np.ndarray, depth: np.ndarray, K_render: np.ndarray, R: np.ndarray, t: np.ndarray,
                     views, K_db: np.ndarray, tolerance_m: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
-    """Projective texturing (`dinloc_jax.texturing`) of m renders images (m, h, w, C) float,
+    """Projective texturing (`dinloc_jax.rendering.texturing`) of m renders images (m, h, w, C) float,
     depth (m, h, w) m at poses R (m, 3, 3), t (m, 3): `views(R_i, t_i)` gives the database images
     to take values from, (images (n, H, W, C) float, depths (n, H, W) m, R (n, 3, 3), t (n, 3)).
     Returns the textured images (m, h, w, C) float32 and which pixels took a database value (m, h, w)."""
@@ -503,7 +504,7 @@ def texture_renders(images: np.ndarray, depth: np.ndarray, K_render: np.ndarray,
 def refine_candidates(renderer, rgb: np.ndarray, dynamic: np.ndarray | None, R: np.ndarray, t: np.ndarray,
                       K: np.ndarray, size: tuple[int, int], cfg, *, scale: float = 0.5, max_rounds: int = 3,
                       moved_m: float = 0.03, texture_views=None, anchors=None) -> RefinedPoses:
-    """Featuremetric refinement (`dinloc_jax.refine`) of m candidate poses R (m, 3, 3), t (m, 3) in
+    """Featuremetric refinement (`dinloc_jax.localization.refine`) of m candidate poses R (m, 3, 3), t (m, 3) in
     one vmap'ed call a round: each round renders the map mesh (colour and depth) at the current
     poses at `scale` x the query size, lifts the render's pixels and refines against the query;
     rounds repeat while some pose moves more than `moved_m` (at most `max_rounds`). `dynamic`

@@ -104,7 +104,7 @@ def _verify_pairs(K, R, t, pairs, matches, keypoints_of, threshold_px, pad=None)
     import jax
     import jax.numpy as jnp
 
-    from dinloc_jax.epipolar import verify_matches
+    from dinloc_jax.geometry.epipolar import verify_matches
 
     pad = pad or max([len(m) for m in matches] + [1])
     pad = int(2 ** np.ceil(np.log2(max(pad, 16))))
@@ -140,8 +140,8 @@ def _segment_database(ds, names: list[str], keypoints_of, config: MapConfig, pro
     import jax.numpy as jnp
     from tqdm import tqdm
 
-    from dinloc_jax.masks import NUM_INSTANCES, keypoint_instances, mask_sizes, reassign_small_by_size
-    from dinloc_jax.segmentation import SegmentationError, make_segmenter, segment_compact
+    from dinloc_jax.masks.criteria import NUM_INSTANCES, keypoint_instances, mask_sizes, reassign_small_by_size
+    from dinloc_jax.masks.segmenters import SegmentationError, make_segmenter, segment_compact
 
     segmenter = make_segmenter(config.segmenter)
     sizes_fn = jax.jit(mask_sizes, static_argnums=1)
@@ -194,7 +194,7 @@ def _fuse_shard(state: tuple, job: tuple) -> tuple[np.ndarray, np.ndarray, np.nd
     (tsdf_sum, weight, color_sum). The images are read where the shard is fused, so only the
     shards in flight are in memory (at the paper preset's 1344 x 756 all of them would be 1.8 MB
     an image) and the driver reads none of them."""
-    from dinloc_jax.tsdf import Volume, integrate
+    from dinloc_jax.geometry.tsdf import Volume, integrate
 
     (origin, voxel, dims, K_s, s), ds = state
     R, t, names = job
@@ -209,15 +209,15 @@ def _fuse_shard(state: tuple, job: tuple) -> tuple[np.ndarray, np.ndarray, np.nd
 
 
 def _tsdf_worker(grid: tuple, root: str) -> tuple:
-    from dinloc_jax.dataset import load
+    from dinloc_jax.data.dataset import load
 
     return grid, load(root, splits=("db",), check_files=False)
 
 
 def _dataset_worker(kind: str, root: str, features: str, max_keypoints: int, retrieval_width: int):
-    from dinloc_jax.dataset import load
-    from dinloc_jax.features import Extractor
-    from dinloc_jax.retrieval import GlobalDescriptor
+    from dinloc_jax.data.dataset import load
+    from dinloc_jax.features.local import Extractor
+    from dinloc_jax.features.retrieval import GlobalDescriptor
 
     ds = load(root, splits=("db",), check_files=False)
     describe = Extractor(features, max_keypoints).extract if kind == "features" else GlobalDescriptor(retrieval_width)
@@ -230,7 +230,7 @@ def _describe_chunk(state, names: list[str]) -> dict:
 
 
 def _matcher(features: str, max_keypoints: int, feats: dict, size: tuple[int, int]):
-    from dinloc_jax.features import Extractor
+    from dinloc_jax.features.local import Extractor
 
     return Extractor(features, max_keypoints), feats, size
 
@@ -251,7 +251,7 @@ def _prefill_caches_on_ray(ds, names: list[str], config: MapConfig, cdir: Path, 
     import h5py
 
     from dinloc_jax import distributed
-    from dinloc_jax.features import FeatureCache
+    from dinloc_jax.features.local import FeatureCache
 
     cache = FeatureCache(cdir, config.features)
     jobs = _chunks([n for n in names if cache.get(f"db/{n}") is None], 16)
@@ -294,10 +294,10 @@ def _build_map(dataset_root, out, config: MapConfig, progress: bool, force: bool
     from tqdm import tqdm
 
     from dinloc_jax import distributed
-    from dinloc_jax.dataset import load
-    from dinloc_jax.features import Extractor, FeatureCache, extract_split
-    from dinloc_jax.retrieval import GlobalDescriptor, describe_split, top_k
-    from dinloc_jax.tsdf import Volume, empty_volume, extract_mesh
+    from dinloc_jax.data.dataset import load
+    from dinloc_jax.features.local import Extractor, FeatureCache, extract_split
+    from dinloc_jax.features.retrieval import GlobalDescriptor, describe_split, top_k
+    from dinloc_jax.geometry.tsdf import Volume, empty_volume, extract_mesh
 
     on_ray = distributed.wanted(workers, ray_address)
 
