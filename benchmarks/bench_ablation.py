@@ -22,11 +22,12 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
+from dinloc_jax import LocalizeConfig, Localizer
 from dinloc_jax.data.dataset import load
 from dinloc_jax.evaluation.ablation import cached_inputs, grid_settings, parse_grid, run_query_grid, run_query_loop
 from dinloc_jax.jax_setup import enable_compilation_cache
 from dinloc_jax.localization.mapping import load_map
-from dinloc_jax.localization.pipeline import LocalizeConfig, Localizer
+from dinloc_jax.localization.pipeline import DatasetQueries
 from dinloc_jax.threads import single_threaded_blas
 
 
@@ -44,10 +45,11 @@ def main() -> None:
     base = LocalizeConfig(variant=args.variant)
     settings = grid_settings(parse_grid(args.grid), base)
     ds = load(args.dataset, splits=(args.split,), check_files=False)
-    loc = Localizer(load_map(args.map), ds, base, progress=False)
+    queries = DatasetQueries(Localizer(load_map(args.map), base), ds, args.split)
+    loc = queries.loc
     names = ds[args.split].names[:args.queries + 1]
     with tempfile.TemporaryDirectory() as tmp:
-        inputs = cached_inputs(loc, args.split, names, Path(tmp), progress=False)
+        inputs = cached_inputs(queries, names, Path(tmp), progress=False)
     rgbs = [ds.read_rgb(args.split, q.name) for q in inputs]
     index = [ds[args.split].index(q.name) for q in inputs]
 

@@ -17,11 +17,11 @@ from pathlib import Path
 from rich.console import Console
 from rich.table import Table
 
+from dinloc_jax import LocalizeConfig, localize
 from dinloc_jax.evaluation.evaluate import evaluate
 from dinloc_jax.features.local import BACKENDS
 from dinloc_jax.jax_setup import enable_compilation_cache
 from dinloc_jax.localization.mapping import MapConfig, build_map
-from dinloc_jax.localization.pipeline import LocalizeConfig, localize
 
 enable_compilation_cache()
 

@@ -23,10 +23,11 @@ from rich.console import Console
 from rich.table import Table
 from tqdm import tqdm
 
+from dinloc_jax import LocalizeConfig, Localizer
 from dinloc_jax.data.dataset import load
 from dinloc_jax.jax_setup import enable_compilation_cache
 from dinloc_jax.localization.mapping import MapError, build_map, load_map
-from dinloc_jax.localization.pipeline import LocalizeConfig, Localizer
+from dinloc_jax.localization.pipeline import DatasetQueries
 
 enable_compilation_cache()
 STAGES = ("segmentation", "features", "retrieval", "matching", "pnp", "render", "verification")
@@ -65,19 +66,20 @@ def main():
         map_ = build_map(data, tmp / "tiny_map")
     ds = load(data, splits=(args.split,), check_files=False)
     cfg = LocalizeConfig(variant=args.variant, retrieval_k=args.k, candidates=args.candidates)
-    loc = Localizer(map_, ds, cfg, progress=False)
+    queries = DatasetQueries(Localizer(map_, cfg), ds, args.split)
+    loc = queries.loc
     names = ds[args.split].names[: args.queries + 1]
-    loc.localize_query(args.split, names[0], 0)                     # warm-up: compilation
+    queries.localize(0, names[0])                                    # warm-up: compilation
     per_stage = {s: [] for s in STAGES}
     totals, cv_pnp = [], []
     for k, name in enumerate(tqdm(names[1:], desc="queries", unit="query"), start=1):
         t0 = time.perf_counter()
-        rec = loc.localize_query(args.split, name, k)
+        rec = queries.localize(k, name)
         totals.append(time.perf_counter() - t0)
         for s in STAGES:
             per_stage[s].append(rec.timings.get(s, 0.0))
         if "pnp" in rec.timings:
-            c = loc.last_correspondences
+            c = rec.correspondences
             cv_pnp.append((rec.timings["pnp"], opencv_pnp(c.uv, c.X, c.valid, loc.K, cfg.pnp_threshold_px)))
 
     total_mean = float(np.mean(totals))

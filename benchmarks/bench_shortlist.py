@@ -16,10 +16,10 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
+from dinloc_jax import LocalizeConfig, localize
 from dinloc_jax.data.dataset import load
 from dinloc_jax.evaluation.evaluate import pose_errors
 from dinloc_jax.jax_setup import enable_compilation_cache
-from dinloc_jax.localization.pipeline import LocalizeConfig, localize
 from dinloc_jax.localization.records import read_records
 
 THRESHOLDS = ((0.25, 10.0), (1.0, 10.0))

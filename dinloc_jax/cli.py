@@ -33,17 +33,53 @@ def _cmd_build_map(args) -> int:
     return 0
 
 
+# `dinloc localize` options that set a LocalizeConfig field: (flag, field, help); their defaults
+# and types come from LocalizeConfig itself.
+LOCALIZE_OPTIONS = (
+    ("--k", "retrieval_k", "retrieved database images per query"),
+    ("--candidates", "candidates", "poses verified by rendering (l)"),
+    ("--seed", "seed", "seed of the RANSAC keys"),
+    ("--refine", "refine", "refine the best candidates featuremetrically against renders of the map"),
+    ("--refine-top", "refine_top", "with --refine: candidates refined, best verified first"),
+    ("--refine-texture", "refine_texture", "with --refine: database images whose colours are projected onto the "
+                                           "renders (0: the mesh's vertex colours)"),
+    ("--refine-keep-inliers", "refine_keep_inliers", "with --refine: share of the PnP pose's inliers a refined "
+                                                     "pose must keep"),
+    ("--refine-features", "refine_features", "with --refine: dense features, intensity (standardised intensity + "
+                                             "gradients) or dsift (dense RootSIFT)"),
+    ("--selection-tolerance", "selection_tolerance", "verification errors within this of the lowest are ties, "
+                                                     "broken by most PnP inliers (default: the scorer's resolution, "
+                                                     "0.005 for dense RootSIFT; 0: by error alone)"),
+    ("--verification-texture", "verification_texture", "database images whose values are projected onto the "
+                                                       "verification renders (0: the mesh's vertex colours)"),
+    ("--scorer-checkpoint", "scorer_checkpoint", "learned scorer (.npz of `dinloc train-scorer`) for inloc++ / "
+                                                 "d-inloc++ (default: the shipped one)"),
+)
+
+
+def _add_config_option(p, flag: str, field: str, help_text: str) -> None:
+    from dataclasses import fields
+
+    from dinloc_jax.localization.config import LocalizeConfig
+
+    default = getattr(LocalizeConfig(), field)
+    if isinstance(default, bool):
+        p.add_argument(flag, dest=field, action="store_true", help=help_text)
+        return
+    kind = {f.name: f.type for f in fields(LocalizeConfig)}[field]
+    cast = float if "float" in str(kind) else int if "int" in str(kind) else str
+    shown = "" if default is None else f" (default: {default})"
+    p.add_argument(flag, dest=field, type=cast, default=default, help=help_text + shown)
+
+
 def _cmd_localize(args) -> int:
     from dinloc_jax.jax_setup import enable_compilation_cache
-    from dinloc_jax.localization.pipeline import LocalizeConfig, localize
+    from dinloc_jax.localization.config import LocalizeConfig
+    from dinloc_jax.localization.pipeline import localize
 
     enable_compilation_cache()
-    cfg = LocalizeConfig(variant=args.variant, retrieval_k=args.k, candidates=args.candidates, seed=args.seed,
-                         segmenter=args.segmenter, refine=args.refine, refine_top=args.refine_top,
-                         refine_texture=args.refine_texture, refine_features=args.refine_features,
-                         refine_keep_inliers=args.refine_keep_inliers,
-                         verification_texture=args.verification_texture,
-                         selection_tolerance=args.selection_tolerance, scorer_checkpoint=args.scorer_checkpoint)
+    cfg = LocalizeConfig(variant=args.variant, scorer=args.scorer, segmenter=args.segmenter,
+                         **{field: getattr(args, field) for _, field, _ in LOCALIZE_OPTIONS})
     summary = localize(args.map, args.dataset, args.split, args.out, cfg, limit=args.limit, workers=args.workers,
                        ray_address=args.ray_address)
     print(f"{args.out}: {summary['localized']} of {summary['queries']} queries localized")
@@ -135,8 +171,32 @@ def _add_ray_arguments(p) -> None:
                    help="join an existing Ray cluster (`ray start --head` prints the address), e.g. 10.0.0.5:6379")
 
 
+def _localize_parser(sub) -> None:
+    from dinloc_jax.localization.config import LocalizeConfig
+    from dinloc_jax.localization.variants import variant_names
+    from dinloc_jax.masks.segmenters import SEGMENTERS
+    from dinloc_jax.scoring.scorer import scorer_names
+
+    base = LocalizeConfig()
+    lo = sub.add_parser("localize", help="localize the queries of a split against a map")
+    lo.add_argument("map")
+    lo.add_argument("dataset")
+    lo.add_argument("--split", required=True)
+    lo.add_argument("--out", required=True, help="results file (name qw qx qy qz tx ty tz)")
+    lo.add_argument("--variant", default=base.variant, choices=variant_names(),
+                    help="which masks go where, and the scorer (registered variants, plug-ins included)")
+    lo.add_argument("--scorer", default=None, choices=scorer_names(),
+                    help="candidate scorer overriding the variant's (registered scorers, plug-ins included)")
+    lo.add_argument("--segmenter", default=base.segmenter, choices=list(SEGMENTERS),
+                    help="query segmenter (the map's own)")
+    for flag, field, help_text in LOCALIZE_OPTIONS:
+        _add_config_option(lo, flag, field, help_text)
+    lo.add_argument("--limit", type=int, default=None, help="only the first N queries")
+    _add_ray_arguments(lo)
+    lo.set_defaults(func=_cmd_localize)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    from dinloc_jax.localization.variants import VARIANTS
     from dinloc_jax.masks.segmenters import SEGMENTERS
 
     p = argparse.ArgumentParser(prog="dinloc", description=__doc__)
@@ -167,39 +227,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_ray_arguments(b)
     b.set_defaults(func=_cmd_build_map)
 
-    lo = sub.add_parser("localize", help="localize the queries of a split against a map")
-    lo.add_argument("map")
-    lo.add_argument("dataset")
-    lo.add_argument("--split", required=True)
-    lo.add_argument("--variant", default="inloc", help=" | ".join(VARIANTS))
-    lo.add_argument("--segmenter", default="oracle", help="query segmenter (the map's own): " + " | ".join(SEGMENTERS))
-    lo.add_argument("--out", required=True, help="results file (name qw qx qy qz tx ty tz)")
-    lo.add_argument("--k", type=int, default=10, help="retrieved database images per query")
-    lo.add_argument("--candidates", type=int, default=10, help="poses verified by rendering")
-    lo.add_argument("--seed", type=int, default=0)
-    lo.add_argument("--refine", action="store_true",
-                    help="refine the best candidates featuremetrically against renders of the map")
-    lo.add_argument("--refine-top", type=int, default=1,
-                    help="with --refine: candidates refined, best verified first")
-    lo.add_argument("--refine-texture", type=int, default=3,
-                    help="with --refine: database images whose colours are projected onto the renders "
-                         "(0: the mesh's vertex colours)")
-    lo.add_argument("--refine-keep-inliers", type=float, default=0.95,
-                    help="with --refine: share of the PnP pose's inliers a refined pose must keep")
-    lo.add_argument("--refine-features", default="intensity", choices=("intensity", "dsift"),
-                    help="with --refine: dense features (standardised intensity + gradients, or dense RootSIFT)")
-    lo.add_argument("--selection-tolerance", type=float, default=None,
-                    help="verification errors within this of the lowest are ties, broken by most PnP inliers "
-                         "(default: the scorer's resolution, 0.005 for dense RootSIFT; 0: by error alone)")
-    lo.add_argument("--verification-texture", type=int, default=0,
-                    help="database images whose values are projected onto the verification renders (0: the mesh's "
-                         "vertex colours)")
-    lo.add_argument("--limit", type=int, default=None, help="only the first N queries")
-    lo.add_argument("--scorer-checkpoint", default=None,
-                    help="learned scorer (.npz of `dinloc train-scorer`) for inloc++ / d-inloc++ "
-                         "(default: the shipped one)")
-    _add_ray_arguments(lo)
-    lo.set_defaults(func=_cmd_localize)
+    _localize_parser(sub)
 
     e = sub.add_parser("evaluate", help="accuracy table and curves of result files")
     e.add_argument("results", nargs="+")
@@ -281,8 +309,8 @@ def main(argv: list[str] | None = None) -> int:
     from dinloc_jax.data.dataset import DatasetError
     from dinloc_jax.evaluation.evaluate import EvaluateError
     from dinloc_jax.features.local import FeatureError
+    from dinloc_jax.localization.config import LocalizeError
     from dinloc_jax.localization.mapping import MapError
-    from dinloc_jax.localization.pipeline import LocalizeError
     from dinloc_jax.scoring.learned import CheckpointError
     from render.generate import GenerateError
 

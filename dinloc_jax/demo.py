@@ -13,10 +13,10 @@ DEMO_SPLITS = ("query_static", "query_dynamic")
 
 
 def run_demo(out: Path, seed: int = 0, preset: str = "small", progress: bool = True) -> dict:
+    from dinloc_jax import LocalizeConfig, localize
     from dinloc_jax.evaluation.evaluate import evaluate
     from dinloc_jax.jax_setup import enable_compilation_cache
     from dinloc_jax.localization.mapping import MapConfig, MapError, build_map, load_map
-    from dinloc_jax.localization.pipeline import LocalizeConfig, localize
     from render.generate import format_summary, generate
 
     enable_compilation_cache()

@@ -20,7 +20,7 @@ from pathlib import Path
 
 from dinloc_jax.evaluation.ablation import GRID_FIELDS, AblationError, format_rows, parse_grid, run_ablation
 from dinloc_jax.jax_setup import enable_compilation_cache
-from dinloc_jax.localization.pipeline import LocalizeConfig
+from dinloc_jax.localization.config import LocalizeConfig
 from dinloc_jax.localization.variants import VARIANTS
 
 

@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+from dinloc_jax import LocalizeConfig, localize
 from dinloc_jax.data.dataset import load
 from dinloc_jax.evaluation.evaluate import (
     THRESHOLDS,
@@ -44,7 +45,6 @@ from dinloc_jax.evaluation.evaluate import (
 from dinloc_jax.evaluation.statistics import paired_comparison
 from dinloc_jax.jax_setup import enable_compilation_cache
 from dinloc_jax.localization.mapping import MapError, build_map, load_map
-from dinloc_jax.localization.pipeline import LocalizeConfig, localize
 
 
 def run_seed(preset: str, seed: int, args, log: list[str]) -> dict:

@@ -16,9 +16,9 @@ import argparse
 import sys
 from pathlib import Path
 
+from dinloc_jax import LocalizeConfig, localize
 from dinloc_jax.evaluation.evaluate import evaluate
 from dinloc_jax.jax_setup import enable_compilation_cache
-from dinloc_jax.localization.pipeline import LocalizeConfig, localize
 
 
 def main(argv: list[str] | None = None) -> int:

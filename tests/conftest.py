@@ -1,15 +1,36 @@
-"""Shared fixtures: one `tiny` dataset per test session (generated in ~25 s)."""
+"""Shared fixtures: one `tiny` dataset per test session (generated in ~25 s), the printed random
+seed, the matmul precision of every test (set here once: float32 products at full precision, so
+that comparisons against float64 references do not depend on the CPU's fast paths), and the
+`shared_data` marker: tests on the real frames of ../shared/data skip with a message when it is
+absent."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
+import jax
 import pytest
 
 from dinloc_jax.jax_setup import enable_compilation_cache
 
 enable_compilation_cache()
+jax.config.update("jax_default_matmul_precision", "highest")
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
+SHARED_DATA = SHARED / "data"
+
+
+def pytest_configure(config):
+    config.addinivalue_line("markers", "shared_data: reads the real frames of ../shared/data")
+
+
+def pytest_collection_modifyitems(config, items):
+    if SHARED_DATA.is_dir():
+        return
+    skip = pytest.mark.skip(reason=f"{SHARED_DATA} is absent: this test needs the shared real TUM RGB-D / "
+                                   "7-Scenes frames (see ../shared/data/README.md)")
+    for item in items:
+        if item.get_closest_marker("shared_data"):
+            item.add_marker(skip)
 
 
 @pytest.fixture(scope="session")

@@ -7,6 +7,7 @@ import csv
 import numpy as np
 import pytest
 
+from dinloc_jax import LocalizeConfig, Localizer, localize
 from dinloc_jax.evaluation.ablation import (
     METRIC_COLUMNS,
     AblationError,
@@ -17,7 +18,7 @@ from dinloc_jax.evaluation.ablation import (
     run_query_grid,
     run_query_loop,
 )
-from dinloc_jax.localization.pipeline import LocalizeConfig, Localizer, localize
+from dinloc_jax.localization.pipeline import DatasetQueries
 
 SPLIT = "query_dynamic"
 QUERIES = 6
@@ -79,8 +80,9 @@ def test_batched_grid_equals_the_loop(ablation, tiny_map, tiny_dataset):
 
     out, res, _ = ablation
     ds = load(tiny_dataset, splits=(SPLIT,), check_files=False)
-    loc = Localizer(load_map(tiny_map), ds, LocalizeConfig(variant="d-inloc"), progress=False)
-    inputs = cached_inputs(loc, SPLIT, res.names[:3], out / "cache" / SPLIT, progress=False)
+    queries = DatasetQueries(Localizer(load_map(tiny_map), LocalizeConfig(variant="d-inloc")), ds, SPLIT)
+    loc = queries.loc
+    inputs = cached_inputs(queries, res.names[:3], out / "cache" / SPLIT, progress=False)
     distinct = set()
     for q, inp in enumerate(inputs):
         loop = run_query_loop(loc, inp, ds.read_rgb(SPLIT, inp.name), ds[SPLIT].index(inp.name), res.settings)
@@ -100,9 +102,10 @@ def test_selection_tolerance_as_a_grid_field_equals_the_loop(ablation, tiny_map,
 
     out, res, _ = ablation
     ds = load(tiny_dataset, splits=(SPLIT,), check_files=False)
-    loc = Localizer(load_map(tiny_map), ds, LocalizeConfig(variant="d-inloc"), progress=False)
+    queries = DatasetQueries(Localizer(load_map(tiny_map), LocalizeConfig(variant="d-inloc")), ds, SPLIT)
+    loc = queries.loc
     settings = [replace(res.settings[0], selection_tolerance=v) for v in (None, 0.0, 0.005, 1.0)]
-    for inp in cached_inputs(loc, SPLIT, res.names[:3], out / "cache" / SPLIT, progress=False):
+    for inp in cached_inputs(queries, res.names[:3], out / "cache" / SPLIT, progress=False):
         rgb, index = ds.read_rgb(SPLIT, inp.name), ds[SPLIT].index(inp.name)
         grid, loop = run_query_grid(loc, inp, rgb, index, settings), run_query_loop(loc, inp, rgb, index, settings)
         for a, b in zip(grid, loop):

@@ -14,6 +14,8 @@ from dinloc_jax.data.dataset import load
 
 from conftest import SHARED
 
+pytestmark = pytest.mark.shared_data
+
 TUM = SHARED / "data" / "tum_fr1_desk"
 SEVEN = SHARED / "data" / "sevenscenes_redkitchen_sample"
 

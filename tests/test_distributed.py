@@ -42,7 +42,7 @@ def test_build_map_with_two_workers_gives_the_same_map(tiny_dataset, tiny_map, t
 
 def test_localize_with_two_workers_and_a_killed_worker_gives_the_same_results(tiny_dataset, tiny_map, tmp_path,
                                                                                monkeypatch):
-    from dinloc_jax.localization.pipeline import LocalizeConfig, localize
+    from dinloc_jax import LocalizeConfig, localize
     from dinloc_jax.localization.records import read_records
 
     cfg = LocalizeConfig(variant="d-inloc")

@@ -15,7 +15,6 @@ from dinloc_jax.scoring import dsift
 
 from conftest import SHARED
 
-jax.config.update("jax_default_matmul_precision", "highest")
 TUM = SHARED / "data" / "tum_fr1_desk" / "rgb"
 
 

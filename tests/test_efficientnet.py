@@ -10,8 +10,6 @@ from piecewise import one_sided_slopes
 
 from dinloc_jax.features.efficientnet import encode, from_torch
 
-jax.config.update("jax_default_matmul_precision", "highest")
-
 
 @pytest.fixture(scope="module")
 def nets():

@@ -25,6 +25,7 @@ def _transfer_error(kp_a, kp_b, depth_a, Ra, ta, Rb, tb) -> np.ndarray:
     return np.where(z > 0, err, np.nan)
 
 
+@pytest.mark.shared_data
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_backend_matches_agree_with_ground_truth_geometry(backend, seed):
     frames = tum_frames()
@@ -111,6 +112,7 @@ def test_batched_mnn_equals_one_image_calls(mode, seed):
     assert batched_mutual_nearest_neighbours(a, []) == []
 
 
+@pytest.mark.shared_data
 def test_sift_honours_max_keypoints():
     ex = Extractor("sift+mnn", max_keypoints=300)
     for rgb_path, *_ in tum_frames()[:3]:

@@ -10,8 +10,6 @@ from scipy.spatial.transform import Rotation
 
 from dinloc_jax.geometry import camera, epipolar
 
-jax.config.update("jax_default_matmul_precision", "highest")
-
 
 def _random_pose(rng):
     R = Rotation.random(random_state=int(rng.integers(1 << 31))).as_matrix()

@@ -20,7 +20,6 @@ from dinloc_jax.scoring.learned import (
     target_error,
 )
 
-jax.config.update("jax_default_matmul_precision", "highest")
 SMALL = dict(width=96, height=64)          # a small input keeps the tests fast
 
 
@@ -314,6 +313,7 @@ def test_training_with_the_ranking_loss_takes_group_steps(seed):
     runs = [train(pairs, cfg, epochs=2, lr=1e-3, batch=8, seed=1, ranking_weight=w, progress=False) for w in (0, 1)]
     (p0, r0), (p1, r1) = runs
     assert r1["ranking_weight"] == 1.0 and len(r1["history"]) == 2
-    assert all(np.isnan(h["query_spearman"]) or -1 <= h["query_spearman"] <= 1 for h in r1["history"])
+    # every epoch's within-image rank correlation is measured (held-out queries with several renders)
+    assert all(np.isfinite(h["query_spearman"]) for h in r1["history"]), r1["history"]
     w0, w1 = np.asarray(p0["head"]["w"]), np.asarray(p1["head"]["w"])
     assert np.isfinite(w1).all() and not np.allclose(w0, w1)

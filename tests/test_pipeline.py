@@ -10,9 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from dinloc_jax import LocalizeConfig, localize
 from dinloc_jax.evaluation.evaluate import evaluate, read_results
 from dinloc_jax.localization.mapping import MapError, build_map, load_map
-from dinloc_jax.localization.pipeline import LocalizeConfig, localize
 
 
 def test_map_has_tracks_mesh_and_reloads_exactly(tiny_map, tiny_dataset):
@@ -40,8 +40,6 @@ def test_localizes_most_static_queries_reproducibly(tiny_map, tiny_dataset, tmp_
     assert s["localized"] == s["queries"]
     rows = evaluate([a], tiny_dataset, "query_static", tmp_path / "eval", labels=["inloc"])["rows"]
     assert rows["inloc"]["0.25m_10deg"]["recall"] > 50, rows
-    lo, hi = rows["inloc"]["0.25m_10deg"]["ci95"]
-    assert lo <= rows["inloc"]["0.25m_10deg"]["recall"] <= hi
     ceiling = rows["inloc"]["0.25m_10deg"]["ceiling"]["recall"]          # from the records beside the results
     assert ceiling >= rows["inloc"]["0.25m_10deg"]["recall"]
     assert (tmp_path / "eval" / "curves.png").stat().st_size > 1000

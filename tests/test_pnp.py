@@ -13,7 +13,6 @@ from scipy.spatial.transform import Rotation
 from dinloc_jax.geometry.p3p import p3p
 from dinloc_jax.geometry.ransac import ransac_pnp
 
-jax.config.update("jax_default_matmul_precision", "highest")
 K_SMALL = np.array([[517.0, 0, 335.5], [0, 517.0, 188.5], [0, 0, 1]])
 
 

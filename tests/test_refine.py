@@ -12,8 +12,6 @@ from scipy.spatial.transform import Rotation
 
 from dinloc_jax.localization.refine import RefineConfig, refine_pose
 
-jax.config.update("jax_default_matmul_precision", "highest")
-
 K = np.array([[260.0, 0, 159.5], [0, 260.0, 89.5], [0, 0, 1]])
 W, H = 320, 180
 WALL_Z = 3.0
@@ -130,7 +128,7 @@ def test_all_invalid_reference_returns_the_input_pose_flagged(seed):
     out = _run(R_q, t_q, q_grey, (R_ref, t_ref, ref_grey, np.zeros_like(ref_depth)))
     assert not bool(out.success)
     assert np.allclose(np.asarray(out.R), R_q, atol=1e-6) and np.allclose(np.asarray(out.t), t_q, atol=1e-6)
-    assert np.all(np.isfinite(np.asarray(out.cost_after))) or np.isinf(float(out.cost_after))
+    assert not np.isnan(float(out.cost_after))          # nothing to compare: no NaN leaks out
     keep = np.zeros(q_grey.shape, bool)                 # every query pixel dynamic: nothing to compare
     out = _run(R_q, t_q, q_grey, (R_ref, t_ref, ref_grey, ref_depth), keep=keep)
     assert not bool(out.success) and np.allclose(np.asarray(out.t), t_q, atol=1e-6)

@@ -24,7 +24,7 @@ class _Refs(HTMLParser):
 
 
 def test_report_references_resolve(tiny_map, tiny_dataset, tmp_path, capsys):
-    from dinloc_jax.localization.pipeline import LocalizeConfig, localize
+    from dinloc_jax import LocalizeConfig, localize
 
     results = tmp_path / "d-inloc.txt"
     localize(tiny_map, tiny_dataset, "query_dynamic", results, LocalizeConfig(variant="d-inloc"), progress=False,

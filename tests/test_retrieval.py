@@ -16,6 +16,7 @@ def describer():
     return GlobalDescriptor(320)
 
 
+@pytest.mark.shared_data
 def test_nearby_frames_are_retrieved_first(describer):
     frames = tum_frames()[::3][:24]
     g = np.stack([describer(read_rgb(f[0])) for f in frames])
@@ -25,6 +26,7 @@ def test_nearby_frames_are_retrieved_first(describer):
     assert np.mean(np.abs(near - np.arange(len(frames))) <= 2) > 0.7
 
 
+@pytest.mark.shared_data
 def test_mask_leaves_out_the_masked_pixels_exactly(describer, seed):
     rng = np.random.default_rng(seed)
     rgb = read_rgb(tum_frames()[int(rng.integers(0, 100))][0])

@@ -10,21 +10,20 @@ import jax
 import numpy as np
 import pytest
 
+from dinloc_jax import LocalizeConfig, Localizer, localize
 from dinloc_jax.data.dataset import load
 from dinloc_jax.features.local import Features
 from dinloc_jax.localization import stages
 from dinloc_jax.localization.mapping import load_map
-from dinloc_jax.localization.pipeline import LocalizeConfig, Localizer, localize
 from dinloc_jax.masks.criteria import DYNAMIC, STATIC, UNKNOWN
 from dinloc_jax.masks.segmenters import OracleSegmenter
-
-jax.config.update("jax_default_matmul_precision", "highest")
 
 
 @pytest.fixture(scope="module")
 def loc(tiny_map, tiny_dataset):
-    ds = load(tiny_dataset, check_files=False)
-    return Localizer(load_map(tiny_map), ds, LocalizeConfig(variant="d-inloc"), progress=False)
+    loc = Localizer(load_map(tiny_map), LocalizeConfig(variant="d-inloc"))
+    loc.ds = load(tiny_dataset, check_files=False)          # the query dataset, for the tests' inputs
+    return loc
 
 
 class HandSegmenter:
@@ -129,7 +128,7 @@ def test_retrieve_orders_by_cosine_and_passes_the_keep_mask(seed):
 def _correspondences(loc, split, name, masked):
     rgb = stages.read_query(loc.ds, split, name, loc.size)
     m = stages.segment_query(loc.segmenter, loc.ds, split, name, rgb, 400) if masked else None
-    feat = stages.query_keypoints(loc.query_features(split, name, rgb), m, 2048)
+    feat = stages.query_keypoints(loc.extractor.extract(rgb), m, 2048)
     r = stages.retrieve(loc.describer, rgb, None, loc.map.global_desc, 10)
     corr = stages.correspondences_2d3d(loc.extractor, feat, r, [loc.db_features(int(i)) for i in r.indices], loc.map,
                                        m, image_size=loc.size, max_correspondences=2048, min_track_length=3,
@@ -268,8 +267,7 @@ def test_the_localizer_takes_the_scorers_resolution_unless_told(loc, tiny_map, t
     from dinloc_jax.scoring.scorer import DSIFT_RESOLUTION
 
     assert loc.scorer.resolution == DSIFT_RESOLUTION > 0 and loc.selection_tolerance == DSIFT_RESOLUTION
-    plain = Localizer(load_map(tiny_map), load(tiny_dataset, check_files=False),
-                      LocalizeConfig(variant="d-inloc", selection_tolerance=0.0), progress=False)
+    plain = Localizer(load_map(tiny_map), LocalizeConfig(variant="d-inloc", selection_tolerance=0.0))
     assert plain.selection_tolerance == 0.0
 
 

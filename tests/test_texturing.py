@@ -5,7 +5,6 @@ database view, a render without geometry, no database view."""
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -13,8 +12,6 @@ from scipy.spatial.transform import Rotation
 
 from dinloc_jax.localization.stages import nearest_views
 from dinloc_jax.rendering.texturing import project_colours
-
-jax.config.update("jax_default_matmul_precision", "highest")
 
 K = np.array([[200.0, 0, 79.5], [0, 200.0, 59.5], [0, 0, 1]])
 W, H = 160, 120

@@ -49,6 +49,7 @@ def yolo(tmp_path_factory):
     return YoloSegmenter(cache_dir=tmp_path_factory.mktemp("yolo_cache"))
 
 
+@pytest.mark.shared_data
 def test_person_iou_on_tum_walking(yolo):
     name = sorted(p.stem for p in (FR3 / "person_mask").glob("*.png"))[0]
     rgb = cv2.imread(str(FR3 / "rgb" / f"{name}.png"))[..., ::-1].copy()

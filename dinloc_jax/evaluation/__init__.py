@@ -2,25 +2,29 @@
 curves, the HTML report, the batched ablation and the real-data experiments."""
 
 from dinloc_jax.evaluation.ablation import (  # noqa: F401
-    CACHE_VERSION,
     DEFAULT_GRID,
-    GRID_FIELDS,
-    METRIC_COLUMNS,
     AblationError,
     AblationOutput,
-    QueryInputs,
-    SettingResult,
-    cached_inputs,
-    format_rows,
     grid_settings,
-    load_inputs,
     parse_grid,
-    plot_heatmaps,
-    prepare_query,
     run_ablation,
     run_query_grid,
     run_query_loop,
+)
+from dinloc_jax.evaluation.ablation_inputs import (  # noqa: F401
+    CACHE_VERSION,
+    GRID_FIELDS,
+    QueryInputs,
+    SettingResult,
+    cached_inputs,
+    load_inputs,
+    prepare_query,
     save_inputs,
+)
+from dinloc_jax.evaluation.ablation_report import (  # noqa: F401
+    METRIC_COLUMNS,
+    format_rows,
+    plot_heatmaps,
 )
 from dinloc_jax.evaluation.evaluate import (  # noqa: F401
     MISS_CAUSES,

@@ -18,58 +18,49 @@ same shapes, same keys; tested against `localize` and against `run_query_loop`, 
 over settings calling the stages). Grid fields are `LocalizeConfig` field names (GRID_FIELDS).
 """
 
-from __future__ import annotations
 
-import csv
 import itertools
 import json
-import os
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
-from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from dinloc_jax.evaluation.ablation_inputs import (  # noqa: F401
+    CACHE_VERSION,
+    GRID_FIELDS,
+    QueryInputs,
+    SettingResult,
+    cached_inputs,
+    load_inputs,
+    prepare_query,
+    save_inputs,
+)
+from dinloc_jax.evaluation.ablation_report import (  # noqa: F401
+    METRIC_COLUMNS,
+    _ground_truth,
+    _metrics_row,
+    _write_csv,
+    format_rows,
+    plot_heatmaps,
+)
 from dinloc_jax.localization import stages
-from dinloc_jax.localization.pipeline import LocalizeConfig
+from dinloc_jax.localization.config import LocalizeConfig
 from dinloc_jax.masks import criteria as masks
 from dinloc_jax.threads import single_threaded_blas
 
-GRID_FIELDS = ("gamma", "delta", "min_track_length", "pnp_threshold_px", "candidates", "pnp_hypotheses",
-               "selection_tolerance")
 DEFAULT_GRID = {"gamma": (100, 400, 1600, 6400), "delta": (1e-9, 1e-6, 3e-5, 1e-3),
                 "pnp_threshold_px": (4.0, 8.0, 12.0)}
-METRIC_COLUMNS = ("pct_0.25m_10deg", "pct_0.5m_10deg", "pct_1m_10deg", "median_pos_m", "median_rot_deg")
-CACHE_VERSION = 1
 
 
 class AblationError(ValueError):
     """Bad grid or inputs (the message names the argument or file)."""
 
 
-class QueryInputs(NamedTuple):
-    """The setting-independent part of one query. failure: '' or a `stages.FAILURE_CODES` code
-    (then only `reason` is meaningful); instances (H, W) uint8 and category (M,) int32 before
-    the small-mask reassignment, dynamic (H, W) bool (empty arrays for a variant without masks);
-    retrieved (k,) int64; raw: `stages.RawMatches`."""
-    name: str
-    failure: str
-    reason: str
-    instances: np.ndarray
-    category: np.ndarray
-    dynamic: np.ndarray
-    retrieved: np.ndarray
-    raw: stages.RawMatches | None
 
 
-class SettingResult(NamedTuple):
-    """One setting's answer for one query: R (3, 3), t (3,) or None with the failure code."""
-    R: np.ndarray | None
-    t: np.ndarray | None
-    failure: str
-    num_inliers: int
 
 
 # ----------------------------------------------------------------------------------------- grid
@@ -102,81 +93,12 @@ def grid_settings(grid: dict[str, tuple], base: LocalizeConfig) -> list[Localize
     return [replace(base, **dict(zip(fields, combo))) for combo in itertools.product(*(grid[f] for f in fields))]
 
 
-# ------------------------------------------------------------------------------------- inputs
-def prepare_query(loc, split: str, name: str) -> QueryInputs:
-    """Runs the setting-independent stages of one query with a `pipeline.Localizer`."""
-    cfg, var = loc.config, loc.variant
-    empty = np.zeros((0, 0), np.uint8)
-    try:
-        rgb = stages.read_query(loc.ds, split, name, loc.size)
-        qm = None
-        if var.uses_masks:   # gamma 0: no reassignment (the grid applies its own gamma)
-            qm = stages.segment_query(loc.segmenter, loc.ds, split, name, rgb, 0)
-        feat = stages.query_keypoints(loc.query_features(split, name, rgb), qm if var.masks_in_matching else None,
-                                      loc.map.config.max_keypoints)
-        retrieved = stages.retrieve(loc.describer, rgb, ~qm.dynamic if var.masks_in_retrieval else None,
-                                    loc.map.global_desc, cfg.retrieval_k)
-        raw = stages.match_2d3d(loc.extractor, feat, retrieved, [loc.db_features(int(i)) for i in retrieved.indices],
-                                loc.map, image_size=loc.size, max_correspondences=cfg.max_correspondences)
-    except stages.StageFailure as e:
-        return QueryInputs(name, e.code, e.message, empty, np.zeros(0, np.int32), empty.astype(bool),
-                           np.zeros(0, np.int64), None)
-    if qm is None:
-        inst, cat, dyn = empty, np.zeros(0, np.int32), empty.astype(bool)
-    else:
-        inst, cat, dyn = qm.instances, qm.category.astype(np.int32), qm.dynamic
-    return QueryInputs(name, "", "", inst, cat, dyn, np.asarray(retrieved.indices, np.int64), raw)
 
 
-def save_inputs(path: Path, q: QueryInputs) -> None:
-    """Writes one query's inputs as .npz atomically."""
-    arrays = {"name": np.array(q.name), "failure": np.array(q.failure), "reason": np.array(q.reason),
-              "instances": q.instances, "category": q.category, "dynamic": q.dynamic, "retrieved": q.retrieved}
-    if q.raw is not None:
-        arrays.update({f"raw_{k}": v for k, v in q.raw._asdict().items()})
-    tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez(tmp, **arrays)
-    os.replace(tmp, path)
 
 
-def load_inputs(path: Path) -> QueryInputs:
-    with np.load(path, allow_pickle=False) as z:
-        raw = None
-        if "raw_uv" in z:
-            raw = stages.RawMatches(*(z[f"raw_{k}"] for k in stages.RawMatches._fields))
-        return QueryInputs(str(z["name"]), str(z["failure"]), str(z["reason"]), z["instances"], z["category"],
-                           z["dynamic"], z["retrieved"], raw)
 
 
-def cached_inputs(loc, split: str, names: list[str], cache: Path, progress: bool = True) -> list[QueryInputs]:
-    """Inputs of every query, from `cache` where present and valid (same map, dataset, split and
-    setting-independent config), else computed and written."""
-    from tqdm import tqdm
-
-    cfg = loc.config
-    meta = {"version": CACHE_VERSION, "map": str(Path(loc.map.root).resolve()), "dataset": str(loc.ds.root.resolve()),
-            "split": split, "variant": cfg.variant, "retrieval_k": cfg.retrieval_k,
-            "max_correspondences": cfg.max_correspondences, "segmenter": cfg.segmenter}
-    cache.mkdir(parents=True, exist_ok=True)
-    meta_path = cache / "inputs.json"
-    if not meta_path.exists() or json.loads(meta_path.read_text()) != meta:
-        for f in cache.glob("*.npz"):
-            f.unlink()
-        meta_path.write_text(json.dumps(meta, indent=1))
-    out = []
-    for name in tqdm(names, desc="ablation inputs", unit="query", disable=not progress):
-        path = cache / f"{name}.npz"
-        if path.exists():
-            try:
-                out.append(load_inputs(path))
-                continue
-            except (OSError, ValueError, KeyError):
-                path.unlink()
-        with single_threaded_blas():
-            q = prepare_query(loc, split, name)
-        save_inputs(path, q)
-        out.append(q)
-    return out
 
 
 # --------------------------------------------------------------------------------- the batch
@@ -361,8 +283,9 @@ def run_ablation(map_root: str | Path, dataset_root: str | Path, split: str, out
     from tqdm import tqdm
 
     from dinloc_jax.data.dataset import load
+    from dinloc_jax.localization.localizer import Localizer
     from dinloc_jax.localization.mapping import load_map
-    from dinloc_jax.localization.pipeline import Localizer
+    from dinloc_jax.localization.pipeline import DatasetQueries
 
     if mode not in ("batched", "loop"):
         raise AblationError(f"mode {mode!r}: choose 'batched' or 'loop'")
@@ -374,10 +297,11 @@ def run_ablation(map_root: str | Path, dataset_root: str | Path, split: str, out
     out.mkdir(parents=True, exist_ok=True)
     ds = load(dataset_root, splits=(split,), check_files=False)
     names = ds[split].names[:limit] if limit else ds[split].names
-    loc = Localizer(load_map(map_root), ds, base, progress)
+    queries = DatasetQueries(Localizer(load_map(map_root), base), ds, split)
+    loc = queries.loc
     seconds = {}
     t0 = time.perf_counter()
-    inputs = cached_inputs(loc, split, names, out / "cache" / split, progress)
+    inputs = cached_inputs(queries, names, out / "cache" / split, progress)
     seconds["inputs"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     runner = run_query_grid if mode == "batched" else run_query_loop
@@ -398,87 +322,11 @@ def run_ablation(map_root: str | Path, dataset_root: str | Path, split: str, out
     return AblationOutput(settings, rows, names, results, seconds)
 
 
-def _ground_truth(ds, split, names):
-    sp = ds[split]
-    idx = [sp.index(n) for n in names]
-    return sp.R[idx], sp.t[idx]
 
 
-def _metrics_row(setting: LocalizeConfig, answers: list[SettingResult], R_gt, t_gt, seed: int) -> dict:
-    from dinloc_jax.evaluation.evaluate import THRESHOLDS, pose_errors, summarize, threshold_key
-
-    names = list(range(len(answers)))
-    found = {i: (a.R, a.t) for i, a in enumerate(answers) if a.R is not None}
-    pos, rot = pose_errors(found, names, R_gt, t_gt)
-    summary = summarize(pos, rot, seed=seed)
-    row = {f: getattr(setting, f) for f in GRID_FIELDS}
-    for (d, a), col in zip(THRESHOLDS, METRIC_COLUMNS[:3]):
-        row[col] = summary[threshold_key(d, a)]["recall"]
-    row["median_pos_m"] = summary["median_position_m"]
-    row["median_rot_deg"] = summary["median_rotation_deg"]
-    for (d, a), col in zip(THRESHOLDS, METRIC_COLUMNS[:3]):
-        lo, hi = summary[threshold_key(d, a)]["ci95"]
-        row[f"{col}_ci_lo"], row[f"{col}_ci_hi"] = lo, hi
-    row["queries"], row["localized"] = summary["queries"], summary["localized"]
-    return row
 
 
-def _write_csv(path: Path, rows: list[dict]) -> None:
-    tmp = path.with_suffix(".tmp")
-    with open(tmp, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
-        w.writeheader()
-        for r in rows:
-            w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in r.items()})
-    os.replace(tmp, path)
 
 
-def format_rows(rows: list[dict], fields: list[str]) -> str:
-    """Markdown table of the grid: the gridded fields, then each rate with its interval."""
-    head = ("| " + " | ".join(fields) + " | 0.25 m, 10 deg | 0.5 m, 10 deg | 1 m, 10 deg | median pos. (m) "
-            "| median rot. (deg) |")
-    lines = [head, "|" + "---|" * (len(fields) + 5)]
-    for r in rows:
-        cells = [f"{r[f]:g}" for f in fields]
-        cells += [f"{r[c]:.1f} [{r[c + '_ci_lo']:.1f}, {r[c + '_ci_hi']:.1f}]" for c in METRIC_COLUMNS[:3]]
-        cells += [f"{r['median_pos_m']:.3f}", f"{r['median_rot_deg']:.2f}"]
-        lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines)
 
 
-def plot_heatmaps(rows: list[dict], grid: dict[str, tuple], base: LocalizeConfig, out: Path,
-                  metrics: tuple[str, ...] = ("pct_0.25m_10deg", "pct_1m_10deg")) -> list[Path]:
-    """One figure per pair of gridded fields (more than one value each): a heatmap per metric,
-    the other fields at the base config's value (or their first grid value)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fields = [f for f in GRID_FIELDS if len(grid.get(f, ())) > 1]
-    fixed = {f: (getattr(base, f) if getattr(base, f) in grid[f] else grid[f][0]) for f in grid}
-    paths = []
-    for a, b in itertools.combinations(fields, 2):
-        fig, axes = plt.subplots(1, len(metrics), figsize=(4.6 * len(metrics), 3.8), squeeze=False)
-        for ax, metric in zip(axes[0], metrics):
-            M = np.full((len(grid[a]), len(grid[b])), np.nan)
-            for r in rows:
-                if all(r[f] == fixed[f] for f in grid if f not in (a, b)):
-                    M[grid[a].index(r[a]), grid[b].index(r[b])] = r[metric]
-            im = ax.imshow(M, cmap="viridis", aspect="auto")
-            for i, j in itertools.product(range(M.shape[0]), range(M.shape[1])):
-                ax.text(j, i, f"{M[i, j]:.1f}", ha="center", va="center", color="w", fontsize=8)
-            ax.set_xticks(range(len(grid[b])), [f"{v:g}" for v in grid[b]])
-            ax.set_yticks(range(len(grid[a])), [f"{v:g}" for v in grid[a]])
-            ax.set_xlabel(b)
-            ax.set_ylabel(a)
-            ax.set_title(metric.replace("pct_", "% ").replace("_", " "))
-            fig.colorbar(im, ax=ax)
-        others = ", ".join(f"{f}={fixed[f]:g}" for f in grid if f not in (a, b))
-        fig.suptitle(f"{a} x {b}" + (f" ({others})" if others else ""), fontsize=9)
-        fig.tight_layout()
-        path = out / f"heatmap_{a}_{b}.png"
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
-        paths.append(path)
-    return paths

@@ -116,8 +116,10 @@ def run_real(map_root: Path, data: Path, out: Path, variants: list[str], *, segm
 
     from dinloc_jax.data.dataset import load
     from dinloc_jax.geometry.pose import Pose, write_pose_file
+    from dinloc_jax.localization.config import LocalizeConfig
+    from dinloc_jax.localization.localizer import Localizer
     from dinloc_jax.localization.mapping import load_map
-    from dinloc_jax.localization.pipeline import LocalizeConfig, Localizer
+    from dinloc_jax.localization.pipeline import DatasetQueries
 
     out.mkdir(parents=True, exist_ok=True)
     ds = load(data, splits=("db", split), check_files=False)
@@ -126,16 +128,17 @@ def run_real(map_root: Path, data: Path, out: Path, variants: list[str], *, segm
     rows, timings = {}, {}
     for variant in variants:
         cfg = LocalizeConfig(variant=variant, seed=seed, segmenter=segmenter, refine=refine)
-        loc = Localizer(map_, ds, cfg, progress=False)
+        queries = DatasetQueries(Localizer(map_, cfg), ds, split)
         found, peer, recs, consistency = {}, {}, [], {}
         t0 = time.perf_counter()
         for k, name in enumerate(tqdm(sp.names, desc=f"localize {variant}", unit="query", disable=not progress)):
-            rec = loc.localize_query(split, name, k)
+            res = queries.localize(k, name)
+            rec = res.to_record(name)
             recs.append(rec)
             if rec.localized:
                 found[name] = (np.asarray(rec.R), np.asarray(rec.t))
                 chosen = rec.candidates[rec.selected].db
-                row, corr = rec.retrieved.index(chosen), loc.last_correspondences
+                row, corr = rec.retrieved.index(chosen), res.correspondences
                 v = corr.valid[row]
                 consistency[name] = ground_truth_consistency(
                     corr.uv[row][v], corr.X[row][v], ds.intrinsics.K, found[name], (sp.R[k], sp.t[k]),
@@ -158,7 +161,7 @@ def run_real(map_root: Path, data: Path, out: Path, variants: list[str], *, segm
                 stage[s] = stage.get(s, 0.0) + v / len(recs)
         rows[label]["seconds_per_query"] = timings[variant]
         rows[label]["stage_seconds_per_query"] = stage
-        _failure_pictures(loc, ds, split, sp, found, pos, rot, out / "failures" / variant)
+        _failure_pictures(queries.loc, ds, split, sp, found, pos, rot, out / "failures" / variant)
         rows[label]["ground_truth_consistency"] = _consistency_summary(sp.names, pos, rot, consistency,
                                                                        _angular_speed(ds, split))
     text = format_real(rows)

@@ -14,7 +14,6 @@ unchanged to any input size, so both agree on every size (tested: max difference
 `spec` is static (hashable tuples: strides, paddings, skips); `params` holds only arrays.
 """
 
-from __future__ import annotations
 
 from typing import NamedTuple
 

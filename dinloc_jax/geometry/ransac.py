@@ -3,7 +3,6 @@
 best few scored on all points with MSAC, the winner locally optimised by Gauss-Newton on the
 inlier reprojection error. Fixed shapes throughout; deterministic given the key."""
 
-from __future__ import annotations
 
 from typing import NamedTuple
 

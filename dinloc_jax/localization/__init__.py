@@ -1,21 +1,37 @@
 """Localization: the offline map (build, load), the online stages of Algorithm 1 with typed inputs
 and outputs, the variants, per-query records, featuremetric refinement and the `Localizer`."""
 
-from dinloc_jax.localization.mapping import (  # noqa: F401
+from dinloc_jax.localization.candidate_refinement import (  # noqa: F401
+    count_inliers,
+    inlier_mask,
+    refine_candidates,
+    reprojection_errors,
+)
+from dinloc_jax.localization.config import (  # noqa: F401
+    LocalizeConfig,
+    LocalizeError,
+)
+from dinloc_jax.localization.localizer import (  # noqa: F401
+    CandidatePose,
+    Localization,
+    Localizer,
+    QueryFront,
+)
+from dinloc_jax.localization.map_store import (  # noqa: F401
     FORMAT_VERSION,
-    TSDF_BATCH,
-    TSDF_SHARD_IMAGES,
     Map,
     MapConfig,
     MapError,
-    build_map,
     cache_dir,
     load_map,
 )
+from dinloc_jax.localization.mapping import (  # noqa: F401
+    TSDF_BATCH,
+    TSDF_SHARD_IMAGES,
+    build_map,
+)
 from dinloc_jax.localization.pipeline import (  # noqa: F401
-    LocalizeConfig,
-    LocalizeError,
-    Localizer,
+    DatasetQueries,
     localize,
 )
 from dinloc_jax.localization.records import (  # noqa: F401
@@ -30,10 +46,12 @@ from dinloc_jax.localization.refine import (  # noqa: F401
     lift,
     refine_pose,
 )
-from dinloc_jax.localization.stages import (  # noqa: F401
+from dinloc_jax.localization.refinement_step import (  # noqa: F401
+    refine_selected,
+)
+from dinloc_jax.localization.stage_types import (  # noqa: F401
     FAILURE_CODES,
     Correspondences,
-    DatabaseImages,
     PoseCandidates,
     QueryMasks,
     RawMatches,
@@ -42,32 +60,37 @@ from dinloc_jax.localization.stages import (  # noqa: F401
     Retrieved,
     Selection,
     StageFailure,
+)
+from dinloc_jax.localization.stages import (  # noqa: F401
     correspondence_padding,
     correspondences_2d3d,
     correspondences_from_matches,
-    count_inliers,
     estimate_poses,
-    inlier_mask,
     match_2d3d,
-    nearest_views,
     poses_from_result,
     query_keypoints,
     read_query,
-    refine_candidates,
-    render_candidates,
-    render_for_scorer,
-    reprojection_errors,
     retrieve,
-    score_candidates,
     segment_query,
     select_correspondences,
-    select_pose,
-    selection_ranking,
     shortlist,
+)
+from dinloc_jax.localization.texture_views import (  # noqa: F401
+    DatabaseImages,
+    nearest_views,
     texture_renders,
 )
 from dinloc_jax.localization.variants import (  # noqa: F401
     VARIANTS,
     Variant,
     get_variant,
+    register_variant,
+    variant_names,
+)
+from dinloc_jax.localization.verification import (  # noqa: F401
+    render_candidates,
+    render_for_scorer,
+    score_candidates,
+    select_pose,
+    selection_ranking,
 )

@@ -13,7 +13,6 @@ robust cost decreases (else lambda grows). Query pixels on dynamic masks carry n
 JAX: `refine_pose` is jit-able and vmap-able over reference views of one shape.
 """
 
-from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace

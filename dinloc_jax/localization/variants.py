@@ -1,12 +1,15 @@
 """The variant registry: which switches of Algorithm 1 each named method turns on.
 
-A variant only switches stages or their options; the stages themselves are in `stages`. Add a
-variant by adding a `Variant` to `VARIANTS` (its `scorer` names an entry of `scoring.SCORERS`).
+A variant only switches stages or their options; the stages themselves are in `stages`. Add one
+with `register_variant(Variant(...))` (its `scorer` names a registered scorer, `register_scorer`),
+or from another package by entry point (`dinloc_jax.plugins`).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+
+from dinloc_jax.plugins import load_plugins
 
 
 @dataclass(frozen=True)
@@ -16,7 +19,7 @@ class Variant:
     masks_in_matching: query keypoints on dynamic masks dropped, beta criterion + match filtering;
     masks_in_verification: dynamic query pixels left out of the candidate score;
     masks_in_retrieval: dynamic query pixels left out of the global descriptor (not in the paper);
-    scorer: the candidate scoring stage (`scoring.SCORERS`)."""
+    scorer: the candidate scoring stage (a registered scorer's name, `register_scorer`)."""
     name: str
     masks_in_matching: bool
     masks_in_verification: bool
@@ -43,7 +46,25 @@ VARIANTS = {
 }
 
 
+def register_variant(variant: Variant, *, replace: bool = False) -> Variant:
+    """Adds `variant` under `variant.name` (for `LocalizeConfig(variant=...)` and `--variant`);
+    an existing name is refused unless `replace`."""
+    if not isinstance(variant, Variant):
+        raise TypeError(f"register_variant needs a Variant, got {type(variant).__name__}")
+    if variant.name in VARIANTS and not replace and VARIANTS[variant.name] != variant:
+        raise ValueError(f"variant {variant.name!r} is already registered (pass replace=True)")
+    VARIANTS[variant.name] = variant
+    return variant
+
+
+def variant_names() -> list[str]:
+    """Registered variants, built-in first, then those of plug-ins."""
+    load_plugins()
+    return list(VARIANTS)
+
+
 def get_variant(name: str) -> Variant:
+    load_plugins()
     if name not in VARIANTS:
         raise ValueError(f"unknown variant {name!r}; choose one of {', '.join(VARIANTS)}")
     return VARIANTS[name]

@@ -33,6 +33,10 @@ class OracleSegmenter:
     name = "oracle"
 
     def __call__(self, dataset, split, name, rgb):
+        if dataset is None:
+            raise SegmentationError("the oracle segmenter reads a dataset's ground-truth masks, and this photo "
+                                    "comes from no dataset: pass masks=(instances, classes) to Localizer.localize, "
+                                    "or use segmenter 'none' or 'yolo'")
         folder = dataset[split].root / "instances"
         if not folder.is_dir():
             raise SegmentationError(f"{folder} does not exist: this dataset has no ground-truth masks (real data?); "
@@ -85,10 +89,11 @@ def compact_categories(instances: np.ndarray, table: dict[int, str], class_to_ca
 
 
 def segment_compact(segmenter: Segmenter, dataset, split: str, name: str, rgb: np.ndarray,
-                    num_instances: int) -> tuple[np.ndarray, np.ndarray]:
+                    num_instances: int, classes: dict[str, str] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Segments one image and relabels it: (instances (H, W) uint8 compact ids, 0 = background,
-    category (num_instances,) int32 before any reassignment). Raises SegmentationError naming
-    the image when its masks cannot be made or do not have the image's size."""
+    category (num_instances,) int32 before any reassignment). `classes` (class -> category):
+    default the dataset's. Raises SegmentationError naming the image when its masks cannot be
+    made or do not have the image's size."""
     from dinloc_jax.data.dataset import DatasetError
 
     try:
@@ -99,6 +104,7 @@ def segment_compact(segmenter: Segmenter, dataset, split: str, name: str, rgb: n
         raise SegmentationError(f"{split}/{name}: instance mask size {inst.shape} differs from the image "
                                 f"{rgb.shape[:2]} (segmenter {segmenter.name!r})")
     # a segmenter with its own class vocabulary (COCO for yolo) brings its class -> category table
-    classes = {**dataset.classes, **getattr(segmenter, "categories", {})}
+    base = classes if classes is not None else (dataset.classes if dataset is not None else {})
+    classes = {**base, **getattr(segmenter, "categories", {})}
     compact, category = compact_categories(inst, table, classes, num_instances)
     return compact.astype(np.uint8), category

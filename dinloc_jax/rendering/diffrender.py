@@ -12,7 +12,6 @@ squared colour difference between the render and the query (resized to the rende
 Area emitters shine on one side, so each face is turned towards the camera at the start pose.
 """
 
-from __future__ import annotations
 
 import os
 import tempfile

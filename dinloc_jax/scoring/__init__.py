@@ -14,8 +14,15 @@ from dinloc_jax.scoring.dsift import (  # noqa: F401
     query_descriptors,
     verification_error,
 )
+from dinloc_jax.scoring.gate import (  # noqa: F401
+    GATE_CORRECT,
+    GATE_RECALL,
+    calibrate_gate,
+    calibrate_gate_by_selection,
+    gated_selection_accuracy,
+    gated_selection_hits,
+)
 from dinloc_jax.scoring.learned import (  # noqa: F401
-    _SPEC,
     CHECKPOINT_VERSION,
     DEFAULT_CHECKPOINT,
     HEADS,
@@ -32,34 +39,31 @@ from dinloc_jax.scoring.learned import (  # noqa: F401
     score_many,
     target_error,
 )
+from dinloc_jax.scoring.pairs import (  # noqa: F401
+    PLACE_CELL_M,
+    SCHEDULE,
+    concatenate_pairs,
+    make_pairs,
+    perturbations,
+    place_of,
+    pose_errors,
+    split_by_place,
+)
 from dinloc_jax.scoring.scorer import (  # noqa: F401
     DSIFT_RESOLUTION,
-    SCORERS,
     Scorer,
     dsift_scorer,
     gated_errors,
     make_scorer,
+    register_scorer,
+    scorer_names,
 )
 from dinloc_jax.scoring.training import (  # noqa: F401
-    GATE_CORRECT,
-    GATE_RECALL,
-    PLACE_CELL_M,
     RANK_MARGIN,
     RANK_TEMPERATURE,
-    SCHEDULE,
-    calibrate_gate,
-    calibrate_gate_by_selection,
-    concatenate_pairs,
-    gated_selection_accuracy,
-    gated_selection_hits,
-    make_pairs,
     pairwise_ranking_loss,
-    perturbations,
-    place_of,
-    pose_errors,
     predict_from_prefix,
     sources_from_arguments,
-    split_by_place,
     train,
     train_scorer,
 )

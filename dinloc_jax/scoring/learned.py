@@ -127,7 +127,7 @@ def apply_head(cfg: ScorerConfig, h: dict, f: Float[Array, "2 h w C"]) -> Float[
 
 
 # --------------------------------------------------------------------------------- checkpoints
-DEFAULT_CHECKPOINT = Path(__file__).parent / "weights" / "scorer_lite0.npz"
+DEFAULT_CHECKPOINT = Path(__file__).resolve().parents[1] / "weights" / "scorer_lite0.npz"   # dinloc_jax/weights/
 
 
 def load_default_or(path: str | Path | None) -> tuple[ScorerConfig, dict, dict]:

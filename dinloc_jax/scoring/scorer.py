@@ -1,6 +1,7 @@
 """Candidate scoring: the stage that ranks the rendered candidate views of a query.
 
-`make_scorer(name)` returns a `Scorer`: `fn(query, query_keep, synths, synth_valid) -> errors
+`make_scorer(name)` returns a registered `Scorer` (`register_scorer` adds one; other packages add
+theirs by entry point, `dinloc_jax.plugins`): `fn(query, query_keep, synths, synth_valid) -> errors
 (C,)`, lower = better, +inf for a candidate with nothing to compare. A grey scorer receives
 query (h, w) and synths (C, h, w) in [0, 1]; a colour scorer (h, w, 3) and (C, h, w, 3) in
 [0, 1]. `size` (w, h), when set, is the resolution the candidates are rendered at for this
@@ -25,6 +26,7 @@ from typing import Callable
 import jax
 import jax.numpy as jnp
 
+from dinloc_jax.plugins import load_plugins
 from dinloc_jax.scoring import dsift
 
 
@@ -95,9 +97,33 @@ SCORERS: dict[str, Callable[[str | Path | None], Scorer]] = {
 }
 
 
+def register_scorer(name: str, scorer: Scorer | Callable[..., Scorer], *, replace: bool = False) -> None:
+    """Adds a scorer under `name`: a `Scorer` object, or a factory `(checkpoint) -> Scorer` (called
+    once per `Localizer`, with `LocalizeConfig.scorer_checkpoint`). An existing name is refused
+    unless `replace`."""
+    if name in SCORERS and not replace:
+        raise ValueError(f"scorer {name!r} is already registered (pass replace=True)")
+    if isinstance(scorer, Scorer):
+        SCORERS[name] = lambda checkpoint=None, _s=scorer: _s
+    elif callable(scorer):
+        SCORERS[name] = scorer
+    else:
+        raise TypeError(f"register_scorer({name!r}, ...) needs a Scorer or a factory, got {type(scorer).__name__}")
+
+
+def scorer_names() -> list[str]:
+    """Registered scorers, built-in first, then those of plug-ins."""
+    load_plugins()
+    return list(SCORERS)
+
+
 def make_scorer(name: str, checkpoint: str | Path | None = None) -> Scorer:
     """The scorer registered as `name` (a variant's `scorer`); `checkpoint` for the learned ones
     (default: the checkpoint shipped with the package)."""
+    load_plugins()
     if name not in SCORERS:
         raise ValueError(f"scorer {name!r} is not available (have {', '.join(SCORERS)})")
-    return SCORERS[name](checkpoint)
+    scorer = SCORERS[name](checkpoint)
+    if not isinstance(scorer, Scorer):
+        raise TypeError(f"scorer {name!r}: its factory returned {type(scorer).__name__}, not a Scorer")
+    return scorer

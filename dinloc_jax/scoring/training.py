@@ -34,164 +34,42 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dinloc_jax.scoring.learned import ScorerConfig, apply_head, encoder_spec, init_params, prepare, target_error
+from dinloc_jax.scoring.gate import (  # noqa: F401
+    GATE_CORRECT,
+    GATE_RECALL,
+    calibrate_gate,
+    calibrate_gate_by_selection,
+    gated_selection_accuracy,
+    gated_selection_hits,
+)
+from dinloc_jax.scoring.learned import ScorerConfig, apply_head, encoder_spec, init_params
+from dinloc_jax.scoring.pairs import (  # noqa: F401
+    PLACE_CELL_M,
+    SCHEDULE,
+    concatenate_pairs,
+    make_pairs,
+    perturbations,
+    place_of,
+    pose_errors,
+    split_by_place,
+)
 
-SCHEDULE = ((0.3, 15.0, 4), (0.3, 30.0, 1), (0.5, 15.0, 3), (0.5, 30.0, 1), (1.0, 15.0, 2), (1.0, 30.0, 1),
-            (2.0, 180.0, 2))
-PLACE_CELL_M = 3.0
-GATE_CORRECT = (0.25, 10.0)       # (m, deg): held-out pairs this close define the gate threshold
-GATE_RECALL = 0.95                # share of those that pass the gate
 RANK_MARGIN = 0.05                # target gap below which two candidates are not ordered by the ranking loss
 RANK_TEMPERATURE = 0.05
 
 
-def perturbations(rng: np.random.Generator, schedule=SCHEDULE) -> list[tuple[np.ndarray, np.ndarray]]:
-    """[(rotation vector (3,) rad, translation (3,) m)], the identity first, then the schedule."""
-    out = [(np.zeros(3), np.zeros(3))]
-    for t_max, a_max, n in schedule:
-        for _ in range(n):
-            axis, direction = rng.normal(size=3), rng.normal(size=3)
-            axis /= np.linalg.norm(axis)
-            direction /= np.linalg.norm(direction)
-            out.append((np.radians(rng.uniform(0, a_max)) * axis, rng.uniform(0, t_max) * direction))
-    return out
 
 
-def place_of(centre: np.ndarray, tag: str = "") -> str:
-    """The place of a camera centre (3,) m: its PLACE_CELL_M floor cell (x, y), prefixed by `tag`."""
-    cx, cy = np.floor(np.asarray(centre)[:2] / PLACE_CELL_M).astype(int)
-    return f"{tag}{cx}_{cy}"
 
 
-def pose_errors(R_est: np.ndarray, t_est: np.ndarray, R: np.ndarray, t: np.ndarray) -> tuple[float, float]:
-    """(position error m, rotation error deg) of a world-to-camera estimate against the truth."""
-    dpos = np.linalg.norm(-R_est.T @ t_est + R.T @ t)
-    cos = np.clip((np.trace(R_est @ R.T) - 1) / 2, -1, 1)
-    return float(dpos), float(np.degrees(np.arccos(cos)))
 
 
-def _hard_negatives(results: list[str | Path]) -> dict[str, list[tuple[np.ndarray, np.ndarray, float, int]]]:
-    """{query name: [(R, t, dense RootSIFT error or +inf, PnP inliers)]} of the verified candidates
-    in results files."""
-    from dinloc_jax.localization.records import read_records
-
-    out: dict[str, list] = {}
-    for path in results:
-        for name, rec in read_records(Path(str(path) + ".jsonl")).items():
-            out.setdefault(name, []).extend((np.array(c.R), np.array(c.t), np.inf if c.error is None else c.error,
-                                             int(c.inliers)) for c in rec.candidates)
-    return out
 
 
-def make_pairs(dataset_root: str | Path, map_root: str | Path, cfg: ScorerConfig, *,
-               splits: tuple[str, ...] = ("db",), hard_negatives: dict[str, list[str | Path]] | None = None,
-               max_hard: int = 25, limit: int | None = None, seed: int = 0, progress: bool = True) -> dict:
-    """Encoded pairs of one dataset: {"q_feat" (Q, h, w, C) float16 frozen-prefix features of the
-    queries, "q_painted" (Q, h, w, C) the same with dynamic pixels painted white, "s_feat"
-    (Q, P, h, w, C) of the renders, "valid" (Q, P) bool (P = 15 + max_hard, hard negatives
-    padded), "hard" (Q, P) bool, "dsift" (Q, P) the hard negatives' dense RootSIFT errors in their
-    results file (+inf when none could be computed, NaN for the other pairs), "inliers" (Q, P) their
-    PnP inliers (0 for the other pairs), "pos" / "rot" (Q, P)
-    errors (m, deg), "target" (Q, P),
-    "place" (Q,) str}. `hard_negatives` {split: [results files]} of `dinloc localize` runs."""
-    import cv2
-    from scipy.spatial.transform import Rotation
-    from tqdm import tqdm
-
-    from dinloc_jax.data.dataset import load
-    from dinloc_jax.features.efficientnet import encode
-    from dinloc_jax.geometry.pose import scale_intrinsics
-    from dinloc_jax.localization.mapping import load_map
-    from dinloc_jax.localization.pipeline import LocalizeConfig
-    from dinloc_jax.localization.stages import StageFailure, segment_query
-    from dinloc_jax.masks.segmenters import NoSegmenter, OracleSegmenter
-    from dinloc_jax.rendering.mesh import ColoredMeshRenderer
-
-    ds = load(dataset_root, splits=splits, check_files=False)
-    m = load_map(map_root)
-    renderer = ColoredMeshRenderer(m.mesh_vertices, m.mesh_faces, m.mesh_colors)
-    W, H = ds.intrinsics.width, ds.intrinsics.height
-    K = scale_intrinsics(ds.intrinsics.K, (W, H), (cfg.width, cfg.height))
-    spec, enc = encoder_spec(), init_params(jax.random.PRNGKey(0), cfg)["encoder"]
-    k = cfg.frozen_blocks
-    prefix = jax.jit(lambda x: encode(spec, enc, jax.vmap(lambda im: prepare(im, None, cfg))(x), upto=k - 1))
-    rng = np.random.default_rng(seed)
-    tag = f"{Path(dataset_root).name}/"
-    P = 1 + sum(n for *_, n in SCHEDULE) + max_hard
-    out = {key: [] for key in ("q_feat", "q_painted", "s_feat", "valid", "hard", "dsift", "inliers", "pos", "rot",
-                                   "place")}
-    gamma = LocalizeConfig().gamma
-    for split in splits:
-        hard = _hard_negatives((hard_negatives or {}).get(split, []))
-        sp = ds[split]
-        names = sp.names[:limit] if limit else sp.names
-        segmenter = OracleSegmenter() if (sp.root / "instances").is_dir() else NoSegmenter()
-        for name in tqdm(names, desc=f"scorer pairs {split}", unit="image", disable=not progress):
-            i = sp.index(name)
-            R, t = sp.R[i], sp.t[i]
-            C = -R.T @ t
-            poses, kinds, dsift, inliers = [], [], [], []
-            for rv, dt in perturbations(rng):
-                R_p = Rotation.from_rotvec(rv).as_matrix() @ R
-                poses.append((R_p, -R_p @ (C + dt)))
-                kinds.append(False)
-            for R_h, t_h, d_h, n_h in hard.get(name, [])[:max_hard]:
-                poses.append((R_h, t_h))
-                kinds.append(True)
-                dsift.append(d_h)
-                inliers.append(n_h)
-            errs = np.array([pose_errors(R_p, t_p, R, t) for R_p, t_p in poses])
-            rgb_full = ds.read_rgb(split, name)
-            try:
-                dynamic = segment_query(segmenter, ds, split, name, rgb_full, gamma).dynamic
-            except StageFailure:
-                dynamic = np.zeros(rgb_full.shape[:2], bool)
-            q = cv2.resize(rgb_full, (cfg.width, cfg.height), interpolation=cv2.INTER_AREA)
-            painted = np.where(cv2.resize(dynamic.astype(np.uint8), (cfg.width, cfg.height),
-                                          interpolation=cv2.INTER_NEAREST)[..., None] > 0, 255, q)
-            renders, _, _ = renderer.render_views(K, poses, cfg.width, cfg.height)
-            feats = [np.asarray(prefix(jnp.asarray(np.stack(chunk), jnp.float32)), np.float16)
-                     for chunk in np.array_split(np.concatenate([[q, painted], renders]), -(-(len(poses) + 2) // 8))]
-            feats = np.concatenate(feats)
-            n = len(poses)
-            s_feat = np.zeros((P,) + feats.shape[1:], np.float16)
-            s_feat[:n] = feats[2:]
-            pad = np.zeros(P - n)
-            out["q_feat"].append(feats[0])
-            out["q_painted"].append(feats[1])
-            out["s_feat"].append(s_feat)
-            out["valid"].append(np.arange(P) < n)
-            out["hard"].append(np.concatenate([kinds, pad]).astype(bool))
-            out["dsift"].append(np.concatenate([np.full(n - len(dsift), np.nan), dsift, np.full(P - n, np.nan)]))
-            out["inliers"].append(np.concatenate([np.zeros(n - len(inliers)), inliers, pad]).astype(np.int32))
-            out["pos"].append(np.concatenate([errs[:, 0], pad]))
-            out["rot"].append(np.concatenate([errs[:, 1], pad]))
-            out["place"].append(place_of(C, tag))
-    pairs = {key: np.stack(v) for key, v in out.items()}
-    pairs["target"] = np.asarray(target_error(pairs["rot"], pairs["pos"]), np.float32)
-    return pairs
 
 
-def concatenate_pairs(parts: list[dict]) -> dict:
-    return {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
 
 
-def split_by_place(places: np.ndarray, held_out: float = 0.2, seed: int = 0,
-                   must_hold: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Boolean (Q,) train / test masks: whole places held out (at least one each side when
-    possible). `must_hold` (Q,) bool: when given, at least one held-out place has such an image
-    (the query images with hard negatives, so that the gate is calibrated on them too)."""
-    uniq = np.unique(places)
-    rng = np.random.default_rng(seed)
-    n_test = min(max(1, int(round(held_out * len(uniq)))), max(len(uniq) - 1, 1))
-    order = rng.permutation(uniq)
-    if must_hold is not None and must_hold.any():
-        wanted = set(np.unique(places[must_hold]).tolist())
-        first = next(p for p in order if p in wanted)
-        order = np.array([first] + [p for p in order if p != first])
-    test_places = set(order[:n_test].tolist())
-    test = np.array([p in test_places for p in places])
-    return ~test, test
 
 
 def _adam(grads, state, lr, b1=0.9, b2=0.999, eps=1e-8):
@@ -204,67 +82,14 @@ def _adam(grads, state, lr, b1=0.9, b2=0.999, eps=1e-8):
     return upd, (m, v, step)
 
 
-def calibrate_gate(pred: np.ndarray, pos: np.ndarray, rot: np.ndarray) -> float:
-    """A recall threshold: the GATE_RECALL quantile of the predictions of the held-out pairs within
-    GATE_CORRECT, so that share of good candidates passes (the authors fixed it at 0.18)."""
-    good = (pos <= GATE_CORRECT[0]) & (rot <= GATE_CORRECT[1])
-    return float(np.quantile(pred[good], GATE_RECALL)) if good.any() else 0.18
 
 
-def gated_selection_hits(threshold: float, pred: list[np.ndarray], dsift: list[np.ndarray],
-                         good: list[np.ndarray], inliers: list[np.ndarray] | None = None,
-                         tolerance: float = 0.0) -> np.ndarray:
-    """(Q,) bool: whether each query's gated choice is good. Per query, the candidates predicted
-    within `threshold` (all when none is, scoring.gated_errors) ranked as the pipeline ranks them,
-    `stages.selection_ranking` of their dense RootSIFT errors with PnP `inliers` and `tolerance`
-    (0: lowest error wins)."""
-    from dinloc_jax.localization.stages import selection_ranking
-
-    hits = []
-    for i, (p, d, g) in enumerate(zip(pred, dsift, good)):
-        passed = p <= threshold
-        errors = np.where(passed, d, np.inf) if passed.any() else d
-        ranking = selection_ranking(errors, np.zeros(len(d)) if inliers is None else inliers[i], tolerance)
-        hits.append(bool(ranking.size and g[int(ranking[0])]))
-    return np.array(hits, bool)
 
 
-def gated_selection_accuracy(threshold: float, pred: list[np.ndarray], dsift: list[np.ndarray],
-                             good: list[np.ndarray], inliers: list[np.ndarray] | None = None,
-                             tolerance: float = 0.0) -> float:
-    """Share of queries whose gated choice is good (`gated_selection_hits`; 0 for no query)."""
-    return _hit_rate(gated_selection_hits(threshold, pred, dsift, good, inliers, tolerance))
 
 
-def _hit_rate(hits: np.ndarray) -> float:
-    return float(hits.mean()) if hits.size else 0.0
 
 
-def calibrate_gate_by_selection(pred: list[np.ndarray], dsift: list[np.ndarray], good: list[np.ndarray],
-                                inliers: list[np.ndarray] | None = None, tolerance: float = 0.0,
-                                require_significant: bool = True) -> tuple[float, dict]:
-    """The gate threshold that maximises `gated_selection_accuracy` on held-out training queries
-    (their pipeline candidates: predicted errors, dense RootSIFT errors, whether each is within
-    GATE_CORRECT, PnP inliers, the selection's tolerance); among equals the largest (the gate that
-    drops least). With `require_significant`, a gate is adopted only when its gain over no gate is
-    significant (paired bootstrap 95 % interval above 0): a gain of a query or two on a few dozen
-    held-out queries is noise, and a gate that drops the good candidate loses the query. Returns
-    the threshold (+inf when not adopted) and {"queries", "tolerance", "accuracy_without_gate",
-    "accuracy_with_gate", "best_threshold", "gain_pp", "gain_ci_pp", "won", "lost", "adopted"}."""
-    from dinloc_jax.evaluation.statistics import paired_comparison
-
-    grid = np.unique(np.concatenate(pred + [np.array([np.inf])]))           # ascending: +inf (no gate) last
-    hits = [gated_selection_hits(float(t), pred, dsift, good, inliers, tolerance) for t in grid]
-    acc = np.array([_hit_rate(h) for h in hits])
-    i_best = int(np.flatnonzero(acc == acc.max())[-1])
-    best, without = float(grid[i_best]), hits[-1]
-    gain = paired_comparison(without, hits[i_best])
-    adopted = bool(np.isfinite(best) and (not require_significant or gain.ci95[0] > 0))
-    return (best if adopted else float("inf")), {
-        "queries": len(pred), "tolerance": tolerance,
-        "accuracy_without_gate": float(without.mean()) if len(pred) else 0.0,
-        "accuracy_with_gate": float(acc.max()), "best_threshold": best, "gain_pp": gain.difference,
-        "gain_ci_pp": list(gain.ci95), "won": gain.won, "lost": gain.lost, "adopted": adopted}
 
 
 def pairwise_ranking_loss(pred, target, valid, margin: float = RANK_MARGIN, temperature: float = RANK_TEMPERATURE):

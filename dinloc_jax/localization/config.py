@@ -1,0 +1,60 @@
+"""The settings of one localization run (`LocalizeConfig`) and the error of a query dataset that
+does not fit its map (`LocalizeError`). The CLI's `dinloc localize` options and their defaults
+come from these fields."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from dinloc_jax.localization.variants import get_variant
+
+
+@dataclass(frozen=True)
+class LocalizeConfig:
+    variant: str = "inloc"           # a registered variant (`register_variant`): which masks go where
+    scorer: str | None = None        # a registered scorer overriding the variant's (None: the variant's)
+    retrieval_k: int = 10            # database images per query (k)
+    candidates: int = 10             # poses verified by rendering (l)
+    gamma: int = 400                 # px, query masks smaller than this become static (paper: 'gamma')
+    delta: float = 3e-5              # beta threshold for unknown masks (ratio form, see masks.py)
+    min_track_length: int = 3
+    pnp_threshold_px: float = 8.0
+    pnp_hypotheses: int = 256        # RANSAC samples per problem (the maximum on the adaptive path)
+    pnp_adaptive: bool = False       # adaptive rounds (pnp.ransac_pnp); the k problems of a query differ a lot
+    pnp_confidence: float = 0.999
+    max_correspondences: int = 2048  # padded size of each PnP problem
+    verification_scale: float = 1 / 3
+    selection_tolerance: float | None = None  # errors this close to the lowest tie -> most inliers (None: scorer's)
+    segmenter: str = "oracle"
+    scorer_checkpoint: str | None = None   # the learned scorers' checkpoint (None: the one shipped)
+    refine: bool = False             # featuremetric refinement of the best candidates (dinloc_jax.localization.refine)
+    refine_top: int = 1              # candidates refined, in selection order (1: the selected one)
+    refine_keep_inliers: float = 0.95  # a refined pose must keep this share of its PnP pose's inliers
+    refine_score_tolerance: float = 0.01  # a refined pose may score this much worse (the scorer's noise at cm scale)
+    refine_anchors: bool = True      # the PnP inliers' reprojection cost joins the refinement's (refine.refine_pose)
+    refine_features: str = "intensity"  # the refinement's dense features: "intensity" or "dsift" (refine.RefineConfig)
+    verification_texture: int = 0    # database images projected onto the verification renders (0: mesh colours)
+    refine_texture: int = 3          # database images projected onto the refinement's renders (0: mesh colours)
+    seed: int = 0
+
+    def __post_init__(self):
+        get_variant(self.variant)
+        if self.scorer is not None:
+            from dinloc_jax.scoring.scorer import scorer_names
+
+            if self.scorer not in scorer_names():
+                raise ValueError(f"unknown scorer {self.scorer!r}; choose one of {', '.join(scorer_names())}")
+
+    @property
+    def scorer_name(self) -> str:
+        """The scorer in force: `scorer`, or the variant's."""
+        return self.scorer or get_variant(self.variant).scorer
+
+    def tolerance_for(self, scorer) -> float:
+        """The selection tolerance in force with `scorer` (a `scoring.Scorer`): `selection_tolerance`,
+        or the scorer's resolution when it is None."""
+        return scorer.resolution if self.selection_tolerance is None else float(self.selection_tolerance)
+
+
+class LocalizeError(ValueError):
+    """The query dataset does not fit the map (message names the file)."""
