@@ -21,6 +21,8 @@ import os
 from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
+from dinloc_jax.jax_setup import enable_compilation_cache
+
 MAX_RESTARTS = 3
 
 
@@ -75,7 +77,6 @@ class _Worker:
     def __init__(self, setup: Callable, work: Callable, torch_threads: int, *args):
         import torch
 
-        from dinloc_jax.jax_setup import enable_compilation_cache
 
         enable_compilation_cache()          # compiled kernels shared with the driver's runs, across workers
         torch.set_num_threads(torch_threads)   # the driver's count, not Ray's 1 (see the module docstring)

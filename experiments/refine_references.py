@@ -31,7 +31,7 @@ from scipy.spatial.transform import Rotation
 from tqdm import tqdm
 
 from dinloc_jax.data.dataset import load
-from dinloc_jax.geometry.pose import scale_intrinsics
+from dinloc_jax.geometry.camera import scale_intrinsics
 from dinloc_jax.jax_setup import enable_compilation_cache
 from dinloc_jax.localization.mapping import load_map
 from dinloc_jax.localization.refine import RefineConfig, refine_pose

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from dinloc_jax.geometry.pose import scale_intrinsics
+from dinloc_jax.geometry.camera import scale_intrinsics
 from render import cameras, io, layout, models, placement
 from render import textures as tx
 from render.mitsuba_scene import PointLight, SceneRenderer, Shape, init_mitsuba

@@ -7,13 +7,13 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from dinloc_jax.geometry.camera import scale_intrinsics
 from dinloc_jax.geometry.pose import (
     Pose,
     PoseFileError,
     format_pose_line,
     parse_pose_line,
     read_pose_file,
-    scale_intrinsics,
     write_pose_file,
 )
 
@@ -64,3 +64,10 @@ def test_scale_intrinsics_maps_pixel_centres(old, new):
     corners = (Ks @ ray)[:2].T
     np.testing.assert_allclose(corners, [[-0.5, -0.5], [new[0] - 0.5, new[1] - 0.5]], atol=1e-9)
     np.testing.assert_allclose(scale_intrinsics(Ks, new, old), K, atol=1e-9)
+    # the JAX path (traced, float32) gives the same matrix
+    import jax
+    import jax.numpy as jnp
+
+    Kj = jax.jit(lambda k: scale_intrinsics(k, old, new))(jnp.asarray(K, jnp.float32))
+    assert Kj.dtype == jnp.float32
+    np.testing.assert_allclose(np.asarray(Kj), Ks, rtol=1e-6, atol=1e-4)

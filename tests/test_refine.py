@@ -86,7 +86,7 @@ def test_a_half_resolution_reference_refines_as_well_as_a_full_one(seed):
     """The pipeline renders its references at half the query's size: the reference's features must
     be taken at the query level's pixel size (same smoothing, gradients in the same units), or
     the cost's minimum moves away from the truth."""
-    from dinloc_jax.geometry.pose import scale_intrinsics
+    from dinloc_jax.geometry.camera import scale_intrinsics
 
     rng = np.random.default_rng(seed)
     phases, (R_ref, t_ref, ref_grey, ref_depth), (R_q, t_q, q_grey) = _scene(rng)

@@ -1,31 +1,88 @@
-"""The dataset format (reader, writer) and converters of real recordings (TUM RGB-D, 7-Scenes)."""
+"""The dataset format (reader, writer) and converters of real recordings (TUM RGB-D, 7-Scenes).
 
-from dinloc_jax.data.dataset import (  # noqa: F401
-    SPLITS,
-    CATEGORY_NAMES,
-    DatasetError,
-    Intrinsics,
-    Split,
-    Dataset,
-    read_poses,
-    load,
+Every public name of the submodules is available here (imported on first use).
+
+Every public name of the submodules is available here (imported on first use).
+
+Every public name of the submodules is available here (imported on first use).
+
+Every public name of the submodules is available here (imported on first use).
+
+Every public name of the submodules is available here (imported on first use)."""
+
+from importlib import import_module
+
+_SUBMODULES = (
+    "dataset",
+    "convert",
 )
-from dinloc_jax.data.convert import (  # noqa: F401
-    TUM_CAMERAS,
-    TUM_DEPTH_FACTOR,
-    SEVENSCENES_K,
-    TUM_DEFAULT_BLOCK_S,
-    SEVENSCENES_DEFAULT_BLOCK,
-    ConvertError,
-    Camera,
-    tum_camera,
-    Frame,
-    tum_frames,
-    register_depth_in_time,
-    sevenscenes_frames,
-    sevenscenes_camera,
-    assign_splits,
-    undistort_maps,
-    convert_tum,
-    convert_7scenes,
-)
+_EXPORTS = {
+    "SPLITS": "dinloc_jax.data.dataset",
+    "CATEGORY_NAMES": "dinloc_jax.data.dataset",
+    "DatasetError": "dinloc_jax.data.dataset",
+    "Intrinsics": "dinloc_jax.data.dataset",
+    "Split": "dinloc_jax.data.dataset",
+    "Dataset": "dinloc_jax.data.dataset",
+    "read_poses": "dinloc_jax.data.dataset",
+    "load": "dinloc_jax.data.dataset",
+    "TUM_CAMERAS": "dinloc_jax.data.convert",
+    "TUM_DEPTH_FACTOR": "dinloc_jax.data.convert",
+    "SEVENSCENES_K": "dinloc_jax.data.convert",
+    "TUM_DEFAULT_BLOCK_S": "dinloc_jax.data.convert",
+    "SEVENSCENES_DEFAULT_BLOCK": "dinloc_jax.data.convert",
+    "ConvertError": "dinloc_jax.data.convert",
+    "Camera": "dinloc_jax.data.convert",
+    "tum_camera": "dinloc_jax.data.convert",
+    "Frame": "dinloc_jax.data.convert",
+    "tum_frames": "dinloc_jax.data.convert",
+    "register_depth_in_time": "dinloc_jax.data.convert",
+    "sevenscenes_frames": "dinloc_jax.data.convert",
+    "sevenscenes_camera": "dinloc_jax.data.convert",
+    "assign_splits": "dinloc_jax.data.convert",
+    "undistort_maps": "dinloc_jax.data.convert",
+    "convert_tum": "dinloc_jax.data.convert",
+    "convert_7scenes": "dinloc_jax.data.convert",
+}
+__all__ = [
+    "CATEGORY_NAMES",
+    "Camera",
+    "ConvertError",
+    "Dataset",
+    "DatasetError",
+    "Frame",
+    "Intrinsics",
+    "SEVENSCENES_DEFAULT_BLOCK",
+    "SEVENSCENES_K",
+    "SPLITS",
+    "Split",
+    "TUM_CAMERAS",
+    "TUM_DEFAULT_BLOCK_S",
+    "TUM_DEPTH_FACTOR",
+    "assign_splits",
+    "convert_7scenes",
+    "convert_tum",
+    "load",
+    "read_poses",
+    "register_depth_in_time",
+    "sevenscenes_camera",
+    "sevenscenes_frames",
+    "tum_camera",
+    "tum_frames",
+    "undistort_maps",
+]
+
+
+def __getattr__(name: str):
+    # Submodules are imported on first use: importing the package stays light and no package
+    # import can close a cycle between the layers.
+    if name in _EXPORTS:
+        value = getattr(import_module(_EXPORTS[name]), name)
+        globals()[name] = value
+        return value
+    if name in _SUBMODULES:
+        return import_module(f"{__name__}.{name}")
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(list(globals()) + __all__)

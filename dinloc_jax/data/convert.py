@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from dinloc_jax.data.dataset import Intrinsics
+from dinloc_jax.geometry.pose import Pose, write_pose_file
 
 # TUM RGB-D colour cameras: fx, fy, cx, cy and the radial-tangential distortion d0..d4
 # (k1, k2, p1, p2, k3), from the benchmark's documentation.
@@ -297,7 +298,6 @@ def _write(frames: list[Frame], splits: list[str], cam: Camera, out: Path, depth
     import cv2
     from tqdm import tqdm
 
-    from dinloc_jax.geometry.pose import Pose, write_pose_file
 
     if out.exists() and any(out.iterdir()):
         if not force:

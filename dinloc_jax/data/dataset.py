@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from dinloc_jax.geometry.pose import PoseFileError, read_pose_file
 
 SPLITS = ("db", "query", "query_static", "query_dynamic")   # `query`: converted real data
 CATEGORY_NAMES = ("static", "dynamic", "unknown")
@@ -121,7 +122,6 @@ def _imread(path: Path, channels: int, dtype=np.uint8) -> np.ndarray:
 
 def read_poses(path: Path) -> tuple[list[str], np.ndarray, np.ndarray]:
     """Reads `name qw qx qy qz tx ty tz` lines -> names, R (N, 3, 3), t (N, 3)."""
-    from dinloc_jax.geometry.pose import PoseFileError, read_pose_file
 
     try:
         poses = read_pose_file(path)

@@ -28,6 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from dinloc_jax.data.dataset import load
 from dinloc_jax.evaluation.ablation_inputs import (  # noqa: F401
     CACHE_VERSION,
     GRID_FIELDS,
@@ -48,6 +49,9 @@ from dinloc_jax.evaluation.ablation_report import (  # noqa: F401
 )
 from dinloc_jax.localization import stages
 from dinloc_jax.localization.config import LocalizeConfig
+from dinloc_jax.localization.localizer import Localizer
+from dinloc_jax.localization.mapping import load_map
+from dinloc_jax.localization.pipeline import DatasetQueries
 from dinloc_jax.masks import criteria as masks
 from dinloc_jax.threads import single_threaded_blas
 
@@ -282,10 +286,6 @@ def run_ablation(map_root: str | Path, dataset_root: str | Path, split: str, out
 
     from tqdm import tqdm
 
-    from dinloc_jax.data.dataset import load
-    from dinloc_jax.localization.localizer import Localizer
-    from dinloc_jax.localization.mapping import load_map
-    from dinloc_jax.localization.pipeline import DatasetQueries
 
     if mode not in ("batched", "loop"):
         raise AblationError(f"mode {mode!r}: choose 'batched' or 'loop'")

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from dinloc_jax.evaluation.ablation_inputs import GRID_FIELDS, SettingResult
+from dinloc_jax.evaluation.evaluate import THRESHOLDS, pose_errors, summarize, threshold_key
 from dinloc_jax.localization.config import LocalizeConfig
 
 METRIC_COLUMNS = ("pct_0.25m_10deg", "pct_0.5m_10deg", "pct_1m_10deg", "median_pos_m", "median_rot_deg")
@@ -23,7 +24,6 @@ def _ground_truth(ds, split, names):
 
 
 def _metrics_row(setting: LocalizeConfig, answers: list[SettingResult], R_gt, t_gt, seed: int) -> dict:
-    from dinloc_jax.evaluation.evaluate import THRESHOLDS, pose_errors, summarize, threshold_key
 
     names = list(range(len(answers)))
     found = {i: (a.R, a.t) for i, a in enumerate(answers) if a.R is not None}

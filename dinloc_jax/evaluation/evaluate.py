@@ -24,7 +24,10 @@ from pathlib import Path
 
 import numpy as np
 
+from dinloc_jax.data.dataset import load
 from dinloc_jax.evaluation.statistics import PairedComparison, bootstrap_ci, paired_comparison
+from dinloc_jax.geometry.pose import PoseFileError, read_pose_file
+from dinloc_jax.localization.records import read_records
 
 THRESHOLDS = ((0.25, 10.0), (0.5, 10.0), (1.0, 10.0))
 MISS_CAUSES = ("failed", "retrieval", "pose", "selection")
@@ -46,7 +49,6 @@ class EvaluateError(ValueError):
 
 def read_results(path: str | Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """`name qw qx qy qz tx ty tz` lines -> {name: (R (3, 3), t (3,))}."""
-    from dinloc_jax.geometry.pose import PoseFileError, read_pose_file
 
     path = Path(path)
     if not path.exists():
@@ -170,8 +172,6 @@ def evaluate(results: list[str | Path], dataset_root: str | Path, split: str, ou
     `comparisons`, the paired comparison of B against A in `out`/comparisons.json. Returns
     {"rows": {label: summary, and `label (occupancy > 30%)`}, "analysis": {label: miss analysis},
     "comparisons": {"B vs A": {threshold: PairedComparison}}, "text": the markdown of table.md}."""
-    from dinloc_jax.data.dataset import load
-    from dinloc_jax.localization.records import read_records
 
     out = Path(out)
     labels = labels or [Path(r).name.removesuffix(".txt") for r in results]

@@ -11,8 +11,16 @@ from pathlib import Path
 
 import numpy as np
 
+from dinloc_jax.data.dataset import load
 from dinloc_jax.evaluation.evaluate import hits_at, pose_errors
 from dinloc_jax.evaluation.statistics import bootstrap_ci
+from dinloc_jax.geometry.pose import Pose, write_pose_file
+from dinloc_jax.jax_setup import enable_compilation_cache
+from dinloc_jax.localization.config import LocalizeConfig
+from dinloc_jax.localization.localizer import Localizer
+from dinloc_jax.localization.mapping import MapConfig, MapError, build_map, load_map
+from dinloc_jax.localization.pipeline import DatasetQueries
+from dinloc_jax.localization.stages import reprojection_errors
 
 REAL_THRESHOLDS = ((0.05, 2.0), (0.1, 5.0), (0.25, 10.0))
 
@@ -76,7 +84,6 @@ def ground_truth_consistency(uv: np.ndarray, X: np.ndarray, K: np.ndarray, est: 
     reprojection residual (px) of the estimate's inliers (within `inlier_px` under `est`) under
     `gt` and under `est`, and their count. A ground truth that explains its own map's matches
     worse than the estimate does bounds the precision any estimator can show against it."""
-    from dinloc_jax.localization.stages import reprojection_errors
 
     r_est = reprojection_errors(uv, X, K, *est)
     inl = r_est <= inlier_px
@@ -114,12 +121,6 @@ def run_real(map_root: Path, data: Path, out: Path, variants: list[str], *, segm
     out/table.md, out/metrics.json, out/failures/*.jpg (the worst queries). Returns the rows."""
     from tqdm import tqdm
 
-    from dinloc_jax.data.dataset import load
-    from dinloc_jax.geometry.pose import Pose, write_pose_file
-    from dinloc_jax.localization.config import LocalizeConfig
-    from dinloc_jax.localization.localizer import Localizer
-    from dinloc_jax.localization.mapping import load_map
-    from dinloc_jax.localization.pipeline import DatasetQueries
 
     out.mkdir(parents=True, exist_ok=True)
     ds = load(data, splits=("db", split), check_files=False)
@@ -254,8 +255,6 @@ def add_experiment_arguments(ap, default_out: str, block_help: str) -> None:
 
 def run_experiment(args, convert) -> int:
     """convert(data folder, split rule) if needed, build (or reuse) the map, `run_real`, print."""
-    from dinloc_jax.jax_setup import enable_compilation_cache
-    from dinloc_jax.localization.mapping import MapConfig, MapError, build_map, load_map
 
     enable_compilation_cache()
     data, map_dir = args.out / "data", args.out / "map"

@@ -21,7 +21,14 @@ from pathlib import Path
 
 import numpy as np
 
+from dinloc_jax.data.dataset import load
+from dinloc_jax.evaluation.evaluate import THRESHOLDS, EvaluateError, evaluate, pose_errors, read_results, threshold_key
+from dinloc_jax.geometry.camera import scale_intrinsics
+from dinloc_jax.localization.mapping import load_map
+from dinloc_jax.localization.records import read_records
 from dinloc_jax.masks import criteria as masks
+from dinloc_jax.masks.segmenters import OracleSegmenter, SegmentationError, segment_compact
+from dinloc_jax.rendering.mesh import ColoredMeshRenderer
 
 REPORT_WIDTH = 400          # px, the largest image width in the report
 POINTS_3D = 25_000          # map points shown in the 3D view
@@ -34,13 +41,6 @@ def build_report(results: str | Path, map_root: str | Path, dataset_root: str | 
     import cv2
     from tqdm import tqdm
 
-    from dinloc_jax.data.dataset import load
-    from dinloc_jax.evaluation.evaluate import EvaluateError, evaluate, pose_errors, read_results
-    from dinloc_jax.geometry.pose import scale_intrinsics
-    from dinloc_jax.localization.mapping import load_map
-    from dinloc_jax.localization.records import read_records
-    from dinloc_jax.masks.segmenters import OracleSegmenter, SegmentationError, segment_compact
-    from dinloc_jax.rendering.mesh import ColoredMeshRenderer
 
     results, out = Path(results), Path(out)
     label = label or results.name.removesuffix(".txt")
@@ -116,7 +116,6 @@ def _save(out: Path, name: str, rgb: np.ndarray) -> str:
 
 
 def _query_entry(name, index, rec, pos, rot, files, sp) -> dict:
-    from dinloc_jax.evaluation.evaluate import pose_errors
 
     cands = []
     if rec is not None and rec.candidates:
@@ -157,7 +156,6 @@ def _fmt(x: float, digits: int) -> str:
 
 
 def _summary_html(ev: dict) -> str:
-    from dinloc_jax.evaluation.evaluate import THRESHOLDS, threshold_key
 
     rows = []
     for label, r in ev["rows"].items():

@@ -1,32 +1,85 @@
 """Image features (the torch side of the shell): local features and their matching (XFeat, ALIKED,
 LightGlue, SIFT), the on-disk feature cache, the EfficientNet-Lite0 encoder in JAX and the global
-descriptor of retrieval."""
+descriptor of retrieval.
 
-from dinloc_jax.features.efficientnet import (  # noqa: F401
-    BlockSpec,
-    ConvSpec,
-    Lite0Spec,
-    encode,
-    from_torch,
-    load_lite0,
-    normalise,
+Every public name of the submodules is available here (imported on first use).
+
+Every public name of the submodules is available here (imported on first use).
+
+Every public name of the submodules is available here (imported on first use).
+
+Every public name of the submodules is available here (imported on first use).
+
+Every public name of the submodules is available here (imported on first use)."""
+
+from importlib import import_module
+
+_SUBMODULES = (
+    "local",
+    "efficientnet",
+    "retrieval",
 )
-from dinloc_jax.features.local import (  # noqa: F401
-    BACKENDS,
-    ROW_BLOCK,
-    Extractor,
-    FeatureCache,
-    FeatureError,
-    Features,
-    batched_mutual_nearest_neighbours,
-    extract_split,
-    match_many,
-    mutual_nearest_neighbours,
-)
-from dinloc_jax.features.retrieval import (  # noqa: F401
-    GlobalDescriptor,
-    cosine_similarity,
-    describe_split,
-    recall_at_k,
-    top_k,
-)
+_EXPORTS = {
+    "BACKENDS": "dinloc_jax.features.local",
+    "FeatureError": "dinloc_jax.features.local",
+    "Features": "dinloc_jax.features.local",
+    "Extractor": "dinloc_jax.features.local",
+    "match_many": "dinloc_jax.features.local",
+    "ROW_BLOCK": "dinloc_jax.features.local",
+    "batched_mutual_nearest_neighbours": "dinloc_jax.features.local",
+    "mutual_nearest_neighbours": "dinloc_jax.features.local",
+    "FeatureCache": "dinloc_jax.features.local",
+    "extract_split": "dinloc_jax.features.local",
+    "ConvSpec": "dinloc_jax.features.efficientnet",
+    "BlockSpec": "dinloc_jax.features.efficientnet",
+    "Lite0Spec": "dinloc_jax.features.efficientnet",
+    "from_torch": "dinloc_jax.features.efficientnet",
+    "load_lite0": "dinloc_jax.features.efficientnet",
+    "encode": "dinloc_jax.features.efficientnet",
+    "normalise": "dinloc_jax.features.efficientnet",
+    "GlobalDescriptor": "dinloc_jax.features.retrieval",
+    "describe_split": "dinloc_jax.features.retrieval",
+    "cosine_similarity": "dinloc_jax.features.retrieval",
+    "top_k": "dinloc_jax.features.retrieval",
+    "recall_at_k": "dinloc_jax.features.retrieval",
+}
+__all__ = [
+    "BACKENDS",
+    "BlockSpec",
+    "ConvSpec",
+    "Extractor",
+    "FeatureCache",
+    "FeatureError",
+    "Features",
+    "GlobalDescriptor",
+    "Lite0Spec",
+    "ROW_BLOCK",
+    "batched_mutual_nearest_neighbours",
+    "cosine_similarity",
+    "describe_split",
+    "encode",
+    "extract_split",
+    "from_torch",
+    "load_lite0",
+    "match_many",
+    "mutual_nearest_neighbours",
+    "normalise",
+    "recall_at_k",
+    "top_k",
+]
+
+
+def __getattr__(name: str):
+    # Submodules are imported on first use: importing the package stays light and no package
+    # import can close a cycle between the layers.
+    if name in _EXPORTS:
+        value = getattr(import_module(_EXPORTS[name]), name)
+        globals()[name] = value
+        return value
+    if name in _SUBMODULES:
+        return import_module(f"{__name__}.{name}")
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(list(globals()) + __all__)

@@ -1,44 +1,99 @@
 """Pure geometry kernels (JAX / NumPy): the camera model, the one `Pose` type and pose files, the
-epipolar criterion (paper Eq. 2-3), Lambda Twist P3P, batched LO-RANSAC PnP and the TSDF fusion."""
+epipolar criterion (paper Eq. 2-3), Lambda Twist P3P, batched LO-RANSAC PnP and the TSDF fusion.
 
-from dinloc_jax.geometry.camera import (  # noqa: F401
-    backproject,
-    camera_center,
-    pose_error,
-    project,
-    rotation_angle,
-    skew,
-    so3_exp,
+Every public name of the submodules is available here (imported on first use).
+
+Every public name of the submodules is available here (imported on first use).
+
+Every public name of the submodules is available here (imported on first use).
+
+Every public name of the submodules is available here (imported on first use).
+
+Every public name of the submodules is available here (imported on first use)."""
+
+from importlib import import_module
+
+_SUBMODULES = (
+    "camera",
+    "pose",
+    "epipolar",
+    "p3p",
+    "ransac",
+    "tsdf",
 )
-from dinloc_jax.geometry.epipolar import (  # noqa: F401
-    fundamental_from_poses,
-    sampson_error,
-    verify_matches,
-)
-from dinloc_jax.geometry.p3p import (  # noqa: F401
-    REFINE,
-    eigh_sym3,
-    p3p,
-)
-from dinloc_jax.geometry.pose import (  # noqa: F401
-    Pose,
-    PoseFileError,
-    format_pose_line,
-    parse_pose_line,
-    read_pose_file,
-    scale_intrinsics,
-    write_pose_file,
-)
-from dinloc_jax.geometry.ransac import (  # noqa: F401
-    PnPHypotheses,
-    PnPResult,
-    pnp_hypotheses,
-    ransac_from_hypotheses,
-    ransac_pnp,
-)
-from dinloc_jax.geometry.tsdf import (  # noqa: F401
-    Volume,
-    empty_volume,
-    extract_mesh,
-    integrate,
-)
+_EXPORTS = {
+    "project": "dinloc_jax.geometry.camera",
+    "backproject": "dinloc_jax.geometry.camera",
+    "camera_center": "dinloc_jax.geometry.camera",
+    "rotation_angle": "dinloc_jax.geometry.camera",
+    "pose_error": "dinloc_jax.geometry.camera",
+    "skew": "dinloc_jax.geometry.camera",
+    "so3_exp": "dinloc_jax.geometry.camera",
+    "scale_intrinsics": "dinloc_jax.geometry.camera",
+    "PoseFileError": "dinloc_jax.geometry.pose",
+    "Pose": "dinloc_jax.geometry.pose",
+    "format_pose_line": "dinloc_jax.geometry.pose",
+    "parse_pose_line": "dinloc_jax.geometry.pose",
+    "read_pose_file": "dinloc_jax.geometry.pose",
+    "write_pose_file": "dinloc_jax.geometry.pose",
+    "fundamental_from_poses": "dinloc_jax.geometry.epipolar",
+    "sampson_error": "dinloc_jax.geometry.epipolar",
+    "verify_matches": "dinloc_jax.geometry.epipolar",
+    "REFINE": "dinloc_jax.geometry.p3p",
+    "eigh_sym3": "dinloc_jax.geometry.p3p",
+    "PnPResult": "dinloc_jax.geometry.ransac",
+    "ransac_pnp": "dinloc_jax.geometry.ransac",
+    "PnPHypotheses": "dinloc_jax.geometry.ransac",
+    "pnp_hypotheses": "dinloc_jax.geometry.ransac",
+    "ransac_from_hypotheses": "dinloc_jax.geometry.ransac",
+    "Volume": "dinloc_jax.geometry.tsdf",
+    "empty_volume": "dinloc_jax.geometry.tsdf",
+    "integrate": "dinloc_jax.geometry.tsdf",
+    "extract_mesh": "dinloc_jax.geometry.tsdf",
+}
+__all__ = [
+    "PnPHypotheses",
+    "PnPResult",
+    "Pose",
+    "PoseFileError",
+    "REFINE",
+    "Volume",
+    "backproject",
+    "camera_center",
+    "eigh_sym3",
+    "empty_volume",
+    "extract_mesh",
+    "format_pose_line",
+    "fundamental_from_poses",
+    "integrate",
+    "parse_pose_line",
+    "pnp_hypotheses",
+    "pose_error",
+    "project",
+    "ransac_from_hypotheses",
+    "ransac_pnp",
+    "read_pose_file",
+    "rotation_angle",
+    "sampson_error",
+    "scale_intrinsics",
+    "skew",
+    "so3_exp",
+    "verify_matches",
+    "write_pose_file",
+]
+
+
+def __getattr__(name: str):
+    # Submodules are imported on first use: importing the package stays light and no package
+    # import can close a cycle between the layers.
+    if name in _EXPORTS:
+        value = getattr(import_module(_EXPORTS[name]), name)
+        globals()[name] = value
+        return value
+    if name in _SUBMODULES:
+        return import_module(f"{__name__}.{name}")
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(list(globals()) + __all__)

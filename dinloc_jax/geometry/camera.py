@@ -8,7 +8,9 @@ degrees in reports. All functions are pure, jit-able and vmap-able.
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
 
 
@@ -70,3 +72,17 @@ def so3_exp(w: Float[Array, "3"]) -> Float[Array, "3 3"]:
     b = jnp.where(small, 0.5 - th2 / 24.0, (1.0 - jnp.cos(th)) / (th2 + 1e-30))
     W = skew(w)
     return jnp.eye(3, dtype=w.dtype) + a * W + b * (W @ W)
+
+
+def scale_intrinsics(K, old_size: tuple[float, float], new_size: tuple[float, float]):
+    """(3, 3) intrinsics of an image resized from old_size = (width, height) to new_size, with pixel
+    centres at integers: f' = f s and c' = (c + 0.5) s - 0.5 per axis (s = new / old). The one home
+    of this rule: a NumPy K gives NumPy float64, a JAX K (traceable) a JAX array of its dtype."""
+    (W, H), (w, h) = old_size, new_size
+    is_jax = isinstance(K, jax.Array)
+    K = K if is_jax else np.asarray(K, np.float64)
+    sx, sy = w / W, h / H
+    rows = [[sx * K[0, 0], sx * K[0, 1], (K[0, 2] + 0.5) * w / W - 0.5],
+            [sy * K[1, 0], sy * K[1, 1], (K[1, 2] + 0.5) * h / H - 0.5],
+            [K[2, 0], K[2, 1], K[2, 2]]]
+    return jnp.stack([jnp.stack(r) for r in rows]) if is_jax else np.array(rows, np.float64)

@@ -1,5 +1,5 @@
-"""The library's conventions in one place (NumPy side): the pose type, the `name qw qx qy qz tx ty
-tz` pose lines, and intrinsics for resized images.
+"""The library's conventions in one place (NumPy side): the pose type and the `name qw qx qy qz tx
+ty tz` pose lines (intrinsics of resized images: `camera.scale_intrinsics`).
 
 A pose is world-to-camera, x_cam = R @ X + t, camera centre C = -R^T t (paper Eq. 1); OpenCV
 camera axes (x right, y down, z forward); pixel (u, v) = (column, row), the centre of the
@@ -94,14 +94,3 @@ def write_pose_file(path: str | Path, poses: dict[str, Pose] | list[tuple[str, P
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text("\n".join(lines) + ("\n" if lines else ""))
     tmp.replace(path)
-
-
-def scale_intrinsics(K: np.ndarray, old_size: tuple[float, float], new_size: tuple[float, float]) -> np.ndarray:
-    """(3, 3) intrinsics of an image resized from old_size = (width, height) to new_size, with
-    pixel centres at integers: f' = f * s and c' = (c + 0.5) * s - 0.5 per axis (s = new / old)."""
-    sx, sy = new_size[0] / old_size[0], new_size[1] / old_size[1]
-    K = np.asarray(K, np.float64)
-    out = np.diag([sx, sy, 1.0]) @ K
-    out[0, 2] = (K[0, 2] + 0.5) * new_size[0] / old_size[0] - 0.5
-    out[1, 2] = (K[1, 2] + 0.5) * new_size[1] / old_size[1] - 0.5
-    return out

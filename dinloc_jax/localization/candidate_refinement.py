@@ -9,14 +9,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dinloc_jax.geometry.pose import scale_intrinsics
+from dinloc_jax.geometry.camera import scale_intrinsics
+from dinloc_jax.localization.refine import refine_pose
 from dinloc_jax.localization.stage_types import Correspondences, RefinedPoses
 from dinloc_jax.localization.texture_views import texture_renders
 
 
 @lru_cache(maxsize=None)
 def _refine_kernel(cfg):
-    from dinloc_jax.localization.refine import refine_pose
 
     return jax.jit(jax.vmap(lambda R, t, K, q, keep, g, d, K_r, R_r, t_r, a_uv, a_X, a_v: refine_pose(
         R, t, K, q, keep, g, d, K_r, R_r, t_r, cfg, a_uv, a_X, a_v),

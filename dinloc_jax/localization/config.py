@@ -7,6 +7,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from dinloc_jax.localization.variants import get_variant
+from dinloc_jax.scoring.scorer import scorer_names
 
 
 @dataclass(frozen=True)
@@ -40,7 +41,6 @@ class LocalizeConfig:
     def __post_init__(self):
         get_variant(self.variant)
         if self.scorer is not None:
-            from dinloc_jax.scoring.scorer import scorer_names
 
             if self.scorer not in scorer_names():
                 raise ValueError(f"unknown scorer {self.scorer!r}; choose one of {', '.join(scorer_names())}")

@@ -18,6 +18,7 @@ from typing import NamedTuple
 import jax
 import numpy as np
 
+from dinloc_jax.data.dataset import load
 from dinloc_jax.features.local import Extractor, FeatureCache, Features
 from dinloc_jax.features.retrieval import GlobalDescriptor
 from dinloc_jax.geometry.pose import Pose
@@ -127,7 +128,6 @@ class Localizer:
 
     def __init__(self, map_: Map | str | Path, config: LocalizeConfig = LocalizeConfig(), *,
                  scorer: Scorer | None = None, segmenter: Segmenter | None = None, write_caches: bool = True):
-        from dinloc_jax.data.dataset import load
 
         self.map = map_ if isinstance(map_, Map) else load_map(map_)
         self.config, self.write_caches, self.fresh = config, write_caches, {}

@@ -19,6 +19,12 @@ from pathlib import Path
 
 import numpy as np
 
+from dinloc_jax import distributed
+from dinloc_jax.data.dataset import load
+from dinloc_jax.features.local import Extractor, FeatureCache, extract_split
+from dinloc_jax.features.retrieval import GlobalDescriptor, describe_split, top_k
+from dinloc_jax.geometry.epipolar import verify_matches
+from dinloc_jax.geometry.tsdf import Volume, empty_volume, extract_mesh
 from dinloc_jax.localization.map_store import (  # noqa: F401
     FORMAT_VERSION,
     Map,
@@ -27,6 +33,17 @@ from dinloc_jax.localization.map_store import (  # noqa: F401
     cache_dir,
     load_map,
 )
+from dinloc_jax.localization.map_workers import (
+    TSDF_SHARD_IMAGES,
+    _chunks,
+    _fuse_shard,
+    _match_chunk,
+    _matcher,
+    _prefill_caches_on_ray,
+    _tsdf_worker,
+)
+from dinloc_jax.masks.criteria import NUM_INSTANCES, keypoint_instances, mask_sizes, reassign_small_by_size
+from dinloc_jax.masks.segmenters import SegmentationError, make_segmenter, segment_compact
 
 
 def _union_tracks(num_points: int, image_of: np.ndarray, edges: np.ndarray):
@@ -57,7 +74,6 @@ def _verify_pairs(K, R, t, pairs, matches, keypoints_of, threshold_px, pad=None)
     import jax
     import jax.numpy as jnp
 
-    from dinloc_jax.geometry.epipolar import verify_matches
 
     pad = pad or max([len(m) for m in matches] + [1])
     pad = int(2 ** np.ceil(np.log2(max(pad, 16))))
@@ -93,8 +109,6 @@ def _segment_database(ds, names: list[str], keypoints_of, config: MapConfig, pro
     import jax.numpy as jnp
     from tqdm import tqdm
 
-    from dinloc_jax.masks.criteria import NUM_INSTANCES, keypoint_instances, mask_sizes, reassign_small_by_size
-    from dinloc_jax.masks.segmenters import SegmentationError, make_segmenter, segment_compact
 
     segmenter = make_segmenter(config.segmenter)
     sizes_fn = jax.jit(mask_sizes, static_argnums=1)
@@ -136,93 +150,22 @@ def _keypoint_xyz(kp: np.ndarray, depth: np.ndarray, K: np.ndarray, R: np.ndarra
     return X.astype(np.float32)
 
 
-TSDF_SHARD_IMAGES = 144      # images fused into one partial volume; fixed, so the sums do not depend on workers
-TSDF_BATCH = 36
 
 
-def _fuse_shard(state: tuple, job: tuple) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """One TSDF shard: its db images (job = (R (n,3,3), t (n,3), names)) read at the grid's
-    stride and fused, in batches of TSDF_BATCH, into an empty volume of the map's grid; state =
-    (grid (origin, voxel size, dims, K at the stride, stride), dataset). Returns the shard's
-    (tsdf_sum, weight, color_sum). The images are read where the shard is fused, so only the
-    shards in flight are in memory (at the paper preset's 1344 x 756 all of them would be 1.8 MB
-    an image) and the driver reads none of them."""
-    from dinloc_jax.geometry.tsdf import Volume, integrate
-
-    (origin, voxel, dims, K_s, s), ds = state
-    R, t, names = job
-    vol = Volume(origin, voxel, np.zeros(dims, np.float32), np.zeros(dims, np.float32),
-                 np.zeros((*dims, 3), np.float32))
-    for b in range(0, len(R), TSDF_BATCH):
-        sl = slice(b, b + TSDF_BATCH)
-        depths = np.stack([ds.read_depth("db", n)[::s, ::s] for n in names[sl]])
-        rgbs = np.stack([ds.read_rgb("db", n)[::s, ::s] for n in names[sl]])
-        vol = integrate(vol, K_s, R[sl], t[sl], depths, rgbs)
-    return vol.tsdf_sum, vol.weight, vol.color_sum
 
 
-def _tsdf_worker(grid: tuple, root: str) -> tuple:
-    from dinloc_jax.data.dataset import load
-
-    return grid, load(root, splits=("db",), check_files=False)
 
 
-def _dataset_worker(kind: str, root: str, features: str, max_keypoints: int, retrieval_width: int):
-    from dinloc_jax.data.dataset import load
-    from dinloc_jax.features.local import Extractor
-    from dinloc_jax.features.retrieval import GlobalDescriptor
-
-    ds = load(root, splits=("db",), check_files=False)
-    describe = Extractor(features, max_keypoints).extract if kind == "features" else GlobalDescriptor(retrieval_width)
-    return ds, describe
 
 
-def _describe_chunk(state, names: list[str]) -> dict:
-    ds, describe = state
-    return {n: describe(ds.read_rgb("db", n)) for n in names}
 
 
-def _matcher(features: str, max_keypoints: int, feats: dict, size: tuple[int, int]):
-    from dinloc_jax.features.local import Extractor
-
-    return Extractor(features, max_keypoints), feats, size
 
 
-def _match_chunk(state, pairs: list[tuple[str, str]]) -> list:
-    extractor, feats, size = state
-    return [extractor.match(feats[a], feats[b], size) for a, b in pairs]
 
 
-def _chunks(items: list, size: int) -> list[list]:
-    return [items[i:i + size] for i in range(0, len(items), size)]
 
 
-def _prefill_caches_on_ray(ds, names: list[str], config: MapConfig, cdir: Path, workers: int, address: str | None,
-                           progress: bool) -> None:
-    """Features and global descriptors of the database images missing from the caches, computed
-    by Ray workers (16 images an item) and written by this process."""
-    import h5py
-
-    from dinloc_jax import distributed
-    from dinloc_jax.features.local import FeatureCache
-
-    cache = FeatureCache(cdir, config.features)
-    jobs = _chunks([n for n in names if cache.get(f"db/{n}") is None], 16)
-    args = (str(ds.root), config.features, config.max_keypoints, config.retrieval_width)
-    for _, got in distributed.run_pool(_dataset_worker, ("features", *args), _describe_chunk, jobs,
-                                       workers=workers, address=address, desc="features db", unit="img",
-                                       progress=progress, weights=[len(c) for c in jobs]):
-        cache.put_many({f"db/{k}": v for k, v in got.items()})
-    gpath = cdir / "global-efficientnet_lite0.h5"
-    gpath.parent.mkdir(parents=True, exist_ok=True)
-    with h5py.File(gpath, "a") as f:
-        jobs = _chunks([n for n in names if f"db/{n}" not in f], 16)
-    for _, got in distributed.run_pool(_dataset_worker, ("retrieval", *args), _describe_chunk, jobs,
-                                       workers=workers, address=address, desc="retrieval db", unit="img",
-                                       progress=progress, weights=[len(c) for c in jobs]):
-        with h5py.File(gpath, "a") as f:
-            for k, v in got.items():
-                f[f"db/{k}"] = v
 
 
 def build_map(dataset_root: str | Path, out: str | Path, config: MapConfig = MapConfig(), *,
@@ -235,7 +178,6 @@ def build_map(dataset_root: str | Path, out: str | Path, config: MapConfig = Map
     one-process map (the TSDF is always fused in fixed shards of TSDF_SHARD_IMAGES images, summed
     in shard order, whoever fuses them)."""
     with contextlib.ExitStack() as stack:
-        from dinloc_jax import distributed
 
         if distributed.wanted(workers, ray_address):
             stack.enter_context(distributed.ray_session(workers, ray_address))
@@ -246,11 +188,6 @@ def _build_map(dataset_root, out, config: MapConfig, progress: bool, force: bool
                ray_address: str | None) -> Map:
     from tqdm import tqdm
 
-    from dinloc_jax import distributed
-    from dinloc_jax.data.dataset import load
-    from dinloc_jax.features.local import Extractor, FeatureCache, extract_split
-    from dinloc_jax.features.retrieval import GlobalDescriptor, describe_split, top_k
-    from dinloc_jax.geometry.tsdf import Volume, empty_volume, extract_mesh
 
     on_ray = distributed.wanted(workers, ray_address)
 

@@ -22,7 +22,8 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
-from dinloc_jax.geometry.camera import so3_exp
+from dinloc_jax.geometry.camera import scale_intrinsics, so3_exp
+from dinloc_jax.scoring.dsift import dense_rootsift
 
 
 @dataclass(frozen=True)
@@ -89,7 +90,6 @@ def feature_map(grey: Float[Array, "H W"], keep: Bool[Array, "H W"], scale: floa
     g = jax.image.resize(grey, shape, method="linear", antialias=True)
     k = jax.image.resize(keep.astype(grey.dtype), shape, method="linear", antialias=True) > 0.99
     if kind == "dsift":
-        from dinloc_jax.scoring.dsift import dense_rootsift
 
         desc, valid = dense_rootsift(g, bin_size=dsift_bin, step=1)
         b = 3 * dsift_bin // 2
@@ -145,13 +145,6 @@ def _project(R, t, K_l, X):
     zs = jnp.where(z > 1e-3, z, 1.0)
     uv = jnp.stack([K_l[0, 0] * xc[:, 0] / zs + K_l[0, 2], K_l[1, 1] * xc[:, 1] / zs + K_l[1, 2]], 1)
     return uv, z > 1e-3
-
-
-def _level_intrinsics(K, scale_x, scale_y):
-    """K for an image resized by (scale_x, scale_y) with the half-pixel rule."""
-    return jnp.array([[K[0, 0] * scale_x, 0.0, (K[0, 2] + 0.5) * scale_x - 0.5],
-                      [0.0, K[1, 1] * scale_y, (K[1, 2] + 0.5) * scale_y - 0.5],
-                      [0.0, 0.0, 1.0]], K.dtype)
 
 
 def _retract(R, t, delta):
@@ -263,7 +256,7 @@ def refine_pose(R: Float[Array, "3 3"], t: Float[Array, "3"], K: Float[Array, "3
         # resolution), so that both are smoothed alike and their gradients are in the same units.
         fr, kr = feature_map(ref_grey, jnp.ones_like(ref_grey, bool), s * W / Wr, cfg.sigma, cfg.features,
                              cfg.dsift_bin)
-        K_l = _level_intrinsics(K.astype(dt), fq.shape[1] / W, fq.shape[0] / H)
+        K_l = scale_intrinsics(K.astype(dt), (W, H), (fq.shape[1], fq.shape[0]))
         sx, sy = fr.shape[1] / Wr, fr.shape[0] / Hr
         uv_level = jnp.stack([(uv_ref[:, 0] + 0.5) * sx - 0.5, (uv_ref[:, 1] + 0.5) * sy - 0.5], 1)
         f_ref, inside = _bilinear(fr, uv_level)

@@ -20,7 +20,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from dinloc_jax.data.dataset import DatasetError
 from dinloc_jax.features.local import Features, match_many
+from dinloc_jax.features.retrieval import cosine_similarity, top_k
 from dinloc_jax.geometry import ransac as pnp
 
 # The stages' typed values and the later steps live in their own modules; `stages` is the one
@@ -52,6 +54,7 @@ from dinloc_jax.localization.verification import (  # noqa: F401
     selection_ranking,
 )
 from dinloc_jax.masks import criteria as masks
+from dinloc_jax.masks.segmenters import SegmentationError, segment_compact
 
 # ----------------------------------------------------------------------------------- kernels
 _reassign_small = jax.jit(masks.reassign_small_masks)
@@ -125,7 +128,6 @@ def _pnp_kernel(threshold_px: float, num_hypotheses: int, confidence: float):
 def read_query(dataset, split: str, name: str, size: tuple[int, int]) -> np.ndarray:
     """The query photo (H, W, 3) uint8; size = (W, H) the map's. Fails with `unreadable_image`
     or `wrong_size`."""
-    from dinloc_jax.data.dataset import DatasetError
 
     try:
         rgb = dataset.read_rgb(split, name)
@@ -141,7 +143,6 @@ def segment_query(segmenter, dataset, split: str, name: str, rgb: np.ndarray, ga
     """Instance masks of the query (Algorithm 1, lines 13-14): segment, relabel compactly, small
     unknown masks (< gamma px) made static. `dataset` None: a photo outside any dataset (its class
     -> category table is `classes`, the map's). Fails with `no_masks`."""
-    from dinloc_jax.masks.segmenters import SegmentationError, segment_compact
 
     try:
         inst, cat = segment_compact(segmenter, dataset, split, name, rgb, num_instances, classes=classes)
@@ -172,7 +173,6 @@ def query_keypoints(features: Features, query_masks: QueryMasks | None, pad_to: 
 def retrieve(describer, rgb: np.ndarray, keep: np.ndarray | None, database_desc: np.ndarray, k: int) -> Retrieved:
     """Top-k database images by the global descriptor (line 16); `keep` (H, W) bool leaves the
     other pixels out of the query's descriptor (None: the whole image)."""
-    from dinloc_jax.features.retrieval import cosine_similarity, top_k
 
     g = describer(rgb, keep)[None]
     idx = top_k(g, database_desc, k)[0]

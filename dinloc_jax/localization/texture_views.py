@@ -10,10 +10,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from dinloc_jax.rendering.texturing import project_colours
+
 
 @lru_cache(maxsize=None)
 def _texture_kernel(tolerance_m: float):
-    from dinloc_jax.rendering.texturing import project_colours
 
     return jax.jit(jax.vmap(lambda c, d, K, R, t, im, dp, K_db, R_db, t_db: project_colours(
         c, d, K, R, t, im, dp, K_db, R_db, t_db, tolerance_m), in_axes=(0, 0, None, 0, 0, 0, 0, None, 0, 0)))

@@ -7,9 +7,10 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
-from dinloc_jax.geometry.pose import scale_intrinsics
+from dinloc_jax.geometry.camera import scale_intrinsics
 from dinloc_jax.localization.stage_types import PoseCandidates, Renders, Selection
 from dinloc_jax.localization.texture_views import texture_renders
+from dinloc_jax.scoring.scorer import gated_errors
 
 
 def render_candidates(renderer, poses: PoseCandidates, order: np.ndarray, K: np.ndarray, size: tuple[int, int],
@@ -44,7 +45,6 @@ def score_candidates(scorer, rgb: np.ndarray, dynamic: np.ndarray | None, render
     (D-InLoc); None compares every pixel. `scorer`: a `scoring.Scorer` (`make_scorer`); one with a
     `gate` needs the same candidates rendered at the gate's size as `gate_renders` (unless its
     threshold is infinite: then the gate cannot change the errors and is not run)."""
-    from dinloc_jax.scoring.scorer import gated_errors
 
     errors = _score(scorer, rgb, dynamic, renders)
     gate = scorer.active_gate

@@ -1,37 +1,96 @@
 """Instance masks of moving objects: the small-mask reassignment (gamma), the beta criterion (paper
-Eq. 4, delta), and the segmenters (oracle ground truth, none, YOLOv5s-seg)."""
+Eq. 4, delta), and the segmenters (oracle ground truth, none, YOLOv5s-seg).
 
-from dinloc_jax.masks.criteria import (  # noqa: F401
-    NUM_INSTANCES,
-    criterion_from_ids,
-    keep_by_ids,
-    keep_matches,
-    keypoint_instances,
-    mask_sizes,
-    moving_object_criterion,
-    reassign_small_by_size,
-    reassign_small_masks,
-    reassign_unknown_masks,
+Every public name of the submodules is available here (imported on first use).
+
+Every public name of the submodules is available here (imported on first use).
+
+Every public name of the submodules is available here (imported on first use).
+
+Every public name of the submodules is available here (imported on first use).
+
+Every public name of the submodules is available here (imported on first use)."""
+
+from importlib import import_module
+
+_SUBMODULES = (
+    "criteria",
+    "segmenters",
+    "yolo",
 )
-from dinloc_jax.masks.segmenters import (  # noqa: F401
-    CATEGORY_IDS,
-    COCO_CATEGORIES,
-    SEGMENTERS,
-    NoSegmenter,
-    OracleSegmenter,
-    SegmentationError,
-    Segmenter,
-    compact_categories,
-    make_segmenter,
-    segment_compact,
-)
-from dinloc_jax.masks.yolo import (  # noqa: F401
-    CATEGORIES,
-    COCO_NAMES,
-    WHEEL,
-    YoloSegmenter,
-    YoloUnavailable,
-    checkpoint_path,
-    load_checkpoint,
-    postprocess,
-)
+_EXPORTS = {
+    "NUM_INSTANCES": "dinloc_jax.masks.criteria",
+    "mask_sizes": "dinloc_jax.masks.criteria",
+    "reassign_small_masks": "dinloc_jax.masks.criteria",
+    "reassign_small_by_size": "dinloc_jax.masks.criteria",
+    "keypoint_instances": "dinloc_jax.masks.criteria",
+    "moving_object_criterion": "dinloc_jax.masks.criteria",
+    "criterion_from_ids": "dinloc_jax.masks.criteria",
+    "reassign_unknown_masks": "dinloc_jax.masks.criteria",
+    "keep_matches": "dinloc_jax.masks.criteria",
+    "keep_by_ids": "dinloc_jax.masks.criteria",
+    "CATEGORY_IDS": "dinloc_jax.masks.segmenters",
+    "COCO_CATEGORIES": "dinloc_jax.masks.segmenters",
+    "SegmentationError": "dinloc_jax.masks.segmenters",
+    "Segmenter": "dinloc_jax.masks.segmenters",
+    "OracleSegmenter": "dinloc_jax.masks.segmenters",
+    "NoSegmenter": "dinloc_jax.masks.segmenters",
+    "SEGMENTERS": "dinloc_jax.masks.segmenters",
+    "make_segmenter": "dinloc_jax.masks.segmenters",
+    "compact_categories": "dinloc_jax.masks.segmenters",
+    "segment_compact": "dinloc_jax.masks.segmenters",
+    "WHEEL": "dinloc_jax.masks.yolo",
+    "CATEGORIES": "dinloc_jax.masks.yolo",
+    "COCO_NAMES": "dinloc_jax.masks.yolo",
+    "YoloUnavailable": "dinloc_jax.masks.yolo",
+    "checkpoint_path": "dinloc_jax.masks.yolo",
+    "load_checkpoint": "dinloc_jax.masks.yolo",
+    "postprocess": "dinloc_jax.masks.yolo",
+    "YoloSegmenter": "dinloc_jax.masks.yolo",
+}
+__all__ = [
+    "CATEGORIES",
+    "CATEGORY_IDS",
+    "COCO_CATEGORIES",
+    "COCO_NAMES",
+    "NUM_INSTANCES",
+    "NoSegmenter",
+    "OracleSegmenter",
+    "SEGMENTERS",
+    "SegmentationError",
+    "Segmenter",
+    "WHEEL",
+    "YoloSegmenter",
+    "YoloUnavailable",
+    "checkpoint_path",
+    "compact_categories",
+    "criterion_from_ids",
+    "keep_by_ids",
+    "keep_matches",
+    "keypoint_instances",
+    "load_checkpoint",
+    "make_segmenter",
+    "mask_sizes",
+    "moving_object_criterion",
+    "postprocess",
+    "reassign_small_by_size",
+    "reassign_small_masks",
+    "reassign_unknown_masks",
+    "segment_compact",
+]
+
+
+def __getattr__(name: str):
+    # Submodules are imported on first use: importing the package stays light and no package
+    # import can close a cycle between the layers.
+    if name in _EXPORTS:
+        value = getattr(import_module(_EXPORTS[name]), name)
+        globals()[name] = value
+        return value
+    if name in _SUBMODULES:
+        return import_module(f"{__name__}.{name}")
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(list(globals()) + __all__)

@@ -11,7 +11,9 @@ from typing import Protocol
 
 import numpy as np
 
+from dinloc_jax.data.dataset import DatasetError
 from dinloc_jax.masks.criteria import DYNAMIC, STATIC, UNKNOWN
+from dinloc_jax.masks.yolo import YoloSegmenter, checkpoint_path
 
 CATEGORY_IDS = {"static": STATIC, "dynamic": DYNAMIC, "unknown": UNKNOWN}
 # The paper's table for COCO classes: person dynamic; background, tv, refrigerator static; the rest unknown.
@@ -55,7 +57,6 @@ class NoSegmenter:
 
 # Segmenters by name (`LocalizeConfig.segmenter`); a real segmenter registers a factory here.
 def _yolo():
-    from dinloc_jax.masks.yolo import YoloSegmenter, checkpoint_path
 
     checkpoint_path()          # fails now, with how to install the extra, rather than at the first image
     return YoloSegmenter()
@@ -94,7 +95,6 @@ def segment_compact(segmenter: Segmenter, dataset, split: str, name: str, rgb: n
     category (num_instances,) int32 before any reassignment). `classes` (class -> category):
     default the dataset's. Raises SegmentationError naming the image when its masks cannot be
     made or do not have the image's size."""
-    from dinloc_jax.data.dataset import DatasetError
 
     try:
         inst, table = segmenter(dataset, split, name, rgb)

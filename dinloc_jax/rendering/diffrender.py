@@ -20,6 +20,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from dinloc_jax.geometry.camera import scale_intrinsics
 from dinloc_jax.rendering.mesh import init_mitsuba
 
 
@@ -71,8 +72,7 @@ class DifferentiableMeshRenderer:
         W, H = size
         self.size = (max(8, int(round(W * cfg.scale))), max(8, int(round(H * cfg.scale))))
         w, h = self.size
-        self.K = np.array([[K[0, 0] * w / W, 0, (K[0, 2] + 0.5) * w / W - 0.5],
-                           [0, K[1, 1] * h / H, (K[1, 2] + 0.5) * h / H - 0.5], [0, 0, 1.0]])
+        self.K = scale_intrinsics(K, (W, H), (w, h))
         mesh = mi.Mesh("map", len(vertices), len(faces))
         p = mi.traverse(mesh)
         p["vertex_positions"] = mi.Float(self.vertices.astype(np.float32).ravel())

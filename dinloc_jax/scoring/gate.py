@@ -6,6 +6,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from dinloc_jax.evaluation.statistics import paired_comparison
+from dinloc_jax.localization.stages import selection_ranking
+
 GATE_CORRECT = (0.25, 10.0)       # (m, deg): held-out pairs this close define the gate threshold
 
 
@@ -26,7 +29,6 @@ def gated_selection_hits(threshold: float, pred: list[np.ndarray], dsift: list[n
     within `threshold` (all when none is, scoring.gated_errors) ranked as the pipeline ranks them,
     `stages.selection_ranking` of their dense RootSIFT errors with PnP `inliers` and `tolerance`
     (0: lowest error wins)."""
-    from dinloc_jax.localization.stages import selection_ranking
 
     hits = []
     for i, (p, d, g) in enumerate(zip(pred, dsift, good)):
@@ -59,7 +61,6 @@ def calibrate_gate_by_selection(pred: list[np.ndarray], dsift: list[np.ndarray],
     held-out queries is noise, and a gate that drops the good candidate loses the query. Returns
     the threshold (+inf when not adopted) and {"queries", "tolerance", "accuracy_without_gate",
     "accuracy_with_gate", "best_threshold", "gain_pp", "gain_ci_pp", "won", "lost", "adopted"}."""
-    from dinloc_jax.evaluation.statistics import paired_comparison
 
     grid = np.unique(np.concatenate(pred + [np.array([np.inf])]))           # ascending: +inf (no gate) last
     hits = [gated_selection_hits(float(t), pred, dsift, good, inliers, tolerance) for t in grid]

@@ -10,6 +10,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from dinloc_jax.data.dataset import load
+from dinloc_jax.features.efficientnet import encode
+from dinloc_jax.geometry.camera import scale_intrinsics
+from dinloc_jax.localization.config import LocalizeConfig
+from dinloc_jax.localization.mapping import load_map
+from dinloc_jax.localization.records import read_records
+from dinloc_jax.localization.stages import StageFailure, segment_query
+from dinloc_jax.masks.segmenters import NoSegmenter, OracleSegmenter
+from dinloc_jax.rendering.mesh import ColoredMeshRenderer
 from dinloc_jax.scoring.learned import ScorerConfig, encoder_spec, init_params, prepare, target_error
 
 SCHEDULE = ((0.3, 15.0, 4), (0.3, 30.0, 1), (0.5, 15.0, 3), (0.5, 30.0, 1), (1.0, 15.0, 2), (1.0, 30.0, 1),
@@ -47,7 +56,6 @@ def pose_errors(R_est: np.ndarray, t_est: np.ndarray, R: np.ndarray, t: np.ndarr
 def _hard_negatives(results: list[str | Path]) -> dict[str, list[tuple[np.ndarray, np.ndarray, float, int]]]:
     """{query name: [(R, t, dense RootSIFT error or +inf, PnP inliers)]} of the verified candidates
     in results files."""
-    from dinloc_jax.localization.records import read_records
 
     out: dict[str, list] = {}
     for path in results:
@@ -72,14 +80,6 @@ def make_pairs(dataset_root: str | Path, map_root: str | Path, cfg: ScorerConfig
     from scipy.spatial.transform import Rotation
     from tqdm import tqdm
 
-    from dinloc_jax.data.dataset import load
-    from dinloc_jax.features.efficientnet import encode
-    from dinloc_jax.geometry.pose import scale_intrinsics
-    from dinloc_jax.localization.config import LocalizeConfig
-    from dinloc_jax.localization.mapping import load_map
-    from dinloc_jax.localization.stages import StageFailure, segment_query
-    from dinloc_jax.masks.segmenters import NoSegmenter, OracleSegmenter
-    from dinloc_jax.rendering.mesh import ColoredMeshRenderer
 
     ds = load(dataset_root, splits=splits, check_files=False)
     m = load_map(map_root)

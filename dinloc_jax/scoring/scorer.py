@@ -28,6 +28,7 @@ import jax.numpy as jnp
 
 from dinloc_jax.plugins import load_plugins
 from dinloc_jax.scoring import dsift
+from dinloc_jax.scoring.learned import load_default_or, score_many
 
 
 @dataclass(frozen=True)
@@ -67,7 +68,6 @@ def gated_errors(predicted, dsift_errors, threshold):
 
 
 def _learned(name: str, checkpoint: str | Path | None) -> Scorer:
-    from dinloc_jax.scoring.learned import load_default_or, score_many
 
     cfg, params, prov = load_default_or(checkpoint)
 

@@ -34,6 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from dinloc_jax.features.efficientnet import encode
 from dinloc_jax.scoring.gate import (  # noqa: F401
     GATE_CORRECT,
     GATE_RECALL,
@@ -42,7 +43,7 @@ from dinloc_jax.scoring.gate import (  # noqa: F401
     gated_selection_accuracy,
     gated_selection_hits,
 )
-from dinloc_jax.scoring.learned import ScorerConfig, apply_head, encoder_spec, init_params
+from dinloc_jax.scoring.learned import ScorerConfig, apply_head, encoder_spec, init_params, save_checkpoint
 from dinloc_jax.scoring.pairs import (  # noqa: F401
     PLACE_CELL_M,
     SCHEDULE,
@@ -53,6 +54,7 @@ from dinloc_jax.scoring.pairs import (  # noqa: F401
     pose_errors,
     split_by_place,
 )
+from dinloc_jax.scoring.scorer import DSIFT_RESOLUTION
 
 RANK_MARGIN = 0.05                # target gap below which two candidates are not ordered by the ranking loss
 RANK_TEMPERATURE = 0.05
@@ -106,7 +108,6 @@ def pairwise_ranking_loss(pred, target, valid, margin: float = RANK_MARGIN, temp
 def predict_from_prefix(cfg: ScorerConfig, params: dict, fq, fs):
     """The scorer's prediction from the cached frozen-prefix features of a query and a render
     (the outputs of block frozen_blocks - 1)."""
-    from dinloc_jax.features.efficientnet import encode
 
     f = encode(encoder_spec(), params["encoder"], jnp.stack([fq, fs]).astype(jnp.float32), start=cfg.frozen_blocks)
     return apply_head(cfg, params["head"], f)
@@ -309,8 +310,6 @@ def train_scorer(sources: list[dict], out: str | Path, cfg: ScorerConfig = Score
     held-out metrics, the gate threshold) and returns the report. The gate is calibrated for the
     selection at `selection_tolerance` (None: the one `learned+dsift` uses by default, dense
     RootSIFT's resolution)."""
-    from dinloc_jax.scoring.learned import save_checkpoint
-    from dinloc_jax.scoring.scorer import DSIFT_RESOLUTION
 
     out = Path(out).with_suffix("")
     t0 = time.perf_counter()
