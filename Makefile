@@ -24,13 +24,9 @@ test-fast: $(STAMP)
 	$(PY) -m pytest -q -m "not slow" tests
 
 # The API reference from the docstrings (pdoc), warnings as errors, into docs/api/.
-DOC_MODULES := dinloc_jax dinloc_jax.geometry dinloc_jax.features dinloc_jax.masks dinloc_jax.scoring \
-	dinloc_jax.rendering dinloc_jax.localization dinloc_jax.evaluation dinloc_jax.data dinloc_jax.plugins \
-	dinloc_jax.distributed dinloc_jax.cli
 docs: $(STAMP)
 	rm -rf docs/api
-	$(PY) -W error::UserWarning -m pdoc --docformat markdown -o docs/api $(DOC_MODULES)
-	@echo "API reference in docs/api/index.html"
+	$(PY) tools/build_docs.py docs/api
 
 bench: $(STAMP)
 	@set -e; for b in benchmarks/bench_*.py; do echo "== $$b"; $(PY) $$b; done

@@ -1,5 +1,7 @@
 """`dinloc` command line: generate or convert datasets, build maps, localize, evaluate, report, demo.
-Errors in the user's input end with a one-line message and exit code 2."""
+Errors in the user's input end with a one-line message and exit code 2. Each subcommand imports
+the library's modules when it runs, not at the top: torch, Mitsuba and Ray take seconds to import,
+and `dinloc --help` should not wait for them."""
 
 from __future__ import annotations
 
@@ -22,8 +24,13 @@ def _cmd_build_map(args) -> int:
     from dinloc_jax.localization.mapping import MapConfig, build_map
 
     enable_compilation_cache()
+    segmenter = args.segmenter
+    if segmenter is None:           # the dataset's own masks when it has them, else none
+        segmenter = "oracle" if (Path(args.dataset) / "db" / "instances").is_dir() else "none"
+        if segmenter == "none":
+            print(f"{args.dataset}: no instance masks (db/instances/ is absent): building with --segmenter none")
     m = build_map(args.dataset, args.out, MapConfig(features=args.features, pairs_per_image=args.pairs,
-                                                    segmenter=args.segmenter), force=args.force,
+                                                    segmenter=segmenter), force=args.force,
                   workers=args.workers, ray_address=args.ray_address)
     info = m.info
     print(f"map {args.out}: {info['num_images']} images, {info['num_keypoints']} keypoints, {info['num_pairs']} pairs, "
@@ -72,13 +79,25 @@ def _add_config_option(p, flag: str, field: str, help_text: str) -> None:
     p.add_argument(flag, dest=field, type=cast, default=default, help=help_text + shown)
 
 
+def _map_segmenter(map_root: str) -> str:
+    """The segmenter a map was built with (its map.json), `oracle` when that cannot be read (then
+    `localize` itself reports the map's problem)."""
+    import json
+
+    try:
+        return json.loads((Path(map_root) / "map.json").read_text())["config"]["segmenter"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return "oracle"
+
+
 def _cmd_localize(args) -> int:
     from dinloc_jax.jax_setup import enable_compilation_cache
     from dinloc_jax.localization.config import LocalizeConfig
     from dinloc_jax.localization.pipeline import localize
 
     enable_compilation_cache()
-    cfg = LocalizeConfig(variant=args.variant, scorer=args.scorer, segmenter=args.segmenter,
+    segmenter = args.segmenter or _map_segmenter(args.map)
+    cfg = LocalizeConfig(variant=args.variant, scorer=args.scorer, segmenter=segmenter,
                          **{field: getattr(args, field) for _, field, _ in LOCALIZE_OPTIONS})
     summary = localize(args.map, args.dataset, args.split, args.out, cfg, limit=args.limit, workers=args.workers,
                        ray_address=args.ray_address)
@@ -187,8 +206,8 @@ def _localize_parser(sub) -> None:
                     help="which masks go where, and the scorer (registered variants, plug-ins included)")
     lo.add_argument("--scorer", default=None, choices=scorer_names(),
                     help="candidate scorer overriding the variant's (registered scorers, plug-ins included)")
-    lo.add_argument("--segmenter", default=base.segmenter, choices=list(SEGMENTERS),
-                    help="query segmenter (the map's own)")
+    lo.add_argument("--segmenter", default=None, choices=list(SEGMENTERS),
+                    help="query segmenter (default: the one the map was built with)")
     for flag, field, help_text in LOCALIZE_OPTIONS:
         _add_config_option(lo, flag, field, help_text)
     lo.add_argument("--limit", type=int, default=None, help="only the first N queries")
@@ -196,12 +215,7 @@ def _localize_parser(sub) -> None:
     lo.set_defaults(func=_cmd_localize)
 
 
-def build_parser() -> argparse.ArgumentParser:
-    from dinloc_jax.masks.segmenters import SEGMENTERS
-
-    p = argparse.ArgumentParser(prog="dinloc", description=__doc__)
-    sub = p.add_subparsers(dest="command", required=True)
-
+def _generate_parser(sub) -> None:
     g = sub.add_parser("generate", help="render a dataset with movable objects (Mitsuba 3)")
     g.add_argument("--preset", required=True, help="tiny | small | medium | paper")
     g.add_argument("--seed", type=int, default=0)
@@ -215,20 +229,25 @@ def build_parser() -> argparse.ArgumentParser:
     _add_ray_arguments(g)
     g.set_defaults(func=_cmd_generate)
 
+
+def _build_map_parser(sub) -> None:
+    from dinloc_jax.masks.segmenters import SEGMENTERS
+
     b = sub.add_parser("build-map", help="build the offline map of a dataset's db split")
     b.add_argument("dataset")
     b.add_argument("--out", required=True, help="map folder")
     b.add_argument("--features", default="xfeat+mnn",
                    help="xfeat+mnn | xfeat+lighterglue | aliked+lightglue | sift+mnn")
     b.add_argument("--pairs", type=int, default=5, help="retrieved database neighbours matched per image")
-    b.add_argument("--segmenter", default="oracle", help="instance segmenter of the database images: "
+    b.add_argument("--segmenter", default=None, help="instance segmenter of the database images (default: oracle, "
+                   "the dataset's masks, or none when it has no masks): "
                    + " | ".join(SEGMENTERS))
     b.add_argument("--force", action="store_true", help="rebuild an existing map")
     _add_ray_arguments(b)
     b.set_defaults(func=_cmd_build_map)
 
-    _localize_parser(sub)
 
+def _evaluate_parser(sub) -> None:
     e = sub.add_parser("evaluate", help="accuracy table and curves of result files")
     e.add_argument("results", nargs="+")
     e.add_argument("--gt", required=True, help="dataset with the ground-truth poses")
@@ -240,6 +259,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--seed", type=int, default=0, help="seed of the bootstrap intervals")
     e.set_defaults(func=_cmd_evaluate)
 
+
+def _convert_parser(sub) -> None:
     cv = sub.add_parser("convert", help="convert a TUM RGB-D or 7-Scenes folder into the dataset format")
     cv.add_argument("format", choices=("tum", "7scenes"))
     cv.add_argument("src", help="source folder (TUM: rgb/, depth/, associations.txt, groundtruth.txt; "
@@ -258,6 +279,8 @@ def build_parser() -> argparse.ArgumentParser:
     cv.add_argument("--force", action="store_true", help="replace a non-empty --out")
     cv.set_defaults(func=_cmd_convert)
 
+
+def _train_scorer_parser(sub) -> None:
     ts = sub.add_parser("train-scorer", help="train the learned pose scorer on pairs rendered from maps")
     ts.add_argument("dataset", nargs="+", help="training-seed datasets (never ones you evaluate on)")
     ts.add_argument("--map", nargs="+", required=True,
@@ -284,6 +307,8 @@ def build_parser() -> argparse.ArgumentParser:
                          "as `localize` uses)")
     ts.set_defaults(func=_cmd_train_scorer)
 
+
+def _report_parser(sub) -> None:
     r = sub.add_parser("report", help="static HTML page of a results file: tables, curves, per-query images, 3D view")
     r.add_argument("results")
     r.add_argument("--map", required=True)
@@ -294,12 +319,28 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--seed", type=int, default=0, help="seed of the bootstrap intervals")
     r.set_defaults(func=_cmd_report)
 
+
+def _demo_parser(sub) -> None:
     d = sub.add_parser("demo", help="generate `small`, build its map, localize both query splits with every "
                                     "variant, print the table and write the plot")
     d.add_argument("--out", default="out")
     d.add_argument("--seed", type=int, default=0)
     d.add_argument("--preset", default="small", help=argparse.SUPPRESS)
     d.set_defaults(func=_cmd_demo)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="dinloc", description=__doc__)
+    sub = p.add_subparsers(dest="command", required=True)
+
+    _generate_parser(sub)
+    _build_map_parser(sub)
+    _localize_parser(sub)
+    _evaluate_parser(sub)
+    _convert_parser(sub)
+    _train_scorer_parser(sub)
+    _report_parser(sub)
+    _demo_parser(sub)
     return p
 
 
@@ -311,13 +352,14 @@ def main(argv: list[str] | None = None) -> int:
     from dinloc_jax.features.local import FeatureError
     from dinloc_jax.localization.config import LocalizeError
     from dinloc_jax.localization.mapping import MapError
+    from dinloc_jax.locks import LockError
     from dinloc_jax.scoring.learned import CheckpointError
     from render.generate import GenerateError
 
     try:
         return args.func(args)
     except (GenerateError, ConvertError, CheckpointError, DatasetError, MapError, LocalizeError, EvaluateError,
-            FeatureError, ValueError) as e:
+            FeatureError, LockError, ValueError) as e:
         print(f"dinloc {args.command}: error: {e}", file=sys.stderr)
         return 2
 

@@ -20,6 +20,7 @@ import numpy as np
 from tqdm import tqdm
 
 from dinloc_jax.geometry.camera import scale_intrinsics
+from dinloc_jax.locks import run_lock
 from render import cameras, io, layout, models, placement
 from render import textures as tx
 from render.mitsuba_scene import PointLight, SceneRenderer, Shape, init_mitsuba
@@ -139,6 +140,13 @@ def generate(preset: str, seed: int, out: str | Path, occupancy: float = DEFAULT
     `sweeps` renders only part of the building (the whole scene is still built and placed): the
     `sweeps` map sweeps nearest the first query sweep and the query sweeps among them (see
     `_part_of_building`); for measuring a large preset's costs without rendering all of it."""
+    with run_lock(out, "dinloc generate"):
+        return _generate(preset, seed, out, occupancy, force, progress, workers, ray_address, sweeps)
+
+
+def _generate(preset: str, seed: int, out: str | Path, occupancy: float, force: bool, progress: bool, workers: int,
+              ray_address: str | None, sweeps: int | None) -> dict:
+    """`generate` under its lock."""
     out = Path(out)
     _check_args(preset, occupancy, out)
     if sweeps is not None and sweeps < 2:

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -86,6 +87,8 @@ def load_map(root: str | Path) -> Map:
             with np.load(root / name) as f:
                 prefix = "mesh_" if name == "mesh.npz" else ""
                 arrays.update({prefix + k: f[k] for k in f.files})
-        except (OSError, ValueError) as e:
-            raise MapError(f"{root / name}: cannot be read ({e})") from None
+        except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as e:
+            rebuild = f"dinloc build-map {info.get('dataset', 'DATASET')} --out {root} --force"
+            raise MapError(f"{root / name}: cannot be read ({type(e).__name__}: {e}); the map is damaged: "
+                           f"rebuild it with `{rebuild}`") from None
     return Map(root, info, arrays)

@@ -42,6 +42,7 @@ from dinloc_jax.localization.map_workers import (
     _prefill_caches_on_ray,
     _tsdf_worker,
 )
+from dinloc_jax.locks import run_lock
 from dinloc_jax.masks.criteria import NUM_INSTANCES, keypoint_instances, mask_sizes, reassign_small_by_size
 from dinloc_jax.masks.segmenters import SegmentationError, make_segmenter, segment_compact
 
@@ -178,7 +179,7 @@ def build_map(dataset_root: str | Path, out: str | Path, config: MapConfig = Map
     one-process map (the TSDF is always fused in fixed shards of TSDF_SHARD_IMAGES images, summed
     in shard order, whoever fuses them)."""
     with contextlib.ExitStack() as stack:
-
+        stack.enter_context(run_lock(out, "dinloc build-map"))
         if distributed.wanted(workers, ray_address):
             stack.enter_context(distributed.ray_session(workers, ray_address))
         return _build_map(dataset_root, out, config, progress, force, workers, ray_address)

@@ -28,6 +28,7 @@ from dinloc_jax.localization.localizer import Localization, Localizer
 from dinloc_jax.localization.mapping import cache_dir, load_map
 from dinloc_jax.localization.records import QueryRecord, read_records
 from dinloc_jax.localization.variants import get_variant
+from dinloc_jax.locks import run_lock
 from dinloc_jax.scoring.scorer import Scorer
 
 
@@ -128,6 +129,30 @@ def _records(map_, ds, split: str, config: LocalizeConfig, todo: list[tuple[int,
             yield rec
 
 
+def _resume(log: Path, cfg_path: Path, meta: dict) -> dict[str, QueryRecord]:
+    """The records of an earlier run with the same settings (else none, and its jsonl removed);
+    the jsonl is rewritten with only its whole records (a line cut by a kill is dropped, so the
+    records appended next start on a line of their own). Writes the settings beside the results."""
+    done: dict[str, QueryRecord] = {}
+    same = False
+    if log.exists() and cfg_path.exists():
+        try:
+            same = json.loads(cfg_path.read_text()) == meta
+        except ValueError:
+            same = False
+    if same:
+        done = read_records(log)
+        tmp_log = log.with_name(log.name + ".tmp")
+        tmp_log.write_text("".join(rec.to_json() + "\n" for rec in done.values()))
+        tmp_log.replace(log)
+    else:
+        log.unlink(missing_ok=True)
+    tmp_cfg = cfg_path.with_name(cfg_path.name + ".tmp")
+    tmp_cfg.write_text(json.dumps(meta, indent=1))
+    tmp_cfg.replace(cfg_path)
+    return done
+
+
 def localize(map_root: str | Path, dataset_root: str | Path, split: str, out: str | Path,
              config: LocalizeConfig = LocalizeConfig(), *, progress: bool = True, limit: int | None = None,
              workers: int = 1, ray_address: str | None = None, scorer: Scorer | None = None) -> dict:
@@ -149,24 +174,18 @@ def localize(map_root: str | Path, dataset_root: str | Path, split: str, out: st
             "map": str(Path(map_root).resolve()), "dataset": str(ds.root.resolve()), "split": split}
     if scorer is not None:
         meta["scorer_object"] = scorer.name
-    done: dict[str, QueryRecord] = {}
-    if log.exists() and cfg_path.exists() and json.loads(cfg_path.read_text()) == meta:
-        done = read_records(log)
-    else:
-        log.unlink(missing_ok=True)
-    tmp_cfg = cfg_path.with_suffix(".tmp")
-    tmp_cfg.write_text(json.dumps(meta, indent=1))
-    tmp_cfg.replace(cfg_path)
-    todo = [(k, n) for k, n in enumerate(names) if n not in done]
-    if todo:
-        with open(log, "a") as f:
-            for rec in _records(map_, ds, split, config, todo, progress, workers, ray_address, scorer):
-                f.write(rec.to_json() + "\n")
-                f.flush()
-                os.fsync(f.fileno())
-                done[rec.name] = rec
-    write_pose_file(out, [(n, Pose(np.asarray(done[n].R), np.asarray(done[n].t))) for n in names
-                          if done[n].localized])
+    with run_lock(out, "dinloc localize"):
+        done = _resume(log, cfg_path, meta)
+        todo = [(k, n) for k, n in enumerate(names) if n not in done]
+        if todo:
+            with open(log, "a") as f:
+                for rec in _records(map_, ds, split, config, todo, progress, workers, ray_address, scorer):
+                    f.write(rec.to_json() + "\n")
+                    f.flush()
+                    os.fsync(f.fileno())
+                    done[rec.name] = rec
+        write_pose_file(out, [(n, Pose(np.asarray(done[n].R), np.asarray(done[n].t))) for n in names
+                              if done[n].localized])
     totals: dict[str, float] = {}
     for n in names:
         for k, v in done[n].timings.items():

@@ -1,0 +1,85 @@
+"""Run-level locks: one writer per output (a results file, a map folder, a dataset folder).
+
+`run_lock(target)` holds `<target>.lock` (beside the target; it holds the owner's process id and
+host) for the duration of a run. A second run on the same output stops at once with a `LockError`
+naming the lock and the first run's process id. A lock left by a process that no longer exists
+(killed, machine restarted) is stale and is taken over: it is first renamed to a name of this
+process's own, so two runs that find the same stale lock cannot both take it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import socket
+from collections.abc import Iterator
+from pathlib import Path
+
+
+class LockError(RuntimeError):
+    """Another live run holds the output's lock; the message names the lock and its process id."""
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:           # it exists, owned by someone else
+        return True
+    return True
+
+
+def _owner(lock: Path) -> dict | None:
+    try:
+        return json.loads(lock.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def _try_create(lock: Path) -> bool:
+    """Creates the lock with its content in one step (a hard link of a written temp file: no other
+    run can ever read a half-written lock)."""
+    tmp = lock.with_name(f"{lock.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps({"pid": os.getpid(), "host": socket.gethostname()}))
+    try:
+        os.link(tmp, lock)
+        return True
+    except FileExistsError:
+        return False
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def lock_path(target: str | Path) -> Path:
+    target = Path(target)
+    return target.with_name(target.name + ".lock")
+
+
+@contextlib.contextmanager
+def run_lock(target: str | Path, what: str = "run") -> Iterator[Path]:
+    """Holds the lock of `target` (a file or folder that this run writes) while the block runs."""
+    lock = lock_path(target)
+    lock.parent.mkdir(parents=True, exist_ok=True)
+    for _ in range(3):
+        if _try_create(lock):
+            break
+        owner = _owner(lock)
+        same_host = owner is not None and owner.get("host") == socket.gethostname()
+        if owner is not None and not (same_host and not _alive(int(owner.get("pid", -1)))):
+            where = "" if same_host else f" on {owner.get('host')}"
+            raise LockError(f"{lock}: another {what} (process {owner.get('pid')}{where}) is writing {target}; wait "
+                            f"for it to finish, or delete the lock if that process is gone")
+        # stale (its process is dead) or unreadable (a lock cut by a crash): take it over
+        aside = lock.with_name(f"{lock.name}.stale-{os.getpid()}")
+        with contextlib.suppress(FileNotFoundError):
+            os.replace(lock, aside)
+            aside.unlink()
+    else:
+        raise LockError(f"{lock}: could not be taken (other runs keep taking it)")
+    try:
+        yield lock
+    finally:
+        if (_owner(lock) or {}).get("pid") == os.getpid():
+            lock.unlink(missing_ok=True)
