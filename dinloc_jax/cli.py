@@ -21,14 +21,12 @@ def _cmd_generate(args) -> int:
 
 def _cmd_build_map(args) -> int:
     from dinloc_jax.jax_setup import enable_compilation_cache
-    from dinloc_jax.localization.mapping import MapConfig, build_map
+    from dinloc_jax.localization.mapping import MapConfig, build_map, default_segmenter
 
     enable_compilation_cache()
-    segmenter = args.segmenter
-    if segmenter is None:           # the dataset's own masks when it has them, else none
-        segmenter = "oracle" if (Path(args.dataset) / "db" / "instances").is_dir() else "none"
-        if segmenter == "none":
-            print(f"{args.dataset}: no instance masks (db/instances/ is absent): building with --segmenter none")
+    segmenter = args.segmenter or default_segmenter(args.dataset)
+    if args.segmenter is None and segmenter == "none":
+        print(f"{args.dataset}: no instance masks (db/instances/ is absent): building with --segmenter none")
     m = build_map(args.dataset, args.out, MapConfig(features=args.features, pairs_per_image=args.pairs,
                                                     segmenter=segmenter), force=args.force,
                   workers=args.workers, ray_address=args.ray_address)

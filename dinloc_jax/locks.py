@@ -61,7 +61,10 @@ def lock_path(target: str | Path) -> Path:
 def run_lock(target: str | Path, what: str = "run") -> Iterator[Path]:
     """Holds the lock of `target` (a file or folder that this run writes) while the block runs."""
     lock = lock_path(target)
-    lock.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        lock.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise LockError(f"{lock.parent}: cannot create the folder of {target} ({e.strerror})") from None
     for _ in range(3):
         if _try_create(lock):
             break

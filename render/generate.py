@@ -140,6 +140,7 @@ def generate(preset: str, seed: int, out: str | Path, occupancy: float = DEFAULT
     `sweeps` renders only part of the building (the whole scene is still built and placed): the
     `sweeps` map sweeps nearest the first query sweep and the query sweeps among them (see
     `_part_of_building`); for measuring a large preset's costs without rendering all of it."""
+    _check_args(preset, occupancy, Path(out))          # before the lock: a bad --out is a clear error
     with run_lock(out, "dinloc generate"):
         return _generate(preset, seed, out, occupancy, force, progress, workers, ray_address, sweeps)
 

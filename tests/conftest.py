@@ -2,7 +2,8 @@
 seed, the matmul precision of every test (set here once: float32 products at full precision, so
 that comparisons against float64 references do not depend on the CPU's fast paths), and the
 `shared_data` marker: tests on the real frames of ../shared/data skip with a message when it is
-absent."""
+absent. `slow` marks the tests on the generated `tiny` dataset (here, automatically) and those
+that take more than ~6 s (in their files); `make test-fast` runs the others."""
 
 from __future__ import annotations
 
@@ -24,12 +25,14 @@ def pytest_configure(config):
 
 
 def pytest_collection_modifyitems(config, items):
-    if SHARED_DATA.is_dir():
-        return
+    """Tests on the generated `tiny` dataset are `slow` (making it and its map takes a minute or two);
+    tests on ../shared/data skip when it is absent."""
     skip = pytest.mark.skip(reason=f"{SHARED_DATA} is absent: this test needs the shared real TUM RGB-D / "
                                    "7-Scenes frames (see ../shared/data/README.md)")
     for item in items:
-        if item.get_closest_marker("shared_data"):
+        if "tiny_dataset" in getattr(item, "fixturenames", ()):
+            item.add_marker(pytest.mark.slow)
+        if item.get_closest_marker("shared_data") and not SHARED_DATA.is_dir():
             item.add_marker(skip)
 
 

@@ -183,6 +183,19 @@ def test_entry_point_variant_from_the_cli_with_one_and_two_workers(tiny_map, tin
     assert missing.returncode == 2 and "inloc-ncc" in missing.stderr          # not installed: a usage error
 
 
+@pytest.mark.slow
+def test_scorer_object_travels_to_ray_workers(tiny_map, tiny_dataset, tmp_path):
+    """A `Scorer` object passed to the dataset loop is pickled to the Ray workers: the same bytes as
+    in one process."""
+    mad = Scorer("mean-abs-diff", _mean_abs_diff)
+    cfg = LocalizeConfig(variant="inloc")
+    one = localize(tiny_map, tiny_dataset, SPLIT, tmp_path / "w1.txt", cfg, progress=False, limit=3, scorer=mad)
+    two = localize(tiny_map, tiny_dataset, SPLIT, tmp_path / "w2.txt", cfg, progress=False, limit=3, scorer=mad,
+                   workers=2)
+    assert one["localized"] == two["localized"] == 3
+    assert (tmp_path / "w1.txt").read_bytes() == (tmp_path / "w2.txt").read_bytes()
+
+
 def test_entry_point_loads_in_process(tmp_path, monkeypatch):
     """The entry point registers its scorer and variants on the first look-up; a broken one is
     a one-line error naming it."""

@@ -49,6 +49,7 @@ def test_forward_render_matches_the_ray_cast_renderer(renderer):
     assert valid[0].mean() > 0.95 and np.median(diff) < 0.01, np.median(diff)
 
 
+@pytest.mark.slow
 def test_gradient_matches_central_differences(renderer, seed):
     query = np.clip(np.rint(renderer.render(np.eye(3), np.zeros(3), seed=7) * 255), 0, 255).astype(np.uint8)
     R0, t0 = _perturbed(seed)
@@ -65,6 +66,7 @@ def test_gradient_matches_central_differences(renderer, seed):
         assert fd == pytest.approx(grad[k], rel=0.05, abs=0.02 * np.abs(grad).max()), (k, fd, grad[k])
 
 
+@pytest.mark.slow
 def test_refine_photometric_moves_a_perturbed_pose_towards_the_truth(renderer, seed):
     query = np.clip(np.rint(renderer.render(np.eye(3), np.zeros(3), seed=7) * 255), 0, 255).astype(np.uint8)
     R0, t0 = _perturbed(seed, metres=0.06, degrees=1.0)

@@ -92,6 +92,7 @@ def _numpy_descriptor(image: np.ndarray, cy: int, cx: int, bin_size: int = 8) ->
     return np.sqrt(d / d.sum())
 
 
+@pytest.mark.slow
 def test_descriptors_match_a_float64_per_pixel_reference(seed):
     rng = np.random.default_rng(seed)
     image = _tum(rng, (200, 150))
@@ -158,6 +159,7 @@ def test_unkept_query_pixels_do_not_matter(seed):
     assert _error(query, synth, valid, keep) == pytest.approx(_error(changed, synth, valid, keep), abs=1e-6)
 
 
+@pytest.mark.slow
 def test_no_valid_grid_point_gives_inf_without_nan(seed):
     rng = np.random.default_rng(seed)
     query = _tum(rng, (160, 120))
@@ -186,6 +188,7 @@ def test_batched_error_equals_single_calls(seed):
     np.testing.assert_allclose(np.asarray(batched), single, rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_gradient_is_finite_and_matches_finite_differences(seed):
     rng = np.random.default_rng(seed)
     query = _tum(rng, (96, 72)).astype(np.float64)

@@ -25,6 +25,7 @@ def nets():
     return net, from_torch(net)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("size", [(224, 224), (252, 448), (189, 336)])
 def test_matches_torch(nets, seed, size):
     import torch
@@ -46,6 +47,7 @@ def test_matches_torch(nets, seed, size):
     assert np.abs(rest - ref).max() < 1e-4                     # frozen prefix + trainable suffix = the network
 
 
+@pytest.mark.slow
 def test_gradient_matches_finite_differences(nets, seed):
     """Checked in float64 (differences in float32 are too noisy to judge).
 

@@ -40,21 +40,22 @@ def test_a_damaged_map_is_a_clear_error(tiny_map, tiny_dataset, tmp_path, damage
     assert not (tmp_path / "r.txt").exists()
 
 
-@pytest.mark.slow
-def test_build_map_without_masks_picks_segmenter_none(tiny_dataset, tmp_path):
-    data = tmp_path / "nomasks"
-    shutil.copytree(tiny_dataset, data)
-    for split in ("db", "query_static", "query_dynamic"):
-        shutil.rmtree(data / split / "instances", ignore_errors=True)
-    r = _dinloc("build-map", str(data), "--out", str(tmp_path / "map"))
-    assert r.returncode == 0, r.stderr[-3000:]
-    assert "no instance masks" in r.stdout and "--segmenter none" in r.stdout
-    assert load_map(tmp_path / "map").config.segmenter == "none"
-    # localize follows the map's segmenter: d-inloc runs (no masks: nothing is dynamic)
-    r = _dinloc("localize", str(tmp_path / "map"), str(data), "--split", "query_static", "--variant", "d-inloc",
-                "--limit", "2", "--out", str(tmp_path / "r.txt"))
-    assert r.returncode == 0, r.stderr[-3000:]
-    assert "2 of 2 queries localized" in r.stdout
+def test_a_dataset_without_masks_defaults_to_segmenter_none(tmp_path):
+    """`dinloc build-map` without --segmenter: oracle where the db split has instance masks, else
+    none; `dinloc localize` without --segmenter follows the map's (map.json)."""
+    import json
+
+    from dinloc_jax.cli import _map_segmenter
+    from dinloc_jax.localization.mapping import default_segmenter
+
+    (tmp_path / "real" / "db" / "rgb").mkdir(parents=True)
+    assert default_segmenter(tmp_path / "real") == "none"
+    (tmp_path / "synthetic" / "db" / "instances").mkdir(parents=True)
+    assert default_segmenter(tmp_path / "synthetic") == "oracle"
+    (tmp_path / "map").mkdir()
+    (tmp_path / "map" / "map.json").write_text(json.dumps({"config": {"segmenter": "none"}}))
+    assert _map_segmenter(str(tmp_path / "map")) == "none"
+    assert _map_segmenter(str(tmp_path / "no_map")) == "oracle"      # localize then reports the missing map
 
 
 def test_a_second_run_on_the_same_output_stops_at_once(tmp_path):

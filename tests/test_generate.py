@@ -197,6 +197,7 @@ def _run_cli(*args):
     return subprocess.run([sys.executable, "-m", "dinloc_jax.cli", *args], capture_output=True, text=True)
 
 
+@pytest.mark.slow
 def test_bad_input_gives_clear_errors(tmp_path):
     r = _run_cli("generate", "--preset", "huge", "--out", str(tmp_path / "x"))
     assert r.returncode != 0 and "unknown preset 'huge'" in r.stderr and "Traceback" not in r.stderr
@@ -230,6 +231,7 @@ def test_part_of_building_keeps_the_map_sweeps_nearest_the_first_query_sweep(see
     assert gen._part_of_building(sweeps, map_idx, q_idx, 100)[0] == map_idx      # more than there are: all
 
 
+@pytest.mark.slow
 def test_failure_leaves_nothing_half_written(tmp_path, monkeypatch):
     calls = {"n": 0}
     real = gen.io.write_rgb
@@ -274,6 +276,7 @@ def test_occupancy_measurement_agrees_with_occupancy_txt_and_hits_the_target(tin
     assert abs(np.mean(list(occ.values())) - summary["occupancy_target"]) <= 0.02
 
 
+@pytest.mark.slow
 def test_medium_preset_has_the_papers_180_queries():
     from render import layout
 

@@ -57,6 +57,7 @@ def test_p3p_recovers_true_pose_in_float32(seed):
     assert (err < 1e-3).mean() > 0.99       # all configurations, degenerate ones included
 
 
+@pytest.mark.slow
 def test_eigh_sym3_matches_numpy_float64(seed):
     from dinloc_jax.geometry.p3p import eigh_sym3
 
@@ -81,6 +82,7 @@ def test_eigh_sym3_matches_numpy_float64(seed):
         assert np.abs(r[sep]).max() < 1e-3 * scale.max()
 
 
+@pytest.mark.slow
 def test_p3p_degenerate_inputs_are_flagged():
     X = np.array([[0, 0, 5.0], [1, 0, 5.0], [2, 0, 5.0]])          # collinear
     y = X / np.linalg.norm(X, axis=1, keepdims=True)
@@ -148,6 +150,7 @@ def test_ransac_inliers_and_determinism(seed):
     assert int(a.num_inliers) == int(np.asarray(a.inliers).sum())
 
 
+@pytest.mark.slow
 def test_ransac_vmap_equals_single_calls(seed):
     rng = np.random.default_rng(seed)
     probs = [make_problem(rng, N=300) for _ in range(64)]
@@ -204,6 +207,7 @@ def _rounds_needed(inlier_ratio, confidence=0.999, round_size=64, max_samples=51
     return int(min(max_samples, round_size * np.ceil(n / round_size)))
 
 
+@pytest.mark.slow
 def test_adaptive_ransac_stops_early_and_matches_the_fixed_path(seed):
     """At 50 % inliers the 0.999 bound needs ~52 samples (1-2 rounds of 64 of the adaptive path);
     at ~25 % it needs 5-7 rounds (~440 samples at exactly 25 %). The drawn share of inliers varies

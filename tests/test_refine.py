@@ -134,10 +134,12 @@ def test_all_invalid_reference_returns_the_input_pose_flagged(seed):
     assert not bool(out.success) and np.allclose(np.asarray(out.t), t_q, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_residual_gradient_matches_finite_differences(seed):
     """d cost / d delta at a perturbed pose, by jax.grad and by central differences (float64). The
     set of compared points is held at the one of the evaluation pose (jax.grad does not see a
     point entering or leaving the image; a central difference across such a step would)."""
+    from dinloc_jax.geometry.camera import scale_intrinsics
     from dinloc_jax.localization import refine as rf
 
     jax.config.update("jax_enable_x64", True)
@@ -149,7 +151,7 @@ def test_residual_gradient_matches_finite_differences(seed):
                                    jnp.asarray(t_ref), cfg.grid)
         fq, kq = rf.feature_map(jnp.asarray(q_grey, jnp.float64), jnp.ones(q_grey.shape, bool), 0.5, cfg.sigma)
         fr, _ = rf.feature_map(jnp.asarray(ref_grey, jnp.float64), jnp.ones(ref_grey.shape, bool), 0.5, cfg.sigma)
-        K_l = rf._level_intrinsics(jnp.asarray(K), fq.shape[1] / W, fq.shape[0] / H)
+        K_l = scale_intrinsics(jnp.asarray(K), (W, H), (fq.shape[1], fq.shape[0]))
         f_ref, inside = rf._bilinear(fr, (uv_ref + 0.5) * 0.5 - 0.5)
         w_point = (valid & inside).astype(jnp.float64)
 
@@ -195,6 +197,7 @@ def _run_anchored(R0, t0, q_grey, ref, uv, X, valid, cfg=RefineConfig()):
              f32(K), f32(R_ref), f32(t_ref), f32(uv), f32(X), jnp.asarray(valid))
 
 
+@pytest.mark.slow
 def test_anchors_alone_recover_the_pose(seed):
     """A blank reference (constant grey: no featuremetric signal) and 2D-3D anchors at their exact
     projections: the anchors' reprojection cost alone brings a 10 cm / 2 deg start to the truth."""
@@ -222,6 +225,7 @@ def test_anchors_marked_invalid_change_nothing(seed):
     assert float(plain.cost_after) == pytest.approx(float(off.cost_after), rel=1e-5)
 
 
+@pytest.mark.slow
 def test_dense_rootsift_features_refine_too(seed):
     """Dense RootSIFT features on analytic walls: from 5 cm, most of ten scenes end within 2.5 cm
     (a smooth sinusoidal wall is not what RootSIFT is made for: measured, about 1 start in 5

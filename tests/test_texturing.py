@@ -58,6 +58,7 @@ def _scene(seed):
     return (R, t, depth, X), db, views
 
 
+@pytest.mark.slow
 def test_projected_colours_match_the_analytic_texture(seed):
     print("seed", seed)
     (R, t, depth, X), db, views = _scene(seed)

@@ -169,6 +169,12 @@ def _keypoint_xyz(kp: np.ndarray, depth: np.ndarray, K: np.ndarray, R: np.ndarra
 
 
 
+def default_segmenter(dataset_root: str | Path) -> str:
+    """The database segmenter a dataset calls for: `oracle` (its own ground-truth masks) when its
+    db split has instance masks, else `none` (real recordings: `dinloc convert` writes no masks)."""
+    return "oracle" if (Path(dataset_root) / "db" / "instances").is_dir() else "none"
+
+
 def build_map(dataset_root: str | Path, out: str | Path, config: MapConfig = MapConfig(), *,
               progress: bool = True, force: bool = False, workers: int = 1, ray_address: str | None = None) -> Map:
     """Builds the map of `dataset_root`'s `db` split into the folder `out` (written atomically:
