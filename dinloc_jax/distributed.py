@@ -57,6 +57,25 @@ def ray_session(workers: int, address: str | None = None):
             ray.shutdown()
 
 
+def ship_code_by_value(*functions) -> None:
+    """Pickles the modules that define `functions` by value when they are sent to Ray workers: a
+    scorer written in a script, a notebook or a test module is not importable on a worker (Ray
+    pickles functions by module name), so its code travels with it. The library's own modules and
+    installed packages stay by reference."""
+    import sys
+
+    from ray import cloudpickle
+
+    for fn in functions:
+        name = getattr(fn, "__module__", None)
+        module = sys.modules.get(name or "")
+        if module is None or name == "__main__" or name.split(".")[0] == "dinloc_jax":
+            continue
+        if "site-packages" in str(getattr(module, "__file__", "")):
+            continue                   # an installed package: the workers import it themselves
+        cloudpickle.register_pickle_by_value(module)
+
+
 def _maybe_crash_once(where: str) -> None:
     """Test hook: with DINLOC_TEST_CRASH_ONCE=<marker file>, the first work item anywhere kills its
     worker process (as a machine failure would); the marker records that it happened."""

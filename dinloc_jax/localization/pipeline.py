@@ -120,6 +120,8 @@ def _records(map_, ds, split: str, config: LocalizeConfig, todo: list[tuple[int,
     caches = {c.path: c for c in (FeatureCache(cache_dir(map_.root, ds.root), backend),
                                   FeatureCache(cache_dir(map_.root, Path(map_.info["dataset"])), backend))}
     with distributed.ray_session(workers, ray_address):
+        if scorer is not None:
+            distributed.ship_code_by_value(scorer.fn, scorer.gate.fn if scorer.gate is not None else None)
         for _, (rec, fresh) in distributed.run_pool(_queries_on_worker, (map_, str(ds.root), split, config, scorer),
                                                     _localize_on_worker, todo, workers=workers,
                                                     address=ray_address, desc=desc, unit="query",
