@@ -90,12 +90,17 @@ if TYPE_CHECKING:
     from dinloc_jax.scoring.scorer import Scorer, make_scorer, register_scorer, scorer_names
 
 
+def _module_of(name: str) -> str:
+    target = _EXPORTS[name]
+    return target[0] if isinstance(target, tuple) else target
+
+
 def __getattr__(name: str):
     if name not in _EXPORTS:
         raise AttributeError(f"module 'dinloc_jax' has no attribute {name!r}")
     target = _EXPORTS[name]
-    module, attr = target if isinstance(target, tuple) else (target, name)
-    value = getattr(import_module(module), attr)
+    attr = target[1] if isinstance(target, tuple) else name
+    value = getattr(import_module(_module_of(name)), attr)
     globals()[name] = value
     return value
 

@@ -9,9 +9,11 @@ Every public name of the submodules is available here (imported on first use).
 
 Every public name of the submodules is available here (imported on first use).
 
+Every public name of the submodules is available here (imported on first use).
+
 Every public name of the submodules is available here (imported on first use)."""
 
-from importlib import import_module
+from dinloc_jax._lazy import attach
 
 _SUBMODULES = (
     "variants",
@@ -83,6 +85,7 @@ _EXPORTS = {
     "load_map": "dinloc_jax.localization.map_store",
     "TSDF_SHARD_IMAGES": "dinloc_jax.localization.map_workers",
     "TSDF_BATCH": "dinloc_jax.localization.map_workers",
+    "default_segmenter": "dinloc_jax.localization.mapping",
     "build_map": "dinloc_jax.localization.mapping",
     "RefineConfig": "dinloc_jax.localization.refine",
     "Refined": "dinloc_jax.localization.refine",
@@ -134,6 +137,7 @@ __all__ = [
     "correspondences_2d3d",
     "correspondences_from_matches",
     "count_inliers",
+    "default_segmenter",
     "estimate_poses",
     "feature_map",
     "get_variant",
@@ -165,18 +169,4 @@ __all__ = [
     "variant_names",
 ]
 
-
-def __getattr__(name: str):
-    # Submodules are imported on first use: importing the package stays light and no package
-    # import can close a cycle between the layers.
-    if name in _EXPORTS:
-        value = getattr(import_module(_EXPORTS[name]), name)
-        globals()[name] = value
-        return value
-    if name in _SUBMODULES:
-        return import_module(f"{__name__}.{name}")
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def __dir__() -> list[str]:
-    return sorted(list(globals()) + __all__)
+__getattr__, __dir__ = attach(__name__, _EXPORTS, _SUBMODULES)

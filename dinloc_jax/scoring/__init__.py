@@ -9,9 +9,11 @@ Every public name of the submodules is available here (imported on first use).
 
 Every public name of the submodules is available here (imported on first use).
 
+Every public name of the submodules is available here (imported on first use).
+
 Every public name of the submodules is available here (imported on first use)."""
 
-from importlib import import_module
+from dinloc_jax._lazy import attach
 
 _SUBMODULES = (
     "dsift",
@@ -134,18 +136,4 @@ __all__ = [
     "verification_error",
 ]
 
-
-def __getattr__(name: str):
-    # Submodules are imported on first use: importing the package stays light and no package
-    # import can close a cycle between the layers.
-    if name in _EXPORTS:
-        value = getattr(import_module(_EXPORTS[name]), name)
-        globals()[name] = value
-        return value
-    if name in _SUBMODULES:
-        return import_module(f"{__name__}.{name}")
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def __dir__() -> list[str]:
-    return sorted(list(globals()) + __all__)
+__getattr__, __dir__ = attach(__name__, _EXPORTS, _SUBMODULES)
