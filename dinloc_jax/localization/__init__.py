@@ -1,16 +1,6 @@
 """Localization: the offline map (build, load), the online stages of Algorithm 1 with typed inputs
 and outputs, the variants, per-query records, featuremetric refinement and the `Localizer`.
 
-Every public name of the submodules is available here (imported on first use).
-
-Every public name of the submodules is available here (imported on first use).
-
-Every public name of the submodules is available here (imported on first use).
-
-Every public name of the submodules is available here (imported on first use).
-
-Every public name of the submodules is available here (imported on first use).
-
 Every public name of the submodules is available here (imported on first use)."""
 
 from dinloc_jax._lazy import attach
