@@ -3,8 +3,10 @@ point group `dinloc_jax.scorers`, loaded once, on the first look-up of a scorer 
 CLI's choices and every Ray worker, which imports the library afresh, see them).
 
 An entry point may name a `Scorer` (registered under the entry point's name), a `Variant`
-(registered under its own name), or a callable taking no arguments that registers what it
-brings with `register_scorer` / `register_variant`. In a package's pyproject.toml:
+(registered under its own name), a module (importing it registers what it brings), or a callable
+taking no arguments: one that registers what it brings with `register_scorer` / `register_variant`,
+or a scorer factory (its `Scorer` result registers the factory under the entry point's name, so a
+checkpoint reaches it), or one returning a `Variant`. In a package's pyproject.toml:
 
     [project.entry-points."dinloc_jax.scorers"]
     ncc = "my_package.scorers:register"
@@ -13,6 +15,7 @@ brings with `register_scorer` / `register_variant`. In a package's pyproject.tom
 from __future__ import annotations
 
 from importlib.metadata import entry_points
+from types import ModuleType
 
 ENTRY_POINT_GROUP = "dinloc_jax.scorers"
 _loaded: list[str] = []
@@ -41,10 +44,16 @@ def load_plugins() -> list[str]:
                 register_scorer(ep.name, obj, replace=True)
             elif isinstance(obj, Variant):
                 register_variant(obj, replace=True)
+            elif isinstance(obj, ModuleType):
+                pass                       # importing it was the registration
             elif callable(obj):
-                obj()
+                made = obj()
+                if isinstance(made, Scorer):
+                    register_scorer(ep.name, obj, replace=True)
+                elif isinstance(made, Variant):
+                    register_variant(made, replace=True)
             else:
-                raise TypeError(f"expected a Scorer, a Variant or a callable, got {type(obj).__name__}")
+                raise TypeError(f"expected a Scorer, a Variant, a module or a callable, got {type(obj).__name__}")
         except Exception as e:
             raise PluginError(f"{where}: {type(e).__name__}: {e}") from None
         _loaded.append(ep.name)

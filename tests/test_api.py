@@ -210,6 +210,15 @@ def test_entry_point_loads_in_process(tmp_path, monkeypatch):
     assert env["PYTHONPATH"].startswith(str(tmp_path / "site"))
     assert "inloc-ncc" in variant_names() and make_scorer("ncc").name == "ncc"
     assert plugins.load_plugins() == ["toy-ncc"]
+    # the other forms: a Scorer object, a Variant object, a scorer factory, a module
+    (tmp_path / "site" / "dinloc_toy_plugin-0.1.0.dist-info" / "entry_points.txt").write_text(
+        "[dinloc_jax.scorers]\nncc-object = dinloc_toy_plugin:NCC\nncc-variant = dinloc_toy_plugin:VARIANT\n"
+        "ncc-factory = dinloc_toy_plugin:make_ncc\nthe-module = dinloc_toy_plugin\n")
+    monkeypatch.setattr(plugins, "_started", [False])
+    monkeypatch.setattr(plugins, "_loaded", [])
+    assert sorted(plugins.load_plugins()) == ["ncc-factory", "ncc-object", "ncc-variant", "the-module"]
+    assert make_scorer("ncc-object").name == "ncc" and make_scorer("ncc-factory").name == "ncc"
+    assert "inloc-ncc-direct" in variant_names()
     (tmp_path / "site" / "dinloc_toy_plugin-0.1.0.dist-info" / "entry_points.txt").write_text(
         "[dinloc_jax.scorers]\nbroken = dinloc_toy_plugin:no_such_name\n")
     monkeypatch.setattr(plugins, "_started", [False])

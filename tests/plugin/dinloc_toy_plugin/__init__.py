@@ -25,6 +25,12 @@ def ncc_errors(query, query_keep, synths, synth_valid):
 
 
 NCC = Scorer("ncc", ncc_errors, resolution=0.0)
+VARIANT = Variant("inloc-ncc-direct", masks_in_matching=False, masks_in_verification=False, scorer="ncc")
+
+
+def make_ncc(checkpoint=None) -> Scorer:
+    """A scorer factory (the form the learned scorers use: `checkpoint` ignored here)."""
+    return NCC
 
 
 def register() -> None:
