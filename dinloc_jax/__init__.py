@@ -28,8 +28,9 @@ Algorithm 1 of the paper, line by line, and the function that implements each st
 
 from __future__ import annotations
 
-from importlib import import_module
 from typing import TYPE_CHECKING
+
+from dinloc_jax._lazy import attach
 
 __version__ = "0.1.0"
 
@@ -48,11 +49,11 @@ _EXPORTS = {
     "Pose": "dinloc_jax.geometry.pose",
     "Scorer": "dinloc_jax.scoring.scorer",
     "register_scorer": "dinloc_jax.scoring.scorer",
-    "make_scorer": "dinloc_jax.scoring.scorer",
-    "scorer_names": "dinloc_jax.scoring.scorer",
+    "make_scorer": "dinloc_jax.plugins",
+    "scorer_names": "dinloc_jax.plugins",
     "Variant": "dinloc_jax.localization.variants",
     "register_variant": "dinloc_jax.localization.variants",
-    "variant_names": "dinloc_jax.localization.variants",
+    "variant_names": "dinloc_jax.plugins",
     "evaluate": "dinloc_jax.evaluation.evaluate",
 }
 __all__ = [
@@ -86,24 +87,9 @@ if TYPE_CHECKING:
     from dinloc_jax.localization.localizer import CandidatePose, Localization, Localizer
     from dinloc_jax.localization.mapping import Map, MapConfig, build_map, load_map
     from dinloc_jax.localization.pipeline import localize
-    from dinloc_jax.localization.variants import Variant, register_variant, variant_names
-    from dinloc_jax.scoring.scorer import Scorer, make_scorer, register_scorer, scorer_names
+    from dinloc_jax.localization.variants import Variant, register_variant
+    from dinloc_jax.plugins import make_scorer, scorer_names, variant_names
+    from dinloc_jax.scoring.scorer import Scorer, register_scorer
 
 
-def _module_of(name: str) -> str:
-    target = _EXPORTS[name]
-    return target[0] if isinstance(target, tuple) else target
-
-
-def __getattr__(name: str):
-    if name not in _EXPORTS:
-        raise AttributeError(f"module 'dinloc_jax' has no attribute {name!r}")
-    target = _EXPORTS[name]
-    attr = target[1] if isinstance(target, tuple) else name
-    value = getattr(import_module(_module_of(name)), attr)
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted(list(globals()) + __all__)
+__getattr__, __dir__ = attach(__name__, _EXPORTS)

@@ -8,15 +8,17 @@ from collections.abc import Callable
 from importlib import import_module
 
 
-def attach(package: str, exports: dict[str, str], submodules: tuple[str, ...] = ()
+def attach(package: str, exports: dict[str, str | tuple[str, str]], submodules: tuple[str, ...] = ()
            ) -> tuple[Callable[[str], object], Callable[[], list[str]]]:
-    """(`__getattr__`, `__dir__`) for `package`: `exports` {name: module}; `submodules` are returned as
-    modules (a submodule wins over a function of the same name, e.g. `geometry.p3p`)."""
+    """(`__getattr__`, `__dir__`) for `package`: `exports` {name: module, or (module, its attribute)
+    for a name exported under another one}; `submodules` are returned as modules (a submodule wins
+    over a function of the same name, e.g. `geometry.p3p`)."""
     namespace = import_module(package).__dict__
 
     def __getattr__(name: str):
         if name in exports:
-            value = getattr(import_module(exports[name]), name)
+            module, attr = exports[name] if isinstance(exports[name], tuple) else (exports[name], name)
+            value = getattr(import_module(module), attr)
             namespace[name] = value
             return value
         if name in submodules:

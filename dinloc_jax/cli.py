@@ -80,11 +80,11 @@ def _add_config_option(p, flag: str, field: str, help_text: str) -> None:
 def _map_segmenter(map_root: str) -> str:
     """The segmenter a map was built with (its map.json), `oracle` when that cannot be read (then
     `localize` itself reports the map's problem)."""
-    import json
+    from dinloc_jax.localization.map_store import MapError, read_map_info
 
     try:
-        return json.loads((Path(map_root) / "map.json").read_text())["config"]["segmenter"]
-    except (OSError, ValueError, KeyError, TypeError):
+        return read_map_info(map_root)["config"]["segmenter"]
+    except (MapError, KeyError, TypeError):
         return "oracle"
 
 
@@ -190,9 +190,8 @@ def _add_ray_arguments(p) -> None:
 
 def _localize_parser(sub) -> None:
     from dinloc_jax.localization.config import LocalizeConfig
-    from dinloc_jax.localization.variants import variant_names
     from dinloc_jax.masks.segmenters import SEGMENTERS
-    from dinloc_jax.scoring.scorer import scorer_names
+    from dinloc_jax.plugins import scorer_names, variant_names
 
     base = LocalizeConfig()
     lo = sub.add_parser("localize", help="localize the queries of a split against a map")

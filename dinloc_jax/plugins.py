@@ -1,6 +1,7 @@
-"""Third-party stages by entry point: packages register scorers and variants through the entry
-point group `dinloc_jax.scorers`, loaded once, on the first look-up of a scorer or variant (so the
-CLI's choices and every Ray worker, which imports the library afresh, see them).
+"""The look-ups of the scorer and variant registries, plug-ins included: third-party packages register
+scorers and variants through the entry point group `dinloc_jax.scorers`, loaded once, on the first
+look-up (`make_scorer`, `scorer_names`, `get_variant`, `variant_names`), so the CLI's choices and
+every Ray worker, which imports the library afresh, see them.
 
 An entry point may name a `Scorer` (registered under the entry point's name), a `Variant`
 (registered under its own name), a module (importing it registers what it brings), or a callable
@@ -15,7 +16,11 @@ checkpoint reaches it), or one returning a `Variant`. In a package's pyproject.t
 from __future__ import annotations
 
 from importlib.metadata import entry_points
+from pathlib import Path
 from types import ModuleType
+
+from dinloc_jax.localization.variants import VARIANTS, Variant, register_variant
+from dinloc_jax.scoring.scorer import SCORERS, Scorer, register_scorer
 
 ENTRY_POINT_GROUP = "dinloc_jax.scorers"
 _loaded: list[str] = []
@@ -31,10 +36,6 @@ def load_plugins() -> list[str]:
     if _started[0]:
         return list(_loaded)
     _started[0] = True
-    # The registries call this function, so they are imported here rather than at the top (no cycle).
-    from dinloc_jax.localization.variants import Variant, register_variant
-    from dinloc_jax.scoring.scorer import Scorer, register_scorer
-
     for ep in entry_points(group=ENTRY_POINT_GROUP):
         where = f"entry point {ep.name!r} = {ep.value!r} (group {ENTRY_POINT_GROUP}" + (
             f", package {ep.dist.name})" if ep.dist is not None else ")")
@@ -58,3 +59,34 @@ def load_plugins() -> list[str]:
             raise PluginError(f"{where}: {type(e).__name__}: {e}") from None
         _loaded.append(ep.name)
     return list(_loaded)
+
+
+def variant_names() -> list[str]:
+    """Registered variants, built-in first, then those of plug-ins."""
+    load_plugins()
+    return list(VARIANTS)
+
+
+def get_variant(name: str) -> Variant:
+    load_plugins()
+    if name not in VARIANTS:
+        raise ValueError(f"unknown variant {name!r}; choose one of {', '.join(VARIANTS)}")
+    return VARIANTS[name]
+
+
+def scorer_names() -> list[str]:
+    """Registered scorers, built-in first, then those of plug-ins."""
+    load_plugins()
+    return list(SCORERS)
+
+
+def make_scorer(name: str, checkpoint: str | Path | None = None) -> Scorer:
+    """The scorer registered as `name` (a variant's `scorer`); `checkpoint` for the learned ones
+    (default: the checkpoint shipped with the package)."""
+    load_plugins()
+    if name not in SCORERS:
+        raise ValueError(f"scorer {name!r} is not available (have {', '.join(SCORERS)})")
+    scorer = SCORERS[name](checkpoint)
+    if not isinstance(scorer, Scorer):
+        raise TypeError(f"scorer {name!r}: its factory returned {type(scorer).__name__}, not a Scorer")
+    return scorer

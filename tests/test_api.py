@@ -200,8 +200,7 @@ def test_entry_point_loads_in_process(tmp_path, monkeypatch):
     """The entry point registers its scorer and variants on the first look-up; a broken one is
     a one-line error naming it."""
     from dinloc_jax import plugins
-    from dinloc_jax.localization.variants import variant_names
-    from dinloc_jax.scoring.scorer import make_scorer
+    from dinloc_jax.plugins import make_scorer, variant_names
 
     env = _install_plugin(tmp_path / "site")
     monkeypatch.syspath_prepend(str(tmp_path / "site"))

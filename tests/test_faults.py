@@ -46,14 +46,14 @@ def test_a_dataset_without_masks_defaults_to_segmenter_none(tmp_path):
     import json
 
     from dinloc_jax.cli import _map_segmenter
-    from dinloc_jax.localization.mapping import default_segmenter
+    from dinloc_jax.localization.mapping import FORMAT_VERSION, default_segmenter
 
     (tmp_path / "real" / "db" / "rgb").mkdir(parents=True)
     assert default_segmenter(tmp_path / "real") == "none"
     (tmp_path / "synthetic" / "db" / "instances").mkdir(parents=True)
     assert default_segmenter(tmp_path / "synthetic") == "oracle"
     (tmp_path / "map").mkdir()
-    (tmp_path / "map" / "map.json").write_text(json.dumps({"config": {"segmenter": "none"}}))
+    (tmp_path / "map" / "map.json").write_text(json.dumps({"format": FORMAT_VERSION, "config": {"segmenter": "none"}}))
     assert _map_segmenter(str(tmp_path / "map")) == "none"
     assert _map_segmenter(str(tmp_path / "no_map")) == "oracle"      # localize then reports the missing map
 

@@ -193,8 +193,8 @@ def test_learned_scorer_in_the_scoring_stage(tmp_path, seed):
     import cv2
 
     from dinloc_jax.localization import stages
+    from dinloc_jax.plugins import make_scorer
     from dinloc_jax.scoring.learned import score_many
-    from dinloc_jax.scoring.scorer import make_scorer
 
     cfg = ScorerConfig(head="spatial", **SMALL)
     params = init_params(jax.random.PRNGKey(2), cfg)

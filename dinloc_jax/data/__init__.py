@@ -1,5 +1,7 @@
 """The dataset format (reader, writer) and converters of real recordings (TUM RGB-D, 7-Scenes).
 
+Every public name of the submodules is available here (imported on first use).
+
 Every public name of the submodules is available here (imported on first use)."""
 
 from dinloc_jax._lazy import attach

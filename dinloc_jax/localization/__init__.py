@@ -1,6 +1,8 @@
 """Localization: the offline map (build, load), the online stages of Algorithm 1 with typed inputs
 and outputs, the variants, per-query records, featuremetric refinement and the `Localizer`.
 
+Every public name of the submodules is available here (imported on first use).
+
 Every public name of the submodules is available here (imported on first use)."""
 
 from dinloc_jax._lazy import attach
@@ -26,8 +28,6 @@ _EXPORTS = {
     "Variant": "dinloc_jax.localization.variants",
     "VARIANTS": "dinloc_jax.localization.variants",
     "register_variant": "dinloc_jax.localization.variants",
-    "variant_names": "dinloc_jax.localization.variants",
-    "get_variant": "dinloc_jax.localization.variants",
     "LocalizeConfig": "dinloc_jax.localization.config",
     "LocalizeError": "dinloc_jax.localization.config",
     "Candidate": "dinloc_jax.localization.records",
@@ -130,7 +130,6 @@ __all__ = [
     "default_segmenter",
     "estimate_poses",
     "feature_map",
-    "get_variant",
     "inlier_mask",
     "lift",
     "load_map",
@@ -156,7 +155,6 @@ __all__ = [
     "selection_ranking",
     "shortlist",
     "texture_renders",
-    "variant_names",
 ]
 
 __getattr__, __dir__ = attach(__name__, _EXPORTS, _SUBMODULES)

@@ -6,8 +6,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from dinloc_jax.localization.variants import get_variant
-from dinloc_jax.scoring.scorer import scorer_names
+from dinloc_jax.plugins import get_variant, scorer_names
 
 
 @dataclass(frozen=True)

@@ -27,10 +27,10 @@ from dinloc_jax.localization.config import LocalizeConfig
 from dinloc_jax.localization.mapping import Map, cache_dir, load_map
 from dinloc_jax.localization.records import Candidate, QueryRecord
 from dinloc_jax.localization.refinement_step import refine_selected
-from dinloc_jax.localization.variants import get_variant
 from dinloc_jax.masks.segmenters import Segmenter, make_segmenter
+from dinloc_jax.plugins import get_variant, make_scorer
 from dinloc_jax.rendering.mesh import ColoredMeshRenderer
-from dinloc_jax.scoring.scorer import Scorer, make_scorer
+from dinloc_jax.scoring.scorer import Scorer
 from dinloc_jax.threads import single_threaded_blas
 
 
@@ -234,16 +234,16 @@ class Localizer:
         tick("render")
         dynamic = front.masks.dynamic if var.masks_in_verification else None
         errors = stages.score_candidates(self.scorer, front.rgb, dynamic, renders, gate_renders)
-        best = stages.select_pose(poses, order, errors, self.selection_tolerance)
-        tick("verification")
         ranking = stages.selection_ranking(errors, poses.num_inliers[order], self.selection_tolerance)
+        best = stages.select_ranked(poses, order, ranking)
+        tick("verification")
         rank = np.empty(len(order), np.int64)
         rank[ranking] = np.arange(len(order))
         out.candidates = [CandidatePose(Pose(poses.R[j], poses.t[j]),
                                         self.db_names[int(front.retrieved.indices[j])], int(poses.num_inliers[j]),
                                         float(e), int(r)) for j, e, r in zip(order, errors, rank)]
         if cfg.refine:
-            best = refine_selected(self, front.rgb, dynamic, corr, poses, order, errors, out.refinement)
+            best = refine_selected(self, front.rgb, dynamic, corr, poses, order, errors, ranking, out.refinement)
             tick("refinement")
         out.pose, out.num_inliers, out.selected = Pose(best.R, best.t), best.num_inliers, best.index
         out.renders = renders if keep_renders else None

@@ -69,8 +69,9 @@ def cache_dir(map_root: Path, dataset_root: Path) -> Path:
     return Path(map_root) / "cache" / f"{Path(resolved).name}-{hashlib.sha1(resolved.encode()).hexdigest()[:8]}"
 
 
-def load_map(root: str | Path) -> Map:
-    """Reads a map folder written by `build_map`."""
+def read_map_info(root: str | Path) -> dict:
+    """A map folder's map.json (config, source dataset, intrinsics, counts), checked for this
+    version's format; the arrays are not read."""
     root = Path(root)
     meta = root / "map.json"
     if not meta.exists():
@@ -81,6 +82,13 @@ def load_map(root: str | Path) -> Map:
         raise MapError(f"{meta}: not valid JSON ({e})") from None
     if info.get("format") != FORMAT_VERSION:
         raise MapError(f"{meta}: map format {info.get('format')} (this version reads {FORMAT_VERSION}); rebuild it")
+    return info
+
+
+def load_map(root: str | Path) -> Map:
+    """Reads a map folder written by `build_map`."""
+    root = Path(root)
+    info = read_map_info(root)
     arrays = {}
     for name in ("map.npz", "mesh.npz"):
         try:

@@ -27,8 +27,8 @@ from dinloc_jax.localization.config import LocalizeConfig, LocalizeError
 from dinloc_jax.localization.localizer import Localization, Localizer
 from dinloc_jax.localization.mapping import cache_dir, load_map
 from dinloc_jax.localization.records import QueryRecord, read_records
-from dinloc_jax.localization.variants import get_variant
 from dinloc_jax.locks import run_lock
+from dinloc_jax.plugins import get_variant
 from dinloc_jax.scoring.scorer import Scorer
 
 

@@ -12,18 +12,18 @@ from dinloc_jax.localization.refine import RefineConfig
 
 
 def refine_selected(loc, rgb: np.ndarray, dynamic: np.ndarray | None, corr: stages.Correspondences,
-                    poses: stages.PoseCandidates, order: np.ndarray, errors: np.ndarray,
+                    poses: stages.PoseCandidates, order: np.ndarray, errors: np.ndarray, ranking: np.ndarray,
                     trace: list[dict]) -> stages.Selection:
     """Refines the `refine_top` best-scored candidates of a `Localizer` `loc`, re-scores them and
     keeps a refined pose only where its verification error is lower (within
     `refine_score_tolerance`) and it keeps at least `refine_keep_inliers` of its PnP pose's
     inliers (the 2D-3D matches anchor it: a render-based cost alone lets a pose drift along the
-    mesh's blur); then selects again. One dict per refined candidate goes to `trace`."""
+    mesh's blur); then selects again. `ranking`: the selection ranking of `errors`. One dict per
+    refined candidate goes to `trace`."""
     cfg = loc.config
-    ranking = stages.selection_ranking(errors, poses.num_inliers[order], loc.selection_tolerance)
     top = [int(i) for i in ranking[:cfg.refine_top]]
     if not top:
-        return stages.select_pose(poses, order, errors, loc.selection_tolerance)
+        return stages.select_ranked(poses, order, ranking)
     js = order[top]
     pnp_inliers = np.stack([stages.inlier_mask(corr, j, poses.R[j], poses.t[j], loc.K, cfg.pnp_threshold_px)
                             for j in js])

@@ -51,6 +51,7 @@ from dinloc_jax.localization.verification import (  # noqa: F401
     render_for_scorer,
     score_candidates,
     select_pose,
+    select_ranked,
     selection_ranking,
 )
 from dinloc_jax.masks import criteria as masks

@@ -2,14 +2,13 @@
 
 A variant only switches stages or their options; the stages themselves are in `stages`. Add one
 with `register_variant(Variant(...))` (its `scorer` names a registered scorer, `register_scorer`),
-or from another package by entry point (`dinloc_jax.plugins`).
+or from another package by entry point; look-ups (`get_variant`, `variant_names`) are in
+`dinloc_jax.plugins`, which loads the entry points first.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-
-from dinloc_jax.plugins import load_plugins
 
 
 @dataclass(frozen=True)
@@ -55,16 +54,3 @@ def register_variant(variant: Variant, *, replace: bool = False) -> Variant:
         raise ValueError(f"variant {variant.name!r} is already registered (pass replace=True)")
     VARIANTS[variant.name] = variant
     return variant
-
-
-def variant_names() -> list[str]:
-    """Registered variants, built-in first, then those of plug-ins."""
-    load_plugins()
-    return list(VARIANTS)
-
-
-def get_variant(name: str) -> Variant:
-    load_plugins()
-    if name not in VARIANTS:
-        raise ValueError(f"unknown variant {name!r}; choose one of {', '.join(VARIANTS)}")
-    return VARIANTS[name]

@@ -42,7 +42,7 @@ def score_candidates(scorer, rgb: np.ndarray, dynamic: np.ndarray | None, render
                      gate_renders: Renders | None = None) -> np.ndarray:
     """Errors (count,) of the rendered candidates against the query, lower = better, +inf when
     nothing could be compared (line 35). `dynamic` (H, W) bool: query pixels left out
-    (D-InLoc); None compares every pixel. `scorer`: a `scoring.Scorer` (`make_scorer`); one with a
+    (D-InLoc); None compares every pixel. `scorer`: a `scoring.Scorer` (`plugins.make_scorer`); one with a
     `gate` needs the same candidates rendered at the gate's size as `gate_renders` (unless its
     threshold is infinite: then the gate cannot change the errors and is not run)."""
 
@@ -105,7 +105,12 @@ def select_pose(poses: PoseCandidates, order: np.ndarray, errors: np.ndarray, to
     `poses`; errors (C,)): the lowest error, or with `tolerance` > 0 the one with most inliers
     among those within it of the lowest; when no candidate could be scored, the one with most
     inliers (the shortlist's first)."""
-    ranking = selection_ranking(errors, poses.num_inliers[np.asarray(order)], tolerance)
+    return select_ranked(poses, order, selection_ranking(errors, poses.num_inliers[np.asarray(order)], tolerance))
+
+
+def select_ranked(poses: PoseCandidates, order: np.ndarray, ranking: np.ndarray) -> Selection:
+    """The first of a `selection_ranking` (indices into `order`); the shortlist's first when it is
+    empty (nothing scored)."""
     i = int(ranking[0]) if ranking.size else 0
     j = int(order[i])
     return Selection(i, poses.R[j], poses.t[j], int(poses.num_inliers[j]))

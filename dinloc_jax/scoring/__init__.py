@@ -1,6 +1,8 @@
 """Candidate scoring (the verification step of Algorithm 1): the `Scorer` contract and its registry,
 dense RootSIFT, the learned CNN scorer and its training.
 
+Every public name of the submodules is available here (imported on first use).
+
 Every public name of the submodules is available here (imported on first use)."""
 
 from dinloc_jax._lazy import attach
@@ -30,8 +32,6 @@ _EXPORTS = {
     "gated_errors": "dinloc_jax.scoring.scorer",
     "DSIFT_RESOLUTION": "dinloc_jax.scoring.scorer",
     "register_scorer": "dinloc_jax.scoring.scorer",
-    "scorer_names": "dinloc_jax.scoring.scorer",
-    "make_scorer": "dinloc_jax.scoring.scorer",
     "CHECKPOINT_VERSION": "dinloc_jax.scoring.learned",
     "HEADS": "dinloc_jax.scoring.learned",
     "ScorerConfig": "dinloc_jax.scoring.learned",
@@ -104,7 +104,6 @@ __all__ = [
     "load_checkpoint",
     "load_default_or",
     "make_pairs",
-    "make_scorer",
     "orientation_maps",
     "pairwise_ranking_loss",
     "perturbations",
@@ -117,7 +116,6 @@ __all__ = [
     "save_checkpoint",
     "score",
     "score_many",
-    "scorer_names",
     "sources_from_arguments",
     "split_by_place",
     "target_error",

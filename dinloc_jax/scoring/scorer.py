@@ -1,7 +1,7 @@
 """Candidate scoring: the stage that ranks the rendered candidate views of a query.
 
-`make_scorer(name)` returns a registered `Scorer` (`register_scorer` adds one; other packages add
-theirs by entry point, `dinloc_jax.plugins`): `fn(query, query_keep, synths, synth_valid) -> errors
+`plugins.make_scorer(name)` returns a registered `Scorer` (`register_scorer` adds one; other packages
+add theirs by entry point, `dinloc_jax.plugins`): `fn(query, query_keep, synths, synth_valid) -> errors
 (C,)`, lower = better, +inf for a candidate with nothing to compare. A grey scorer receives
 query (h, w) and synths (C, h, w) in [0, 1]; a colour scorer (h, w, 3) and (C, h, w, 3) in
 [0, 1]. `size` (w, h), when set, is the resolution the candidates are rendered at for this
@@ -26,7 +26,6 @@ from typing import Callable
 import jax
 import jax.numpy as jnp
 
-from dinloc_jax.plugins import load_plugins
 from dinloc_jax.scoring import dsift
 from dinloc_jax.scoring.learned import load_default_or, score_many
 
@@ -109,21 +108,3 @@ def register_scorer(name: str, scorer: Scorer | Callable[..., Scorer], *, replac
         SCORERS[name] = scorer
     else:
         raise TypeError(f"register_scorer({name!r}, ...) needs a Scorer or a factory, got {type(scorer).__name__}")
-
-
-def scorer_names() -> list[str]:
-    """Registered scorers, built-in first, then those of plug-ins."""
-    load_plugins()
-    return list(SCORERS)
-
-
-def make_scorer(name: str, checkpoint: str | Path | None = None) -> Scorer:
-    """The scorer registered as `name` (a variant's `scorer`); `checkpoint` for the learned ones
-    (default: the checkpoint shipped with the package)."""
-    load_plugins()
-    if name not in SCORERS:
-        raise ValueError(f"scorer {name!r} is not available (have {', '.join(SCORERS)})")
-    scorer = SCORERS[name](checkpoint)
-    if not isinstance(scorer, Scorer):
-        raise TypeError(f"scorer {name!r}: its factory returned {type(scorer).__name__}, not a Scorer")
-    return scorer
