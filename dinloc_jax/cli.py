@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import warnings
 from pathlib import Path
 
 
@@ -341,8 +342,13 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _one_line_warning(message, category, filename, lineno, line=None) -> str:
+    return f"dinloc: warning: {message}\n"
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    warnings.formatwarning = _one_line_warning          # a user of the command line reads no source lines
     from dinloc_jax.data.convert import ConvertError
     from dinloc_jax.data.dataset import DatasetError
     from dinloc_jax.evaluation.evaluate import EvaluateError

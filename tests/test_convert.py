@@ -154,7 +154,7 @@ def test_cli_convert(tmp_path, capsys):
 def test_depth_moved_to_the_colour_time(seed):
     """A fronto-parallel plane at 2 m: an unchanged pose leaves the depth as it is; a sideways move of
     the camera by dx shifts it by fx dx / z pixels, depth unchanged."""
-    from dinloc_jax.data.convert import register_depth_in_time
+    from dinloc_jax.data.depth_registration import register_depth_in_time
 
     rng = np.random.default_rng(seed)
     cam = tum_camera("fr3")

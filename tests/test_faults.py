@@ -1,35 +1,57 @@
 """Bad input ends in a one-line error naming the file and what to do (exit status 2), never a
-traceback: a damaged map; and a dataset without masks gets a map without masks by default."""
+traceback: the corruption suite over every input file; run-level locks; and a dataset without
+masks gets a map without masks by default."""
 
 from __future__ import annotations
 
 import shutil
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
 from dinloc_jax.localization.mapping import MapError, load_map
+
+sys.path.insert(0, str(Path(__file__).parent))
+import fault_suite  # noqa: E402
 
 
 def _dinloc(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "dinloc_jax.cli", *args], capture_output=True, text=True, timeout=600)
 
 
-@pytest.mark.parametrize("damage", ["truncated", "empty", "not_a_zip", "missing"])
-def test_a_damaged_map_is_a_clear_error(tiny_map, tiny_dataset, tmp_path, damage):
+@pytest.fixture(scope="module")
+def fault_fixture(tiny_dataset, tiny_map, tmp_path_factory):
+    return fault_suite.make_fixture(tiny_dataset, tiny_map, tmp_path_factory.mktemp("faults"))
+
+
+@pytest.mark.parametrize("label", [                 # the converter sources are frames of ../shared/data
+    pytest.param(label, marks=pytest.mark.shared_data) if label.startswith(("TUM", "7-Scenes")) else label
+    for label in fault_suite.TARGET_LABELS])
+def test_every_fault_of_every_input_is_caught(fault_fixture, tmp_path, label):
+    """The corruption suite (tests/fault_suite.py): this input x missing, empty, truncated, wrong
+    type, wrong shape, NaN, wrong dtype, through the command that reads it: a one-line error naming
+    the file and nothing of the output left, or a per-query failure naming it, or (caches) a
+    rebuild; never a traceback or a silent answer."""
+    target = next(t for t in fault_suite.targets(fault_fixture.dataset, fault_fixture.map) if t.label == label)
+    outcomes = {}
+    for i, fault in enumerate(fault_suite.FAULTS):
+        outcome, detail = fault_suite.run_case(fault_fixture, target, fault, tmp_path / f"case{i}")
+        outcomes[fault] = (outcome, detail)
+        print(f"{label} / {fault}: {outcome} {detail}")
+    defects = {f: d for f, (o, d) in outcomes.items() if o == "DEFECT"}
+    assert not defects, defects
+    assert any(o != "n/a" for o, _ in outcomes.values())
+
+
+def test_the_command_line_prints_one_line_and_exits_2(tiny_map, tiny_dataset, tmp_path):
+    """The suite runs the command line in-process; once as a user does, in a fresh process: a
+    damaged map is one line on stderr, exit status 2, no results file."""
     broken = tmp_path / "map"
     shutil.copytree(tiny_map, broken, ignore=shutil.ignore_patterns("cache"))
     npz = broken / "map.npz"
-    data = npz.read_bytes()
-    if damage == "truncated":
-        npz.write_bytes(data[: len(data) // 2])
-    elif damage == "empty":
-        npz.write_bytes(b"")
-    elif damage == "not_a_zip":
-        npz.write_text("this is not an npz file\n")
-    else:
-        npz.unlink()
+    npz.write_bytes(npz.read_bytes()[:1000])
     with pytest.raises(MapError, match="map.npz: cannot be read.*rebuild it with `dinloc build-map"):
         load_map(broken)
     r = _dinloc("localize", str(broken), str(tiny_dataset), "--split", "query_static", "--out",

@@ -1,7 +1,5 @@
 """The dataset format (reader, writer) and converters of real recordings (TUM RGB-D, 7-Scenes).
 
-Every public name of the submodules is available here (imported on first use).
-
 Every public name of the submodules is available here (imported on first use)."""
 
 from dinloc_jax._lazy import attach
@@ -9,6 +7,7 @@ from dinloc_jax._lazy import attach
 _SUBMODULES = (
     "dataset",
     "convert",
+    "depth_registration",
 )
 _EXPORTS = {
     "SPLITS": "dinloc_jax.data.dataset",
@@ -29,7 +28,8 @@ _EXPORTS = {
     "tum_camera": "dinloc_jax.data.convert",
     "Frame": "dinloc_jax.data.convert",
     "tum_frames": "dinloc_jax.data.convert",
-    "register_depth_in_time": "dinloc_jax.data.convert",
+    "register_depth_in_time": "dinloc_jax.data.depth_registration",
+    "pose_interpolator": "dinloc_jax.data.depth_registration",
     "sevenscenes_frames": "dinloc_jax.data.convert",
     "sevenscenes_camera": "dinloc_jax.data.convert",
     "assign_splits": "dinloc_jax.data.convert",
@@ -58,6 +58,7 @@ __all__ = [
     "load",
     "read_poses",
     "register_depth_in_time",
+    "pose_interpolator",
     "sevenscenes_camera",
     "sevenscenes_frames",
     "tum_camera",

@@ -31,7 +31,9 @@ from pathlib import Path
 import numpy as np
 
 from dinloc_jax.data.dataset import Intrinsics
+from dinloc_jax.data.depth_registration import pose_interpolator, register_depth_in_time
 from dinloc_jax.geometry.pose import Pose, write_pose_file
+from dinloc_jax.locks import run_lock
 
 # TUM RGB-D colour cameras: fx, fy, cx, cy and the radial-tangential distortion d0..d4
 # (k1, k2, p1, p2, k3), from the benchmark's documentation.
@@ -76,11 +78,15 @@ def _read_image(path: Path, flags: int, dtype) -> np.ndarray:
 
     if not path.is_file():
         raise ConvertError(f"missing image {path}")
-    img = cv2.imread(str(path), flags)
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)      # no silent conversion of a 16-bit colour image
     if img is None:
         raise ConvertError(f"{path}: not a readable image (corrupt or not an image)")
     if img.dtype != dtype:
         raise ConvertError(f"{path}: expected {np.dtype(dtype).name} pixels, found {img.dtype}")
+    if flags == cv2.IMREAD_COLOR and img.ndim == 2:
+        img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+    elif flags == cv2.IMREAD_COLOR and img.shape[2] == 4:
+        img = cv2.cvtColor(img, cv2.COLOR_BGRA2BGR)
     return img
 
 
@@ -88,7 +94,7 @@ def _numeric_lines(path: Path, columns: int, what: str) -> list[list[str]]:
     if not path.is_file():
         raise ConvertError(f"missing file {path} ({what})")
     rows = []
-    for i, line in enumerate(path.read_text().splitlines(), 1):
+    for i, line in enumerate(path.read_text(errors="replace").splitlines(), 1):
         line = line.strip()
         if not line or line.startswith("#"):
             continue
@@ -135,15 +141,20 @@ def tum_frames(src: Path, max_time_diff: float = 0.02) -> list[Frame]:
         gt_v = np.array([[float(x) for x in r[1:8]] for r in gt])
     except ValueError:
         raise ConvertError(f"{src / 'groundtruth.txt'}: non-numeric entries") from None
+    if not (np.isfinite(gt_t).all() and np.isfinite(gt_v).all()):
+        raise ConvertError(f"{src / 'groundtruth.txt'}: non-finite entries (NaN or inf)")
     order = np.argsort(gt_t)
     gt_t, gt_v = gt_t[order], gt_v[order]
     frames = []
-    interpolate = _pose_interpolator(gt_t, gt_v)
+    interpolate = pose_interpolator(gt_t, gt_v)
     for i, (ts, rgb, ts_depth, depth) in enumerate(r[:4] for r in assoc):
         try:
             t = float(ts)
+            if not np.isfinite(t) or not np.isfinite(float(ts_depth)):
+                raise ValueError
         except ValueError:
-            raise ConvertError(f"{src / 'associations.txt'}: line {i + 1}: timestamp {ts!r} is not a number") from None
+            raise ConvertError(f"{src / 'associations.txt'}: line {i + 1}: timestamps {ts!r} / {ts_depth!r} are not "
+                               f"finite numbers") from None
         j = int(np.clip(np.searchsorted(gt_t, t), 1, len(gt_t) - 1)) if len(gt_t) > 1 else 0
         if len(gt_t) > 1 and abs(gt_t[j - 1] - t) < abs(gt_t[j] - t):
             j -= 1
@@ -164,50 +175,6 @@ def tum_frames(src: Path, max_time_diff: float = 0.02) -> list[Frame]:
     return frames
 
 
-def _pose_interpolator(times: np.ndarray, values: np.ndarray):
-    """t -> (R_cw, C) interpolated between the ground-truth samples around t (rotation by slerp,
-    centre linearly); None outside the samples' time range (then the rgb pose is used)."""
-    from scipy.spatial.transform import Rotation, Slerp
-
-    if len(times) < 2:
-        return lambda t: None
-    slerp = Slerp(times, Rotation.from_quat(values[:, 3:7]))
-
-    def at(t: float):
-        if not times[0] <= t <= times[-1]:
-            return None
-        return slerp([t]).as_matrix()[0], np.array([np.interp(t, times, values[:, k]) for k in range(3)])
-
-    return at
-
-
-def register_depth_in_time(depth_mm: np.ndarray, K: np.ndarray, depth_pose, rgb_pose) -> np.ndarray:
-    """Depth (H, W) uint16 mm taken at the camera pose `depth_pose` (R_cw, C), moved to where the
-    colour image was taken (`rgb_pose`): every pixel back-projected, carried to the rgb camera and
-    splatted to the 2 x 2 nearest pixels with a z-buffer. TUM's depth and colour frames are up to
-    ~20 ms apart and the fr1 camera turns at a median 26 deg/s: about half a degree of
-    misregistration that the map's 3D points would otherwise carry."""
-    H, W = depth_mm.shape
-    v, u = np.nonzero(depth_mm)
-    z = depth_mm[v, u].astype(np.float64) / 1000.0
-    x_d = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], 1)
-    (R_d, C_d), (R_r, C_r) = depth_pose, rgb_pose
-    x_r = (x_d @ R_d.T + C_d - C_r) @ R_r                    # world, then the rgb camera (R_cw^T (X - C))
-    front = x_r[:, 2] > 0.05
-    x_r = x_r[front]
-    pu = K[0, 0] * x_r[:, 0] / x_r[:, 2] + K[0, 2]
-    pv = K[1, 1] * x_r[:, 1] / x_r[:, 2] + K[1, 2]
-    zmm = np.round(x_r[:, 2] * 1000.0)
-    out = np.full(H * W, np.inf)
-    for du in (0, 1):
-        for dv in (0, 1):
-            iu, iv = np.floor(pu).astype(int) + du, np.floor(pv).astype(int) + dv
-            ok = (iu >= 0) & (iu < W) & (iv >= 0) & (iv < H)
-            np.minimum.at(out, iv[ok] * W + iu[ok], zmm[ok])
-    out = np.where(np.isfinite(out), out, 0).reshape(H, W)
-    return np.clip(out, 0, 65535).astype(np.uint16)
-
-
 _FRAME = re.compile(r"^(frame-(\d+))\.pose\.txt$")
 
 
@@ -218,16 +185,23 @@ def sevenscenes_frames(src: Path) -> list[Frame]:
     found = sorted((int(m.group(2)), m.group(1)) for p in src.iterdir() if (m := _FRAME.match(p.name)))
     if not found:
         raise ConvertError(f"{src}: no frame-XXXXXX.pose.txt files (not a 7-Scenes sequence folder)")
+    posed = {name for _, name in found}
+    unposed = sorted(p for p in src.glob("frame-*.color.*") if p.name.split(".")[0] not in posed)
+    if unposed:
+        raise ConvertError(f"{unposed[0]}: no {unposed[0].name.split('.')[0]}.pose.txt beside it "
+                           f"({len(unposed)} frame(s) without a pose); restore it or remove the frame")
     frames = []
     for number, name in found:
         pose_path = src / f"{name}.pose.txt"
         try:
-            M = np.array([[float(x) for x in line.split()] for line in pose_path.read_text().splitlines()
+            M = np.array([[float(x) for x in line.split()] for line in pose_path.read_text(errors="replace").splitlines()
                           if line.strip()])
         except ValueError:
             raise ConvertError(f"{pose_path}: not a 4x4 matrix of numbers") from None
-        if M.shape != (4, 4) or not np.all(np.isfinite(M)):
+        if M.shape != (4, 4):
             raise ConvertError(f"{pose_path}: expected a 4x4 camera-to-world matrix, found shape {M.shape}")
+        if not np.all(np.isfinite(M)):
+            raise ConvertError(f"{pose_path}: non-finite entries (NaN or inf)")
         R = M[:3, :3]
         if np.abs(R.T @ R - np.eye(3)).max() > 1e-3 or np.linalg.det(R) < 0:
             raise ConvertError(f"{pose_path}: the 3x3 block is not a rotation")
@@ -244,7 +218,7 @@ def sevenscenes_camera(src: Path) -> Camera:
     fx, fy, cx, cy = SEVENSCENES_K
     if path.exists():
         try:
-            K = np.array([[float(x) for x in line.split()] for line in path.read_text().splitlines() if line.strip()])
+            K = np.array([[float(x) for x in line.split()] for line in path.read_text(errors="replace").splitlines() if line.strip()])
             fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
         except (ValueError, IndexError):
             raise ConvertError(f"{path}: expected a 3x3 matrix") from None
@@ -278,7 +252,7 @@ def assign_splits(frames: list[Frame], *, split_every: int | None = None, query_
 def _lines(path: Path) -> list[str]:
     if not Path(path).is_file():
         raise ConvertError(f"missing file {path} (--queries)")
-    return Path(path).read_text().splitlines()
+    return Path(path).read_text(errors="replace").splitlines()
 
 
 # ------------------------------------------------------------------------------------- writing
@@ -295,17 +269,33 @@ def undistort_maps(cam: Camera):
 
 def _write(frames: list[Frame], splits: list[str], cam: Camera, out: Path, depth_to_mm, source: dict,
            force: bool, progress: bool, register_in_time: bool = False) -> dict:
-    import cv2
-    from tqdm import tqdm
-
-
-    if out.exists() and any(out.iterdir()):
-        if not force:
-            raise ConvertError(f"output folder {out} is not empty (use --force to replace it)")
-        shutil.rmtree(out)
+    """Writes the dataset into `out`.partial and renames it to `out` when complete (a killed
+    conversion leaves no folder that looks finished; the next run starts the partial one over),
+    holding `out`'s run lock."""
+    if out.exists() and any(out.iterdir()) and not force:
+        raise ConvertError(f"output folder {out} is not empty (use --force to replace it)")
     if "db" not in splits or "query" not in splits:
         raise ConvertError(f"the split rule leaves {'no query' if 'query' not in splits else 'no database'} frames "
                            f"of {len(frames)}")
+    partial = out.with_name(out.name + ".partial")
+    with run_lock(out, "dinloc convert"):
+        shutil.rmtree(partial, ignore_errors=True)
+        try:
+            summary = _write_frames(frames, splits, cam, partial, depth_to_mm, source, progress, register_in_time)
+        except BaseException:
+            shutil.rmtree(partial, ignore_errors=True)
+            raise
+        if out.exists():
+            shutil.rmtree(out)
+        partial.rename(out)
+    return summary
+
+
+def _write_frames(frames: list[Frame], splits: list[str], cam: Camera, out: Path, depth_to_mm, source: dict,
+                  progress: bool, register_in_time: bool) -> dict:
+    import cv2
+    from tqdm import tqdm
+
     maps = undistort_maps(cam)
     for s in ("db", "query"):
         (out / s / "rgb").mkdir(parents=True, exist_ok=True)

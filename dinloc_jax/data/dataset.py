@@ -85,20 +85,27 @@ class Dataset:
         """(H, W) int32 instance ids (0 = background) and {id: class name}."""
         root = self[split].root / "instances"
         ids = _imread(root / f"{name}.png", 1, np.uint16).astype(np.int32)
-        table = _read_json(root / f"{name}.json")
-        try:
-            table = {int(k): str(v) for k, v in table.items()}
-        except (ValueError, AttributeError):
-            raise DatasetError(f"{root / (name + '.json')}: expected {{\"<id>\": \"<class>\"}}") from None
+        if ids.shape[::-1] != (self.intrinsics.width, self.intrinsics.height):
+            raise DatasetError(f"{root / (name + '.png')}: size {ids.shape[1]} x {ids.shape[0]}, the dataset's "
+                               f"intrinsics say {self.intrinsics.width} x {self.intrinsics.height}")
+        table = _read_instance_table(root / f"{name}.json")
         unknown = set(np.unique(ids).tolist()) - set(table) - {0}
         if unknown:
             raise DatasetError(f"{root / (name + '.png')}: instance ids {sorted(unknown)} missing from its .json")
         return ids, table
 
 
+def _read_instance_table(path: Path) -> dict[int, str]:
+    """{instance id: class name} of an instance mask's .json (`{"<id>": "<class>"}`)."""
+    table = _read_json(path)
+    if not isinstance(table, dict) or not all(isinstance(v, str) and k.isdigit() for k, v in table.items()):
+        raise DatasetError(f"{path}: expected {{\"<id>\": \"<class>\"}} (ids as decimal strings)")
+    return {int(k): v for k, v in table.items()}
+
+
 def _read_json(path: Path):
     try:
-        return json.loads(path.read_text())
+        return json.loads(path.read_text(errors="replace"))
     except FileNotFoundError:
         raise DatasetError(f"missing file {path}") from None
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
@@ -120,6 +127,54 @@ def _imread(path: Path, channels: int, dtype=np.uint8) -> np.ndarray:
     return img
 
 
+# what each image folder holds: (PNG bit depth, PNG colour type: 0 grey, 2 RGB)
+_PNG_KINDS = {"rgb": (8, 2), "depth": (16, 0), "instances": (16, 0)}
+_PNG_END = b"\x00\x00\x00\x00IEND\xaeB`\x82"
+
+
+def check_png(path: Path, bits: int, colour: int, size: tuple[int, int]) -> None:
+    """Checks a PNG without decoding it (its header and its last chunk: two small reads): exists,
+    is a PNG of `size` (W, H), `bits` per channel and colour type `colour`, and is not cut short."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(26)
+            f.seek(0, 2)
+            n = f.tell()
+            f.seek(max(n - 12, 0))
+            tail = f.read(12)
+    except OSError as e:
+        raise DatasetError(f"{path}: cannot be read ({e.strerror})") from None
+    if len(head) < 26 or head[:8] != b"\x89PNG\r\n\x1a\n" or head[12:16] != b"IHDR":
+        raise DatasetError(f"{path}: not a PNG image")
+    w, h = int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
+    if (head[24], head[25]) != (bits, colour):
+        kind = {(8, 2): "8-bit RGB", (16, 0): "16-bit grey"}.get((bits, colour), f"{bits}-bit type {colour}")
+        raise DatasetError(f"{path}: expected a {kind} PNG, found {head[24]}-bit colour type {head[25]}")
+    if (w, h) != tuple(size):
+        raise DatasetError(f"{path}: size {w} x {h}, the dataset's intrinsics say {size[0]} x {size[1]}")
+    if tail != _PNG_END:
+        raise DatasetError(f"{path}: cut short (no end chunk): the file is damaged")
+
+
+def _read_occupancy(path: Path) -> dict[str, float]:
+    """{name: dynamic share in [0, 1]} of an occupancy.txt (`name value` lines); {} when absent."""
+    occ: dict[str, float] = {}
+    if not path.exists():
+        return occ
+    for k, line in enumerate(path.read_text(errors="replace").splitlines(), 1):
+        if not line.strip():
+            continue
+        parts = line.split()
+        try:
+            value = float(parts[1]) if len(parts) == 2 else None
+        except ValueError:
+            value = None
+        if value is None or not 0.0 <= value <= 1.0:
+            raise DatasetError(f"{path}:{k}: expected `name share` with a share in [0, 1], found {line.strip()[:60]!r}")
+        occ[parts[0]] = value
+    return occ
+
+
 def read_poses(path: Path) -> tuple[list[str], np.ndarray, np.ndarray]:
     """Reads `name qw qx qy qz tx ty tz` lines -> names, R (N, 3, 3), t (N, 3)."""
 
@@ -139,11 +194,14 @@ def load(root: str | Path, splits: tuple[str, ...] | None = None, check_files: b
     if not root.is_dir():
         raise DatasetError(f"dataset folder {root} does not exist")
     intr_raw = _read_json(root / "intrinsics.json")
-    try:
-        intr = Intrinsics(int(intr_raw["width"]), int(intr_raw["height"]), float(intr_raw["fx"]),
-                          float(intr_raw["fy"]), float(intr_raw["cx"]), float(intr_raw["cy"]))
-    except (KeyError, TypeError, ValueError):
-        raise DatasetError(f"{root / 'intrinsics.json'}: needs numeric width, height, fx, fy, cx, cy") from None
+    fields = ("width", "height", "fx", "fy", "cx", "cy")
+    if not isinstance(intr_raw, dict) or not all(
+            isinstance(intr_raw.get(k), (int, float)) and not isinstance(intr_raw[k], bool) and
+            np.isfinite(intr_raw[k]) for k in fields) or any(intr_raw[k] != int(intr_raw[k]) for k in fields[:2]):
+        raise DatasetError(f"{root / 'intrinsics.json'}: needs finite numbers width, height (integers), fx, fy, "
+                           f"cx, cy")
+    intr = Intrinsics(int(intr_raw["width"]), int(intr_raw["height"]), float(intr_raw["fx"]),
+                      float(intr_raw["fy"]), float(intr_raw["cx"]), float(intr_raw["cy"]))
     if intr.width <= 0 or intr.height <= 0 or intr.fx <= 0 or intr.fy <= 0:
         raise DatasetError(f"{root / 'intrinsics.json'}: width, height, fx, fy must be positive")
     classes = _read_json(root / "classes.json")
@@ -164,13 +222,11 @@ def load(root: str | Path, splits: tuple[str, ...] | None = None, check_files: b
                 if missing:
                     raise DatasetError(f"missing image {d / sub / (missing[0] + '.png')} "
                                        f"({len(missing)} of {len(names)} listed in {d / 'poses.txt'})")
-        occ = {}
-        if (d / "occupancy.txt").exists():
-            for line in (d / "occupancy.txt").read_text().split("\n"):
-                if line.strip():
-                    n, v = line.split()
-                    occ[n] = float(v)
-        found[s] = Split(s, d, names, R, t, occ)
+                for n in names:
+                    check_png(d / sub / f"{n}.png", *_PNG_KINDS[sub], (intr.width, intr.height))
+                    if sub == "instances":
+                        _read_instance_table(d / sub / f"{n}.json")
+        found[s] = Split(s, d, names, R, t, _read_occupancy(d / "occupancy.txt"))
     if not found:
         raise DatasetError(f"{root}: no split folders ({', '.join(SPLITS)})")
     return Dataset(root, intr, classes, found)

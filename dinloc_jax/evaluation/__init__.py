@@ -1,8 +1,6 @@
 """Evaluation: recall at the InLoc thresholds, bootstrap intervals and paired comparisons, cumulative
 curves, the HTML report, the batched ablation and the real-data experiments.
 
-Every public name of the submodules is available here (imported on first use).
-
 Every public name of the submodules is available here (imported on first use)."""
 
 from dinloc_jax._lazy import attach

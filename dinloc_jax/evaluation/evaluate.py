@@ -20,6 +20,7 @@ with candidates.
 from __future__ import annotations
 
 import json
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -191,12 +192,18 @@ def evaluate(results: list[str | Path], dataset_root: str | Path, split: str, ou
     busy = occ > occupancy_threshold
     rows, curves, analysis = {}, {}, {}
     for label, path in zip(labels, results):
-        pos, rot = pose_errors(read_results(path), sp.names, sp.R, sp.t)
+        poses = read_results(path)
+        absent = len(set(sp.names) - set(poses))
+        if absent:
+            warnings.warn(f"{path}: no pose for {absent} of the {len(sp.names)} queries of {split} (each counts as a "
+                          f"failure)", stacklevel=2)
+        pos, rot = pose_errors(poses, sp.names, sp.R, sp.t)
         rows[label] = summarize(pos, rot, seed)
         curves[label] = (pos, rot)
         jsonl = Path(str(path) + ".jsonl")
         if jsonl.exists():
-            analysis[label] = miss_analysis(read_records(jsonl), sp.names, pos, rot, sp.R, sp.t, db_poses, seed)
+            records = read_records(jsonl, strict=True)
+            analysis[label] = miss_analysis(records, sp.names, pos, rot, sp.R, sp.t, db_poses, seed)
             for key, v in analysis[label].items():
                 if key in rows[label]:
                     rows[label][key].update(v)

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import html
 import json
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -45,7 +46,13 @@ def build_report(results: str | Path, map_root: str | Path, dataset_root: str | 
     results, out = Path(results), Path(out)
     label = label or results.name.removesuffix(".txt")
     poses = read_results(results)
-    records = read_records(results.with_name(results.name + ".jsonl"))
+    jsonl = results.with_name(results.name + ".jsonl")
+    if not jsonl.exists():
+        warnings.warn(f"{jsonl}: no per-query records beside the results: the report shows the poses only")
+    records = read_records(jsonl, strict=True)
+    if jsonl.exists() and len(set(poses) - set(records)):
+        warnings.warn(f"{jsonl}: no record for {len(set(poses) - set(records))} of the {len(poses)} localized queries "
+                      f"(those show the pose only)")
     ds = load(dataset_root, splits=(split,), check_files=False)
     sp = ds[split]
     unknown = sorted(set(poses) - set(sp.names))

@@ -2,8 +2,6 @@
 LightGlue, SIFT), the on-disk feature cache, the EfficientNet-Lite0 encoder in JAX and the global
 descriptor of retrieval.
 
-Every public name of the submodules is available here (imported on first use).
-
 Every public name of the submodules is available here (imported on first use)."""
 
 from dinloc_jax._lazy import attach

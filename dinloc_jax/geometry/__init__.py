@@ -1,8 +1,6 @@
 """Pure geometry kernels (JAX / NumPy): the camera model, the one `Pose` type and pose files, the
 epipolar criterion (paper Eq. 2-3), Lambda Twist P3P, batched LO-RANSAC PnP and the TSDF fusion.
 
-Every public name of the submodules is available here (imported on first use).
-
 Every public name of the submodules is available here (imported on first use)."""
 
 from dinloc_jax._lazy import attach

@@ -76,7 +76,11 @@ def read_pose_file(path: str | Path) -> dict[str, Pose]:
     if not path.exists():
         raise PoseFileError(f"missing file {path}")
     out: dict[str, Pose] = {}
-    for k, line in enumerate(path.read_text().splitlines(), 1):
+    text = path.read_text(errors="replace")
+    if text and not text.endswith("\n"):
+        raise PoseFileError(f"{path}: the last line has no newline: the file was cut short (if that line is "
+                            f"complete, end it with a newline)")
+    for k, line in enumerate(text.splitlines(), 1):
         if not line.strip() or line.startswith("#"):
             continue
         name, pose = parse_pose_line(line, f"{path}:{k}")

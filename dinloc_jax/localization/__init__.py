@@ -1,8 +1,6 @@
 """Localization: the offline map (build, load), the online stages of Algorithm 1 with typed inputs
 and outputs, the variants, per-query records, featuremetric refinement and the `Localizer`.
 
-Every public name of the submodules is available here (imported on first use).
-
 Every public name of the submodules is available here (imported on first use)."""
 
 from dinloc_jax._lazy import attach
@@ -33,6 +31,8 @@ _EXPORTS = {
     "Candidate": "dinloc_jax.localization.records",
     "QueryRecord": "dinloc_jax.localization.records",
     "read_records": "dinloc_jax.localization.records",
+    "scan_records": "dinloc_jax.localization.records",
+    "RecordError": "dinloc_jax.localization.records",
     "FAILURE_CODES": "dinloc_jax.localization.stage_types",
     "StageFailure": "dinloc_jax.localization.stage_types",
     "QueryMasks": "dinloc_jax.localization.stage_types",
@@ -140,6 +140,8 @@ __all__ = [
     "query_keypoints",
     "read_query",
     "read_records",
+    "scan_records",
+    "RecordError",
     "refine_candidates",
     "refine_pose",
     "refine_selected",

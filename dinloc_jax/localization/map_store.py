@@ -77,9 +77,11 @@ def read_map_info(root: str | Path) -> dict:
     if not meta.exists():
         raise MapError(f"{root}: not a map folder (no map.json); build one with `dinloc build-map`")
     try:
-        info = json.loads(meta.read_text())
-    except json.JSONDecodeError as e:
-        raise MapError(f"{meta}: not valid JSON ({e})") from None
+        info = json.loads(meta.read_text(errors="replace"))
+        if not isinstance(info, dict):
+            raise ValueError(f"expected an object, found {type(info).__name__}")
+    except ValueError as e:                         # JSONDecodeError is one
+        raise MapError(f"{meta}: not a map description ({e}); rebuild the map with `dinloc build-map`") from None
     if info.get("format") != FORMAT_VERSION:
         raise MapError(f"{meta}: map format {info.get('format')} (this version reads {FORMAT_VERSION}); rebuild it")
     return info
@@ -99,4 +101,56 @@ def load_map(root: str | Path) -> Map:
             rebuild = f"dinloc build-map {info.get('dataset', 'DATASET')} --out {root} --force"
             raise MapError(f"{root / name}: cannot be read ({type(e).__name__}: {e}); the map is damaged: "
                            f"rebuild it with `{rebuild}`") from None
+    problem = _check_arrays(arrays)
+    if problem:
+        rebuild = f"dinloc build-map {info.get('dataset', 'DATASET')} --out {root} --force"
+        file = root / ("mesh.npz" if problem.startswith("mesh_") else "map.npz")
+        raise MapError(f"{file}: {problem.removeprefix('mesh_')}; the map is damaged: rebuild it with `{rebuild}`")
     return Map(root, info, arrays)
+
+
+# name -> (dtype, shape in the sizes N images, D descriptor, P keypoints, T tracks, M mask slots,
+# V vertices, F faces; an int is a fixed size), finite (False: NaN allowed, kp_xyz without depth)
+_SCHEMA = {
+    "db_names": ("U", ("N",), False), "R": ("float64", ("N", 3, 3), True), "t": ("float64", ("N", 3), True),
+    "global_desc": ("float32", ("N", "D"), True), "kp_offsets": ("int64", ("N+1",), True),
+    "keypoints": ("float32", ("P", 2), True), "kp_xyz": ("float32", ("P", 3), False),
+    "kp_track": ("int32", ("P",), True), "kp_track_length": ("int32", ("P",), True),
+    "track_xyz": ("float32", ("T", 3), True), "kp_instance": ("uint8", ("P",), True),
+    "mask_pixels": ("int32", ("N", "M"), True), "mask_category_raw": ("int8", ("N", "M"), True),
+    "mask_category": ("int8", ("N", "M"), True), "mesh_vertices": ("float32", ("V", 3), True),
+    "mesh_faces": ("int32", ("F", 3), True), "mesh_colors": ("uint8", ("V", 3), True),
+}
+
+
+def _check_arrays(arrays: dict[str, np.ndarray]) -> str | None:
+    """What is wrong with a map's arrays (missing, dtype, shape, non-finite values, offsets or
+    indices out of range), or None."""
+    sizes: dict[str, int] = {}
+    for name, (dtype, shape, finite) in _SCHEMA.items():
+        a = arrays.get(name)
+        if a is None:
+            return f"{name} is missing"
+        if (a.dtype.kind != "U") if dtype == "U" else (a.dtype != np.dtype(dtype)):
+            return f"{name} is {a.dtype}, expected {dtype}"
+        if a.ndim != len(shape):
+            return f"{name} has shape {a.shape}, expected {len(shape)} dimensions"
+        for dim, want in zip(a.shape, shape):
+            if isinstance(want, int):
+                expect = want
+            else:                                   # a named size: the first array that has it sets it
+                plus = int(want.endswith("+1"))
+                expect = sizes.setdefault(want.removesuffix("+1"), dim - plus) + plus
+            if dim != expect:
+                return f"{name} has shape {a.shape}, which does not fit the other arrays"
+        if finite and a.dtype.kind == "f" and not np.isfinite(a).all():
+            return f"{name} holds NaN or inf values"
+    off, faces = arrays["kp_offsets"], arrays["mesh_faces"]
+    if off[0] != 0 or off[-1] != sizes["P"] or np.any(np.diff(off) < 0):
+        return "kp_offsets do not index the keypoints"
+    if faces.size and (faces.min() < 0 or faces.max() >= sizes["V"]):
+        return "mesh_faces index vertices that do not exist"
+    track = arrays["kp_track"]
+    if track.size and (track.min() < -1 or track.max() >= sizes["T"]):
+        return "kp_track indexes tracks that do not exist"
+    return None

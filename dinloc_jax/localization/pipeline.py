@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import os
 import time
+import warnings
 from dataclasses import asdict
 from pathlib import Path
 
@@ -26,7 +27,7 @@ from dinloc_jax.localization import stages
 from dinloc_jax.localization.config import LocalizeConfig, LocalizeError
 from dinloc_jax.localization.localizer import Localization, Localizer
 from dinloc_jax.localization.mapping import cache_dir, load_map
-from dinloc_jax.localization.records import QueryRecord, read_records
+from dinloc_jax.localization.records import QueryRecord, scan_records
 from dinloc_jax.locks import run_lock
 from dinloc_jax.plugins import get_variant
 from dinloc_jax.scoring.scorer import Scorer
@@ -132,18 +133,24 @@ def _records(map_, ds, split: str, config: LocalizeConfig, todo: list[tuple[int,
 
 
 def _resume(log: Path, cfg_path: Path, meta: dict) -> dict[str, QueryRecord]:
-    """The records of an earlier run with the same settings (else none, and its jsonl removed);
-    the jsonl is rewritten with only its whole records (a line cut by a kill is dropped, so the
-    records appended next start on a line of their own). Writes the settings beside the results."""
+    """The records of an earlier run with the same settings (else none, and its jsonl removed,
+    with a warning saying why); the jsonl is rewritten with only its valid records (a line cut by
+    a kill or damaged is dropped, and its query runs again). Writes the settings beside the results."""
     done: dict[str, QueryRecord] = {}
     same = False
-    if log.exists() and cfg_path.exists():
+    if log.exists():
         try:
             same = json.loads(cfg_path.read_text()) == meta
-        except ValueError:
-            same = False
+            why = f"were made with other settings (by {cfg_path})"
+        except (OSError, ValueError) as e:
+            why = f"have no readable settings file {cfg_path} ({type(e).__name__})"
+        if not same:
+            warnings.warn(f"{log}: the earlier records {why}: starting over", stacklevel=3)
     if same:
-        done = read_records(log)
+        done, bad = scan_records(log)
+        if bad:
+            warnings.warn(f"{log}: {len(bad)} line(s) are not valid records (first: line {bad[0][0]}, {bad[0][1]}): "
+                          f"their queries run again", stacklevel=3)
         tmp_log = log.with_name(log.name + ".tmp")
         tmp_log.write_text("".join(rec.to_json() + "\n" for rec in done.values()))
         tmp_log.replace(log)

@@ -135,7 +135,9 @@ def read_query(dataset, split: str, name: str, size: tuple[int, int]) -> np.ndar
     except DatasetError as e:
         raise StageFailure("unreadable_image", f"unreadable query image: {e}") from None
     if rgb.shape[1::-1] != tuple(size):
-        raise StageFailure("wrong_size", f"query image size {rgb.shape[1::-1]} differs from intrinsics {tuple(size)}")
+        path = dataset[split].root / "rgb" / f"{name}.png"
+        raise StageFailure("wrong_size", f"{path}: query image size {rgb.shape[1::-1]} differs from intrinsics "
+                                         f"{tuple(size)}")
     return rgb
 
 

@@ -1,8 +1,6 @@
 """Instance masks of moving objects: the small-mask reassignment (gamma), the beta criterion (paper
 Eq. 4, delta), and the segmenters (oracle ground truth, none, YOLOv5s-seg).
 
-Every public name of the submodules is available here (imported on first use).
-
 Every public name of the submodules is available here (imported on first use)."""
 
 from dinloc_jax._lazy import attach

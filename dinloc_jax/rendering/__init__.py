@@ -1,8 +1,6 @@
 """Rendering the map: the mesh renderer of the candidate views (Mitsuba 3), projective texturing of
 database images onto renders, and the differentiable renderer used for photometric refinement.
 
-Every public name of the submodules is available here (imported on first use).
-
 Every public name of the submodules is available here (imported on first use)."""
 
 from dinloc_jax._lazy import attach

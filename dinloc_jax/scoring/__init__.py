@@ -1,8 +1,6 @@
 """Candidate scoring (the verification step of Algorithm 1): the `Scorer` contract and its registry,
 dense RootSIFT, the learned CNN scorer and its training.
 
-Every public name of the submodules is available here (imported on first use).
-
 Every public name of the submodules is available here (imported on first use)."""
 
 from dinloc_jax._lazy import attach

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import zipfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -169,7 +170,7 @@ def load_checkpoint(path: str | Path, cfg: ScorerConfig | None = None) -> tuple[
         if not f.is_file():
             raise CheckpointError(f"scorer checkpoint {f} does not exist")
     try:
-        meta = json.loads(js.read_text())
+        meta = json.loads(js.read_text(errors="replace"))
         saved = ScorerConfig(**meta["config"])
     except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
         raise CheckpointError(f"{js}: not a scorer checkpoint description ({e})") from None
@@ -180,13 +181,21 @@ def load_checkpoint(path: str | Path, cfg: ScorerConfig | None = None) -> tuple[
         raise CheckpointError(f"{js}: made for {saved}, asked for {cfg}")
     template = init_params(jax.random.PRNGKey(0), saved)
     expected = _flatten(template)
-    with np.load(npz, allow_pickle=False) as z:
-        arrays = {k: z[k] for k in z.files}
+    try:
+        with np.load(npz, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
+        raise CheckpointError(f"{npz}: cannot be read ({type(e).__name__}: {e}); restore it or train a new one "
+                              f"with `dinloc train-scorer`") from None
     if set(arrays) != set(expected):
         raise CheckpointError(f"{npz}: arrays {sorted(set(arrays) ^ set(expected))[:3]} do not fit the scorer")
     for k, v in expected.items():
         if arrays[k].shape != v.shape:
             raise CheckpointError(f"{npz}: {k} has shape {arrays[k].shape}, the scorer needs {v.shape}")
+        if arrays[k].dtype != v.dtype:
+            raise CheckpointError(f"{npz}: {k} is {arrays[k].dtype}, the scorer needs {v.dtype}")
+        if not np.isfinite(arrays[k]).all():
+            raise CheckpointError(f"{npz}: {k} holds NaN or inf values; restore it or train a new one")
     leaves, treedef = jax.tree_util.tree_flatten_with_path(template)
     params = jax.tree_util.tree_unflatten(treedef, [jnp.asarray(arrays[jax.tree_util.keystr(p)]) for p, _ in leaves])
     return saved, params, meta.get("provenance", {})
