@@ -1,4 +1,5 @@
-"""Run-level locks: one writer per output (a results file, a map folder, a dataset folder).
+"""Run-level locks: one writer per output (a results file, a map folder, a dataset folder); and
+`write_text_atomic`, so that no reader ever sees half of an output file.
 
 `run_lock(target)` holds `<target>.lock` (beside the target; it holds the owner's process id and
 host) for the duration of a run. A second run on the same output stops at once with a `LockError`
@@ -38,11 +39,11 @@ def _owner(lock: Path) -> dict | None:
         return None
 
 
-def _try_create(lock: Path) -> bool:
+def _try_create(lock: Path, what: str) -> bool:
     """Creates the lock with its content in one step (a hard link of a written temp file: no other
     run can ever read a half-written lock)."""
     tmp = lock.with_name(f"{lock.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps({"pid": os.getpid(), "host": socket.gethostname()}))
+    tmp.write_text(json.dumps({"pid": os.getpid(), "host": socket.gethostname(), "what": what}))
     try:
         os.link(tmp, lock)
         return True
@@ -66,14 +67,14 @@ def run_lock(target: str | Path, what: str = "run") -> Iterator[Path]:
     except OSError as e:
         raise LockError(f"{lock.parent}: cannot create the folder of {target} ({e.strerror})") from None
     for _ in range(3):
-        if _try_create(lock):
+        if _try_create(lock, what):
             break
         owner = _owner(lock)
         same_host = owner is not None and owner.get("host") == socket.gethostname()
         if owner is not None and not (same_host and not _alive(int(owner.get("pid", -1)))):
             where = "" if same_host else f" on {owner.get('host')}"
-            raise LockError(f"{lock}: another {what} (process {owner.get('pid')}{where}) is writing {target}; wait "
-                            f"for it to finish, or delete the lock if that process is gone")
+            raise LockError(f"{lock}: another {owner.get('what', 'run')} (process {owner.get('pid')}{where}) is writing "
+                            f"{target}; wait for it to finish, or delete the lock if that process is gone")
         # stale (its process is dead) or unreadable (a lock cut by a crash): take it over
         aside = lock.with_name(f"{lock.name}.stale-{os.getpid()}")
         with contextlib.suppress(FileNotFoundError):
@@ -86,3 +87,12 @@ def run_lock(target: str | Path, what: str = "run") -> Iterator[Path]:
     finally:
         if (_owner(lock) or {}).get("pid") == os.getpid():
             lock.unlink(missing_ok=True)
+
+
+def write_text_atomic(path: str | Path, text: str) -> None:
+    """Writes `path` through a temp file beside it and a rename: a kill leaves the old file or the
+    new one, never a part."""
+    path = Path(path)
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)

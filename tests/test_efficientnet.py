@@ -63,6 +63,7 @@ def test_gradient_matches_finite_differences(nets, seed):
         x = jnp.asarray(rng.uniform(-1, 1, (1, 32, 32, 3)), jnp.float64)
         direction = jnp.asarray(rng.normal(size=(1, 1, 1, 1280)), jnp.float64)
 
+        @jax.jit                            # compiled once: the differences below evaluate it often
         def loss(v):
             return jnp.sum(encode(spec, p64, v) * direction)
 

@@ -4,6 +4,7 @@ masks gets a map without masks by default."""
 
 from __future__ import annotations
 
+import os
 import shutil
 import subprocess
 import sys
@@ -116,3 +117,50 @@ def test_localize_refuses_a_second_run_on_the_same_results(tiny_map, tiny_datase
                     "--limit", "1")
     assert r.returncode == 2 and "r.txt.lock" in r.stderr and "another dinloc localize" in r.stderr, r.stderr
     assert len(r.stderr.strip().splitlines()) == 1 and not out.exists()
+
+
+def test_every_writing_command_takes_its_outputs_lock(tiny_map, tiny_dataset, tmp_path):
+    """convert, train-scorer and the ablation (like generate, build-map and localize) stop at once
+    while another live run holds their output's lock, naming it."""
+    from dinloc_jax.data.convert import convert_tum
+    from dinloc_jax.evaluation.ablation import run_ablation
+    from dinloc_jax.locks import LockError, run_lock
+    from dinloc_jax.scoring.training import train_scorer
+
+    calls = {
+        "convert": (tmp_path / "conv", lambda out: convert_tum(fault_suite.SHARED_DATA / "tum_fr1_desk", out,
+                                                               split_every=3, frames=6, progress=False)),
+        "train-scorer": (tmp_path / "ckpt.npz", lambda out: train_scorer(
+            [{"dataset": tiny_dataset, "map": tiny_map}], out.with_suffix(""), progress=False)),
+        "ablation": (tmp_path / "abl", lambda out: run_ablation(tiny_map, tiny_dataset, "query_static", out,
+                                                                progress=False, limit=1)),
+    }
+    for name, (out, call) in calls.items():
+        if name == "convert" and not fault_suite.SHARED_DATA.is_dir():
+            continue
+        with run_lock(out, "test holder"):
+            with pytest.raises(LockError, match=rf"{out.name}\.lock: another test holder \(process {os.getpid()}"):
+                call(out)
+        assert not out.with_name(out.name + ".lock").exists()
+
+
+@pytest.mark.shared_data
+@pytest.mark.parametrize("command", ["convert", "localize"])
+def test_a_killed_run_resumes_to_the_uninterrupted_outputs(tiny_map, tiny_dataset, tmp_path, seed, command):
+    """The crash suite's quick commands (tests/crash_suite.py runs all six): SIGKILL at a random
+    point (seeded), nothing that reads as finished left behind, and the rerun's outputs equal an
+    uninterrupted run's."""
+    import random
+
+    import crash_suite
+
+    crash = crash_suite.crashes(tiny_dataset, tiny_map, tmp_path)[command]
+    if command == "localize":                             # the first 6 queries: the kill lands mid-run
+        crash.args = lambda o, args=crash.args: args(o) + ["--limit", "6"]
+    ref = tmp_path / "reference" / "out"
+    seconds = crash_suite.run(crash.args(ref))
+    r = crash_suite.crash_once(crash, tmp_path / "killed", crash_suite.digest_tree(ref), seconds,
+                               random.Random(seed))
+    print(f"[crash] {command}: killed at {r['share']:.2f} of {seconds:.1f} s (killed: {r['killed']})")
+    assert not r["looked_finished"], r
+    assert r["identical"], r

@@ -52,6 +52,7 @@ from dinloc_jax.localization.config import LocalizeConfig
 from dinloc_jax.localization.localizer import Localizer
 from dinloc_jax.localization.mapping import load_map
 from dinloc_jax.localization.pipeline import DatasetQueries
+from dinloc_jax.locks import run_lock, write_text_atomic
 from dinloc_jax.masks import criteria as masks
 from dinloc_jax.threads import single_threaded_blas
 
@@ -281,12 +282,8 @@ def run_ablation(map_root: str | Path, dataset_root: str | Path, split: str, out
     queries of `split`; writes `out/ablation.csv` (one row a setting: the LocalizeConfig fields
     of GRID_FIELDS, then METRIC_COLUMNS, then 95 % intervals and counts), `out/ablation.md` and
     heatmaps of each pair of gridded fields (`out/heatmap_A_B.png`, the others at the base
-    config's value). mode 'loop' runs `run_query_loop` instead (same numbers, slower)."""
-    import time
-
-    from tqdm import tqdm
-
-
+    config's value). mode 'loop' runs `run_query_loop` instead (same numbers, slower). Holds the
+    run lock of `out` (a second ablation on it stops at once)."""
     if mode not in ("batched", "loop"):
         raise AblationError(f"mode {mode!r}: choose 'batched' or 'loop'")
     grid = dict(DEFAULT_GRID) if grid is None else grid
@@ -295,6 +292,16 @@ def run_ablation(map_root: str | Path, dataset_root: str | Path, split: str, out
     settings = grid_settings(grid, base)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    with run_lock(out, "dinloc ablation"):
+        return _run_ablation(map_root, dataset_root, split, out, grid, base, settings, limit, progress, seed, mode)
+
+
+def _run_ablation(map_root, dataset_root, split: str, out: Path, grid: dict, base: LocalizeConfig, settings: list,
+                  limit: int | None, progress: bool, seed: int, mode: str) -> AblationOutput:
+    import time
+
+    from tqdm import tqdm
+
     ds = load(dataset_root, splits=(split,), check_files=False)
     names = ds[split].names[:limit] if limit else ds[split].names
     queries = DatasetQueries(Localizer(load_map(map_root), base), ds, split)
@@ -316,9 +323,9 @@ def run_ablation(map_root: str | Path, dataset_root: str | Path, split: str, out
     rows = [_metrics_row(s, [results[i][j] for i in range(len(names))], R_gt, t_gt, seed)
             for j, s in enumerate(settings)]
     _write_csv(out / "ablation.csv", rows)
-    (out / "ablation.md").write_text(format_rows(rows, [f for f in GRID_FIELDS if f in grid]) + "\n")
+    write_text_atomic(out / "ablation.md", format_rows(rows, [f for f in GRID_FIELDS if f in grid]) + "\n")
     plot_heatmaps(rows, grid, base, out)
-    (out / "timings.json").write_text(json.dumps(seconds, indent=1))
+    write_text_atomic(out / "timings.json", json.dumps(seconds, indent=1))
     return AblationOutput(settings, rows, names, results, seconds)
 
 

@@ -155,10 +155,11 @@ def save_checkpoint(path: str | Path, cfg: ScorerConfig, params: dict, provenanc
             "sha1": hashlib.sha1(b"".join(v.tobytes() for v in arrays.values())).hexdigest(),
             "provenance": provenance or {}}
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez(tmp, **arrays)
-    tmp.replace(path.with_suffix(".npz"))
-    path.with_suffix(".json").write_text(json.dumps(meta, indent=1))
+    tmp_npz, tmp_json = path.with_name(path.name + ".tmp.npz"), path.with_name(path.name + ".tmp.json")
+    np.savez(tmp_npz, **arrays)
+    tmp_json.write_text(json.dumps(meta, indent=1))
+    tmp_npz.replace(path.with_suffix(".npz"))        # a kill between the two renames: the sha1 tells
+    tmp_json.replace(path.with_suffix(".json"))
     return path.with_suffix(".npz")
 
 
@@ -196,6 +197,9 @@ def load_checkpoint(path: str | Path, cfg: ScorerConfig | None = None) -> tuple[
             raise CheckpointError(f"{npz}: {k} is {arrays[k].dtype}, the scorer needs {v.dtype}")
         if not np.isfinite(arrays[k]).all():
             raise CheckpointError(f"{npz}: {k} holds NaN or inf values; restore it or train a new one")
+    if "sha1" in meta and hashlib.sha1(b"".join(arrays[k].tobytes() for k in expected)).hexdigest() != meta["sha1"]:
+        raise CheckpointError(f"{npz}: its arrays are not the ones {js.name} describes (a write was interrupted?); "
+                              f"train it again with `dinloc train-scorer`")
     leaves, treedef = jax.tree_util.tree_flatten_with_path(template)
     params = jax.tree_util.tree_unflatten(treedef, [jnp.asarray(arrays[jax.tree_util.keystr(p)]) for p, _ in leaves])
     return saved, params, meta.get("provenance", {})

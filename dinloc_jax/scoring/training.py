@@ -35,6 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from dinloc_jax.features.efficientnet import encode
+from dinloc_jax.locks import run_lock
 from dinloc_jax.scoring.gate import (  # noqa: F401
     GATE_CORRECT,
     GATE_RECALL,
@@ -312,6 +313,13 @@ def train_scorer(sources: list[dict], out: str | Path, cfg: ScorerConfig = Score
     RootSIFT's resolution)."""
 
     out = Path(out).with_suffix("")
+    with run_lock(out.with_suffix(".npz"), "dinloc train-scorer"):
+        return _train_scorer(sources, out, cfg, limit, epochs, lr, batch, seed, ranking_weight, selection_tolerance,
+                             progress)
+
+
+def _train_scorer(sources, out: Path, cfg, limit, epochs, lr, batch, seed, ranking_weight, selection_tolerance,
+                  progress) -> dict:
     t0 = time.perf_counter()
     parts = [_pairs_cached(s, cfg, out.parent / "scorer_pairs", seed, limit, progress) for s in sources]
     pairs = concatenate_pairs(parts)
