@@ -73,8 +73,9 @@ def run_lock(target: str | Path, what: str = "run") -> Iterator[Path]:
         same_host = owner is not None and owner.get("host") == socket.gethostname()
         if owner is not None and not (same_host and not _alive(int(owner.get("pid", -1)))):
             where = "" if same_host else f" on {owner.get('host')}"
-            raise LockError(f"{lock}: another {owner.get('what', 'run')} (process {owner.get('pid')}{where}) is writing "
-                            f"{target}; wait for it to finish, or delete the lock if that process is gone")
+            holder = f"{owner.get('what', 'run')} (process {owner.get('pid')}{where})"
+            raise LockError(f"{lock}: another {holder} is writing {target}; wait for it to finish, or delete the "
+                            f"lock if that process is gone")
         # stale (its process is dead) or unreadable (a lock cut by a crash): take it over
         aside = lock.with_name(f"{lock.name}.stale-{os.getpid()}")
         with contextlib.suppress(FileNotFoundError):
