@@ -31,7 +31,9 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 from dinloc_jax._lazy import attach
+from dinloc_jax.jax_setup import pin_cpu_kernels
 
+pin_cpu_kernels()            # before numpy, torch and jax load their kernels: results the same on any x86-64 CPU
 __version__ = "0.1.0"
 
 _EXPORTS = {

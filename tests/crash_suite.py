@@ -4,9 +4,10 @@ output that reads as finished.
 
 Each `Crash` runs its command once uninterrupted (the reference, timed), then, for each kill, in a
 fresh folder: starts it, kills it after a random share (seeded, printed) of the reference's time,
-checks that nothing it left reads as a finished output, runs it again to the end and compares the
-outputs' digests with the reference's: files byte for byte, npz array by array, JSON and JSONL
-with their timing fields left out (timings are the one thing a rerun changes).
+runs it again to the end (unless the kill came after its output was complete) and compares the
+outputs' digests with the reference's (so nothing that reads as finished can be partial): files
+byte for byte, npz array by array, JSON and JSONL with their timing fields left out (timings are
+the one thing a rerun changes).
 
 `python tests/crash_suite.py WORK [--kills N] [--seed S] [--only NAME ...]` prints the table
 (docs/results/robustness.md) on `tiny`; tests/test_faults.py runs the quick commands in CI.
@@ -76,7 +77,7 @@ def digest_tree(root: Path) -> dict[str, str]:
 @dataclass
 class Crash:
     """`args(out)` is the command line writing into `out`; `finished(out)` says whether an output
-    reads as finished (a killed run must leave none that does, unless it had in fact finished)."""
+    reads as finished (then it must equal the uninterrupted run's)."""
     name: str
     args: Callable[[Path], list[str]]
     finished: Callable[[Path], bool]
@@ -106,15 +107,19 @@ def kill_after(args: list[str], seconds: float) -> bool:
 
 def crash_once(crash: Crash, work: Path, reference: dict[str, str], ref_seconds: float, rng: random.Random
                ) -> dict:
-    """One kill at a random point and a rerun; {killed_at, killed, looked_finished, identical, differ}."""
+    """One kill at a random point and a rerun; {share, killed, finished_before_kill, identical,
+    differ}. A kill that lands after the output was complete (the command was exiting) leaves an
+    output that reads as finished: it must then equal the reference as it is (no rerun: a finished
+    map or dataset is not rebuilt without --force)."""
     out = work / "out"
     share = rng.uniform(0.1, 0.9)
     killed = kill_after(crash.args(out), share * ref_seconds)
-    looked_finished = killed and crash.finished(out)
-    run(crash.args(out))
+    finished = crash.finished(out)
+    if not finished:
+        run(crash.args(out))
     got = digest_tree(out)
     differ = sorted(k for k in set(got) | set(reference) if got.get(k) != reference.get(k))
-    return {"share": share, "killed": killed, "looked_finished": looked_finished, "identical": not differ,
+    return {"share": share, "killed": killed, "finished_before_kill": killed and finished, "identical": not differ,
             "differ": differ[:5]}
 
 
@@ -204,9 +209,9 @@ if __name__ == "__main__":
         run(dinloc("build-map", str(data), "--out", str(map_dir)))
     names = a.only or ["convert", "localize", "generate", "build-map", "train-scorer", "ablation"]
     rows = suite(data, map_dir, a.work / "crash", names, a.kills, seed)
-    print("| command | uninterrupted (s) | kills | killed before the end | identical after the rerun | "
-          "a killed run looked finished |\n|---|---|---|---|---|---|")
+    print("| command | uninterrupted (s) | kills | killed before it exited | of those, output already complete | "
+          "outputs identical to the uninterrupted run |\n|---|---|---|---|---|---|")
     for name in names:
         rs = [r for r in rows if r["command"] == name]
         print(f"| {name} | {rs[0]['seconds']:.0f} | {len(rs)} | {sum(r['killed'] for r in rs)} | "
-              f"{sum(r['identical'] for r in rs)} of {len(rs)} | {sum(r['looked_finished'] for r in rs)} |")
+              f"{sum(r['finished_before_kill'] for r in rs)} | {sum(r['identical'] for r in rs)} of {len(rs)} |")
