@@ -44,6 +44,8 @@ def _cmd_build_map(args) -> int:
 LOCALIZE_OPTIONS = (
     ("--k", "retrieval_k", "retrieved database images per query"),
     ("--candidates", "candidates", "poses verified by rendering (l)"),
+    ("--retrieval", "retrieval", "global (the global descriptor) or oracle (the k database images that see most of "
+                                 "the true view: measures what better retrieval could reach; needs query depth)"),
     ("--seed", "seed", "seed of the RANSAC keys"),
     ("--refine", "refine", "refine the best candidates featuremetrically against renders of the map"),
     ("--refine-top", "refine_top", "with --refine: candidates refined, best verified first"),

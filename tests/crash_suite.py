@@ -48,7 +48,7 @@ def _json_digest(obj):
 
 def digest_tree(root: Path) -> dict[str, str]:
     """{relative path: digest} of every file under `root` (or of `root` and its siblings with the
-    same stem when it is a file), locks, temp files and caches left out."""
+    same stem when it is a file), locks, temp files, caches and timings.json (timings only) left out."""
     if root.is_file() or not root.exists():
         files = sorted(p for p in root.parent.glob(root.name + "*") if p.is_file())
         base = root.parent
@@ -58,7 +58,8 @@ def digest_tree(root: Path) -> dict[str, str]:
     out = {}
     for p in files:
         rel = str(p.relative_to(base))
-        if p.name.endswith((".lock", ".tmp")) or "/cache/" in f"/{rel}" or "scorer_pairs" in rel:
+        if (p.name.endswith((".lock", ".tmp")) or p.name == "timings.json" or "/cache/" in f"/{rel}"
+                or "scorer_pairs" in rel):
             continue
         if p.suffix == ".npz":
             with np.load(p) as z:

@@ -146,3 +146,14 @@ def test_tum_fr1_desk_script(tmp_path):
     assert row["median_position_m"] < 0.05 and row["median_rotation_deg"] < 2.0   # near frames: cm precision
     assert 0 < metrics["split"]["median_m"] < 0.5
     assert (tmp_path / "results" / "table.md").read_text().count("|") > 20
+
+
+def test_retrieval_recall_script(tiny_map, tiny_dataset, tmp_path):
+    """recall@k rises with k, never above the oracle's "any image", on tiny's static queries."""
+    assert _script("retrieval_recall").main([str(tiny_map), str(tiny_dataset), "--splits", "query_static",
+                                             "--limit", "3", "--ks", "1", "5", "--out", str(tmp_path)]) == 0
+    r = json.loads((tmp_path / "recall.json").read_text())["query_static"]
+    assert r["queries"] == 3 and len(r["unmasked_first_rank"]) == 3
+    first = np.array(r["unmasked_first_rank"])
+    assert np.all(first[np.array(r["any"])] >= 0) and np.all(first[~np.array(r["any"])] == -1)
+    assert "recall@5" in (tmp_path / "recall.md").read_text()

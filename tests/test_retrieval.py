@@ -63,3 +63,90 @@ def test_recall_at_k_hand_made():
     assert recall_at_k(np.array([[0], [2]]), q_c, q_R, db_c, db_R) == 0.5     # 1st: wrong direction
     assert recall_at_k(np.array([[0, 1], [1, 0]]), q_c, q_R, db_c, db_R) == 0.0
     assert recall_at_k(np.array([[0, 1, 2]] * 2), q_c, q_R, db_c, db_R) == 1.0
+
+
+def _look_at_plane(K, W, H, z=2.0):
+    """A camera at the origin looking down +z at a fronto-parallel wall at depth z."""
+    return np.eye(3), np.zeros(3), np.full((H, W), z, np.float32)
+
+
+def test_view_overlap_analytic_cases():
+    """Same camera: 1; turned away: 0; shifted sideways by a quarter of the wall's visible width:
+    0.75 of the samples; a nearer surface in the database image (occlusion): 0; no depth: 0."""
+    from dinloc_jax.geometry.view_overlap import sample_points, view_overlap
+
+    W, H, f = 64, 48, 50.0
+    K = np.array([[f, 0, W / 2], [0, f, H / 2], [0, 0, 1]])
+    R, t, depth = _look_at_plane(K, W, H)
+    pts = sample_points(K, R, t, depth, stride=4)
+    assert len(pts) == (W // 4) * (H // 4)
+    shift = 0.25 * W / f * 2.0                          # a quarter of the visible width at z = 2 m
+    turned = np.diag([-1.0, 1.0, -1.0])                 # 180 deg about y: looks down -z
+    R_db = np.stack([R, turned, R, R])
+    t_db = np.stack([t, t, -np.array([shift, 0, 0]), t])     # t = -R C, centre at +shift in x
+    d_db = np.stack([depth, depth, depth, np.full_like(depth, 1.0)])      # the last sees a nearer wall
+    ov = view_overlap(K, pts, R_db, t_db, d_db, depth_stride=1)
+    assert ov[0] == 1.0 and ov[1] == 0.0 and ov[3] == 0.0
+    assert ov[2] == pytest.approx(0.75, abs=1 / (W // 4))
+    assert np.all(view_overlap(K, pts[:0], R_db, t_db, d_db, 1) == 0)
+    assert len(sample_points(K, R, t, np.zeros_like(depth))) == 0
+
+
+def test_view_overlap_against_a_per_point_float64_reference(seed):
+    """Random poses and depths: each (camera, point) decided by an explicit loop."""
+    from dinloc_jax.geometry.camera import so3_exp
+    from dinloc_jax.geometry.view_overlap import sample_points, view_overlap
+
+    rng = np.random.default_rng(seed)
+    W, H, f, s = 40, 30, 35.0, 2
+    K = np.array([[f, 0, W / 2], [0, f, H / 2], [0, 0, 1]])
+    depth = rng.uniform(1.0, 4.0, (H, W)).astype(np.float32)
+    depth[rng.random((H, W)) < 0.1] = 0
+    R_q = np.asarray(so3_exp(rng.normal(0, 0.2, 3)), np.float64)
+    t_q = rng.normal(0, 0.3, 3)
+    pts = sample_points(K, R_q, t_q, depth, stride=3)
+    N = 6
+    R_db = np.stack([np.asarray(so3_exp(rng.normal(0, 0.3, 3)), np.float64) for _ in range(N)])
+    t_db = rng.normal(0, 0.3, (N, 3))
+    d_db = rng.uniform(1.0, 4.0, (N, H // s, W // s)).astype(np.float32)
+    ov = view_overlap(K, pts, R_db, t_db, d_db, depth_stride=s, tolerance=0.5)
+    ref = np.zeros(N)
+    for n in range(N):
+        for X in pts:
+            x = R_db[n] @ X + t_db[n]
+            if x[2] <= 1e-6:
+                continue
+            u, v = f * x[0] / x[2] + W / 2, f * x[1] / x[2] + H / 2
+            iu, iv = int(np.floor(u / s)), int(np.floor(v / s))
+            if u < 0 or v < 0 or not (0 <= iu < W // s and 0 <= iv < H // s):
+                continue
+            d = d_db[n, iv, iu]
+            ref[n] += d > 0 and abs(d - x[2]) <= 0.5 * x[2]
+    np.testing.assert_allclose(ov, ref / len(pts), atol=1e-12)
+    assert ov.max() > 0                                  # the case is not vacuous
+
+
+def test_oracle_retrieval_runs_the_pipeline_on_the_true_views(tiny_map, tiny_dataset, tmp_path):
+    """`retrieval="oracle"`: the retrieved images are those that see most of the true view (each
+    more than a third of it here), and the rest of the pipeline runs on them; without the dataset
+    loop it is a `no_ground_truth` failure, not a silent global retrieval."""
+    from dinloc_jax.data.dataset import load
+    from dinloc_jax.localization.config import LocalizeConfig
+    from dinloc_jax.localization.localizer import Localizer
+    from dinloc_jax.localization.mapping import load_map
+    from dinloc_jax.localization.pipeline import DatasetQueries
+
+    cfg = LocalizeConfig(variant="inloc", retrieval="oracle", retrieval_k=3, candidates=3)
+    loc = Localizer(load_map(tiny_map), cfg)
+    ds = load(tiny_dataset, splits=("query_static",), check_files=False)
+    queries = DatasetQueries(loc, ds, "query_static")
+    name = ds["query_static"].names[0]
+    overlaps = queries.oracle.overlaps(name)
+    out = queries.localize(0, name)
+    want = [loc.db_names[i] for i in np.argsort(-overlaps, kind="stable")[:3]]
+    assert out.retrieved == want and np.all(out.similarity > 0.33), (out.retrieved, out.similarity)
+    assert out.localized
+    photo = loc.localize(ds.read_rgb("query_static", name))
+    assert photo.failure == "no_ground_truth" and "dataset loop" in photo.reason
+    with pytest.raises(ValueError, match="retrieval 'nearest'"):
+        LocalizeConfig(retrieval="nearest")

@@ -8,12 +8,16 @@ from dataclasses import dataclass
 
 from dinloc_jax.plugins import get_variant, scorer_names
 
+RETRIEVALS = ("global", "oracle")
+
 
 @dataclass(frozen=True)
 class LocalizeConfig:
     variant: str = "inloc"           # a registered variant (`register_variant`): which masks go where
     scorer: str | None = None        # a registered scorer overriding the variant's (None: the variant's)
     retrieval_k: int = 10            # database images per query (k)
+    retrieval: str = "global"        # "global": by the global descriptor; "oracle": the k that see most of the
+    #                                  true view (a measurement: needs the dataset's query depth and poses)
     candidates: int = 10             # poses verified by rendering (l)
     gamma: int = 400                 # px, query masks smaller than this become static (paper: 'gamma')
     delta: float = 3e-5              # beta threshold for unknown masks (ratio form, see masks.py)
@@ -39,6 +43,8 @@ class LocalizeConfig:
 
     def __post_init__(self):
         get_variant(self.variant)
+        if self.retrieval not in RETRIEVALS:
+            raise ValueError(f"retrieval {self.retrieval!r}: choose one of {', '.join(RETRIEVALS)}")
         if self.scorer is not None:
 
             if self.scorer not in scorer_names():

@@ -193,10 +193,10 @@ class Localizer:
 
     # ------------------------------------------------------------------------------ the two halves
     def front(self, rgb: np.ndarray, *, masks=None, features: Features | None = None, gamma: int | None = None,
-              timings: dict | None = None) -> QueryFront:
+              timings: dict | None = None, retrieved: stages.Retrieved | None = None) -> QueryFront:
         """Lines 13-20: masks (when the variant uses them; reassigned with `gamma`, default the
-        config's), query keypoints, retrieval, raw matches with the retrieved images. Raises
-        `stages.StageFailure`."""
+        config's), query keypoints, retrieval (or the given `retrieved` database images, e.g. the
+        oracle's), raw matches with the retrieved images. Raises `stages.StageFailure`."""
         cfg, var = self.config, self.variant
         tick = _Clock(timings if timings is not None else {})
         rgb = self._check_image(rgb)
@@ -205,8 +205,12 @@ class Localizer:
         feat = stages.query_keypoints(features if features is not None else self.extractor.extract(rgb),
                                       qm if var.masks_in_matching else None, self.map.config.max_keypoints)
         tick("features")
-        retrieved = stages.retrieve(self.describer, rgb, ~qm.dynamic if var.masks_in_retrieval else None,
-                                    self.map.global_desc, cfg.retrieval_k)
+        if retrieved is None and cfg.retrieval == "oracle":
+            raise stages.StageFailure("no_ground_truth", "retrieval 'oracle' needs the query's true pose and depth: "
+                                                         "run it through the dataset loop (`localize`)")
+        if retrieved is None:
+            retrieved = stages.retrieve(self.describer, rgb, ~qm.dynamic if var.masks_in_retrieval else None,
+                                        self.map.global_desc, cfg.retrieval_k)
         tick("retrieval")
         raw = stages.match_2d3d(self.extractor, feat, retrieved, [self.db_features(int(i)) for i in retrieved.indices],
                                 self.map, image_size=self.size, max_correspondences=cfg.max_correspondences)
@@ -254,18 +258,20 @@ class Localizer:
 
     # ------------------------------------------------------------------------------ one photo
     def localize(self, rgb: np.ndarray, *, masks=None, key: jax.Array | None = None,
-                 features: Features | None = None, keep_renders: bool = False) -> Localization:
+                 features: Features | None = None, keep_renders: bool = False,
+                 retrieved: stages.Retrieved | None = None) -> Localization:
         """Localizes one photo (H, W, 3) uint8 taken with the map's intrinsics (Algorithm 1, lines
         13-37). masks: `stages.QueryMasks`, or (instances (H, W) int, {id: class name}), or None
         (the configured segmenter; the `oracle` one needs the dataset, see `localize`); key: the
         RANSAC key (default: from `config.seed`); features: the photo's local features when
-        already extracted. A failure comes back as a `Localization` with `failure` and `reason`,
-        never raised."""
+        already extracted; retrieved: the database images to match (`Retrieved`) instead of the
+        global descriptor's (the retrieval oracle's). A failure comes back as a `Localization`
+        with `failure` and `reason`, never raised."""
         out = Localization()
         key = jax.random.PRNGKey(self.config.seed) if key is None else key
         try:
             with single_threaded_blas():
-                front = self.front(rgb, masks=masks, features=features, timings=out.timings)
+                front = self.front(rgb, masks=masks, features=features, timings=out.timings, retrieved=retrieved)
                 out.retrieved = [self.db_names[int(i)] for i in front.retrieved.indices]
                 out.similarity = front.retrieved.similarity
                 self.back(front, out, key, keep_renders)

@@ -28,6 +28,7 @@ from dinloc_jax.localization.config import LocalizeConfig, LocalizeError
 from dinloc_jax.localization.localizer import Localization, Localizer
 from dinloc_jax.localization.mapping import cache_dir, load_map
 from dinloc_jax.localization.records import QueryRecord, scan_records
+from dinloc_jax.localization.retrieval_oracle import RetrievalOracle
 from dinloc_jax.locks import run_lock
 from dinloc_jax.plugins import get_variant
 from dinloc_jax.scoring.scorer import Scorer
@@ -49,6 +50,7 @@ class DatasetQueries:
                                 f"queries ask for {qseg!r}; rebuild the map with --segmenter {qseg}")
         self.cache = FeatureCache(cache_dir(loc.map.root, dataset.root), loc.map.config.features,
                                   writable=loc.write_caches)
+        self.oracle = RetrievalOracle(dataset, split, loc.db_names) if loc.config.retrieval == "oracle" else None
 
     def features(self, name: str, rgb: np.ndarray) -> Features:
         """The query's local features, from the cache or extracted (and stored)."""
@@ -81,7 +83,9 @@ class DatasetQueries:
         except stages.StageFailure as e:
             return Localization(failure=e.code, reason=e.message)
         seconds = time.perf_counter() - t0          # reading, segmenting, cached features
-        out = self.loc.localize(rgb, masks=qm, key=self.key(index), features=feat, keep_renders=keep_renders)
+        retrieved = self.oracle.retrieve(name, self.loc.config.retrieval_k) if self.oracle else None
+        out = self.loc.localize(rgb, masks=qm, key=self.key(index), features=feat, keep_renders=keep_renders,
+                                retrieved=retrieved)
         out.timings["segmentation"] = out.timings.get("segmentation", 0.0) + seconds
         return out
 

@@ -6,7 +6,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-FAILURE_CODES = ("unreadable_image", "wrong_size", "no_masks", "too_few_keypoints", "no_consensus", "error")
+FAILURE_CODES = ("unreadable_image", "wrong_size", "no_masks", "too_few_keypoints", "no_consensus", "no_ground_truth",
+                 "error")
 
 
 class StageFailure(Exception):

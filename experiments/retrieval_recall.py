@@ -1,0 +1,99 @@
+"""Retrieval recall@k against the ground truth of view overlap.
+
+For every query of the splits: the map's database images ranked by the global descriptor (the
+whole photo, and with the query's dynamic pixels left out as d-inloc retrieves), and the share of
+the query's true view each database image sees (`RetrievalOracle`, from depth). A query counts as
+retrieved at k when one of its top k images sees at least `--min-overlap` of its view; "any"
+is the share of queries for which such an image exists at all (the oracle's ceiling).
+
+    python experiments/retrieval_recall.py out/small_map out/small --out out/retrieval_recall
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from dinloc_jax.data.dataset import load
+from dinloc_jax.evaluation.statistics import bootstrap_ci
+from dinloc_jax.features.retrieval import cosine_similarity
+from dinloc_jax.localization import stages
+from dinloc_jax.localization.config import LocalizeConfig
+from dinloc_jax.localization.localizer import Localizer
+from dinloc_jax.localization.mapping import load_map
+from dinloc_jax.localization.retrieval_oracle import RetrievalOracle
+
+
+def split_recall(loc: Localizer, dataset_root: Path, split: str, ks: list[int], min_overlap: float,
+                 limit: int | None = None) -> dict:
+    """{"queries", "any": hits (Q,), "unmasked": {k: hits (Q,)}, "masked": {k: hits}, "best_rank":
+    {how: (Q,) rank of the first image over min_overlap, -1 none}} for one split."""
+    ds = load(dataset_root, splits=(split, "db"), check_files=False)
+    names = ds[split].names[:limit] if limit else ds[split].names
+    oracle = RetrievalOracle(ds, split, loc.db_names)
+    ranks = {"unmasked": [], "masked": []}
+    any_hit = []
+    for name in tqdm(names, desc=f"recall {split}", unit="query"):
+        rgb = stages.read_query(ds, split, name, loc.size)
+        overlaps = oracle.overlaps(name)
+        good = overlaps >= min_overlap
+        any_hit.append(bool(good.any()))
+        qm = stages.segment_query(loc.segmenter, ds, split, name, rgb, loc.config.gamma) \
+            if "instances" in {p.name for p in ds[split].root.iterdir()} else None
+        for how, keep in (("unmasked", None), ("masked", None if qm is None else ~qm.dynamic)):
+            sim = cosine_similarity(loc.describer(rgb, keep)[None], loc.map.global_desc)[0]
+            order = np.lexsort((np.arange(len(sim)), -sim))
+            hit_at = np.flatnonzero(good[order])
+            ranks[how].append(int(hit_at[0]) if len(hit_at) else -1)
+    out = {"queries": len(names), "any": np.array(any_hit)}
+    for how, r in ranks.items():
+        r = np.array(r)
+        out[how] = {k: (r >= 0) & (r < k) for k in ks}
+        out[f"{how}_first_rank"] = r
+    return out
+
+
+def format_table(results: dict[str, dict], ks: list[int], seed: int = 0) -> str:
+    def cell(hits):
+        lo, hi = bootstrap_ci(hits, seed=seed)
+        return f"{100 * hits.mean():.1f} [{lo:.1f}, {hi:.1f}]"          # the interval is in percent
+
+    head = ("| split | descriptor | queries | " + " | ".join(f"recall@{k}" for k in ks) + " | any image (oracle) |\n"
+            "|---|---|---|" + "---|" * (len(ks) + 1) + "\n")
+    rows = []
+    for split, r in results.items():
+        for how in ("unmasked", "masked"):
+            rows.append(f"| {split} | {how} | {r['queries']} | " + " | ".join(cell(r[how][k]) for k in ks)
+                        + f" | {cell(r['any'])} |")
+    return head + "\n".join(rows) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("map", type=Path)
+    p.add_argument("dataset", type=Path)
+    p.add_argument("--splits", nargs="+", default=["query_static", "query_dynamic"])
+    p.add_argument("--ks", type=int, nargs="+", default=[1, 5, 10, 25, 50])
+    p.add_argument("--min-overlap", type=float, default=0.3)
+    p.add_argument("--limit", type=int, default=None)
+    p.add_argument("--out", type=Path, required=True)
+    a = p.parse_args(argv)
+    loc = Localizer(load_map(a.map), LocalizeConfig(variant="d-inloc"))
+    results = {s: split_recall(loc, a.dataset, s, a.ks, a.min_overlap, a.limit) for s in a.splits}
+    text = format_table(results, a.ks)
+    a.out.mkdir(parents=True, exist_ok=True)
+    (a.out / "recall.md").write_text(text)
+    (a.out / "recall.json").write_text(json.dumps(
+        {s: {"queries": r["queries"], "any": r["any"].tolist(),
+             **{f"{how}_first_rank": r[f"{how}_first_rank"].tolist() for how in ("unmasked", "masked")}}
+         for s, r in results.items()}, indent=1))
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
