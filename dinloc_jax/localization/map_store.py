@@ -39,7 +39,7 @@ class Map:
     db_names (N,), R (N, 3, 3), t (N, 3), global_desc (N, D); kp_offsets (N + 1,) into
     keypoints (P, 2) px, kp_xyz (P, 3) world m (NaN without depth), kp_track (P,) int32 (-1 =
     none), kp_track_length (P,) int32 (images that see the track; 1 without a track);
-    track_xyz (T, 3); mesh_vertices (V, 3), mesh_faces (F, 3), mesh_colors (V, 3) uint8.
+    track_xyz (T, 3) (NaN for a track without depth); mesh_vertices (V, 3), mesh_faces (F, 3), mesh_colors (V, 3) uint8.
     Database masks (Algorithm 1, lines 7-8, made once at map time): kp_instance (P,) uint8, the
     compact instance id under each keypoint (0 = background or outside the image);
     mask_pixels (N, M) int32 pixel count of each instance; mask_category_raw (N, M) int8 the
@@ -110,13 +110,13 @@ def load_map(root: str | Path) -> Map:
 
 
 # name -> (dtype, shape in the sizes N images, D descriptor, P keypoints, T tracks, M mask slots,
-# V vertices, F faces; an int is a fixed size), finite (False: NaN allowed, kp_xyz without depth)
+# V vertices, F faces; an int is a fixed size), finite (False: NaN allowed: points without depth)
 _SCHEMA = {
     "db_names": ("U", ("N",), False), "R": ("float64", ("N", 3, 3), True), "t": ("float64", ("N", 3), True),
     "global_desc": ("float32", ("N", "D"), True), "kp_offsets": ("int64", ("N+1",), True),
     "keypoints": ("float32", ("P", 2), True), "kp_xyz": ("float32", ("P", 3), False),
     "kp_track": ("int32", ("P",), True), "kp_track_length": ("int32", ("P",), True),
-    "track_xyz": ("float32", ("T", 3), True), "kp_instance": ("uint8", ("P",), True),
+    "track_xyz": ("float32", ("T", 3), False), "kp_instance": ("uint8", ("P",), True),
     "mask_pixels": ("int32", ("N", "M"), True), "mask_category_raw": ("int8", ("N", "M"), True),
     "mask_category": ("int8", ("N", "M"), True), "mesh_vertices": ("float32", ("V", 3), True),
     "mesh_faces": ("int32", ("F", 3), True), "mesh_colors": ("uint8", ("V", 3), True),
