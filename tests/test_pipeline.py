@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from dinloc_jax import LocalizeConfig, localize
+from dinloc_jax.data.dataset import DatasetError
 from dinloc_jax.evaluation.evaluate import evaluate, read_results
 from dinloc_jax.localization.mapping import MapError, build_map, load_map
 
@@ -123,8 +124,8 @@ def test_wrong_size_depth_is_a_clear_error_before_any_work(tiny_dataset, tmp_pat
     ds = _copy_dataset(tiny_dataset, tmp_path / "bad")
     depth = sorted((ds / "db" / "depth").glob("*.png"))[3]
     cv2.imwrite(str(depth), np.zeros((10, 20), np.uint16))
-    with pytest.raises(MapError, match=rf"{depth.name}: size \(20, 10\)"):
-        build_map(ds, tmp_path / "map", progress=False)
+    with pytest.raises(DatasetError, match=rf"{depth.name}: size 20 x 10, the dataset's intrinsics say"):
+        build_map(ds, tmp_path / "map", progress=False)     # found by the header check, before any work
     assert not (tmp_path / "map").exists()
 
 
@@ -158,6 +159,6 @@ def test_missing_database_masks_fail_at_map_time(tiny_dataset, tmp_path):
     ds = _copy_dataset(tiny_dataset, tmp_path / "bad")
     victim = sorted((ds / "db" / "instances").glob("*.json"))[5]
     victim.unlink()
-    with pytest.raises(MapError, match=victim.stem):
+    with pytest.raises(DatasetError, match=rf"missing file .*{victim.name}"):
         build_map(ds, tmp_path / "map", progress=False)
     assert not (tmp_path / "map").exists()
