@@ -22,7 +22,7 @@ def _script(name: str):
 def test_every_script_is_covered():
     assert {p.stem for p in EXPERIMENTS.glob("*.py")} == {"ablation", "benchmark", "curves", "mask_accuracy",
                                                            "occupancy", "refine_basin", "refine_references",
-                                                           "tum_fr1_desk", "sevenscenes"}
+                                                           "tum_fr1_desk", "sevenscenes", "retrieval_recall"}
 
 
 @pytest.fixture(scope="module")
