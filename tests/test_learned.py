@@ -307,9 +307,9 @@ def test_training_with_the_ranking_loss_takes_group_steps(seed):
     rng = np.random.default_rng(seed)
     print("seed", seed)
     Q, P, shape = 12, 8, (1, 2, 320)
-    q = rng.normal(0, 1, (Q,) + shape)
+    q = np.abs(rng.normal(0, 1, (Q,) + shape))            # non-negative, as the encoder's ReLU6 features are
     target = rng.uniform(0, 1, (Q, P))
-    s = q[:, None] + target[..., None, None, None] * rng.normal(0, 2, (Q, P) + shape)
+    s = np.abs(q[:, None] + target[..., None, None, None] * rng.normal(0, 2, (Q, P) + shape))
     pairs = {"q_feat": q.astype(np.float16), "q_painted": q.astype(np.float16), "s_feat": s.astype(np.float16),
              "valid": np.ones((Q, P), bool), "hard": np.tile(np.arange(P) >= 4, (Q, 1)),
              "dsift": np.full((Q, P), np.nan), "inliers": np.zeros((Q, P), np.int32),

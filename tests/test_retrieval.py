@@ -73,7 +73,7 @@ def _look_at_plane(K, W, H, z=2.0):
 def test_view_overlap_analytic_cases():
     """Same camera: 1; turned away: 0; shifted sideways by a quarter of the wall's visible width:
     0.75 of the samples; a nearer surface in the database image (occlusion): 0; no depth: 0."""
-    from dinloc_jax.geometry.view_overlap import sample_points, view_overlap
+    from dinloc_jax.geometry.overlap import sample_points, view_overlap
 
     W, H, f = 64, 48, 50.0
     K = np.array([[f, 0, W / 2], [0, f, H / 2], [0, 0, 1]])
@@ -95,7 +95,7 @@ def test_view_overlap_analytic_cases():
 def test_view_overlap_against_a_per_point_float64_reference(seed):
     """Random poses and depths: each (camera, point) decided by an explicit loop."""
     from dinloc_jax.geometry.camera import so3_exp
-    from dinloc_jax.geometry.view_overlap import sample_points, view_overlap
+    from dinloc_jax.geometry.overlap import sample_points, view_overlap
 
     rng = np.random.default_rng(seed)
     W, H, f, s = 40, 30, 35.0, 2

@@ -288,7 +288,7 @@ def test_failure_codes_are_a_fixed_set():
     with pytest.raises(ValueError):
         stages.StageFailure("something_else", "x")
     assert set(stages.FAILURE_CODES) == {"unreadable_image", "wrong_size", "no_masks", "too_few_keypoints",
-                                         "no_consensus", "error"}
+                                         "no_consensus", "no_ground_truth", "error"}
 
 
 def test_refine_candidates_runs_batched_and_improves_some_perturbed_poses(loc, seed):

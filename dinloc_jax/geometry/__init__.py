@@ -11,7 +11,7 @@ _SUBMODULES = (
     "epipolar",
     "p3p",
     "ransac",
-    "view_overlap",
+    "overlap",
     "tsdf",
 )
 _EXPORTS = {
@@ -38,10 +38,10 @@ _EXPORTS = {
     "ransac_pnp": "dinloc_jax.geometry.ransac",
     "PnPHypotheses": "dinloc_jax.geometry.ransac",
     "pnp_hypotheses": "dinloc_jax.geometry.ransac",
-    "sample_points": "dinloc_jax.geometry.view_overlap",
-    "view_overlap": "dinloc_jax.geometry.view_overlap",
-    "SAMPLE_STRIDE_PX": "dinloc_jax.geometry.view_overlap",
-    "DEPTH_TOLERANCE": "dinloc_jax.geometry.view_overlap",
+    "sample_points": "dinloc_jax.geometry.overlap",
+    "view_overlap": "dinloc_jax.geometry.overlap",
+    "SAMPLE_STRIDE_PX": "dinloc_jax.geometry.overlap",
+    "DEPTH_TOLERANCE": "dinloc_jax.geometry.overlap",
     "ransac_from_hypotheses": "dinloc_jax.geometry.ransac",
     "Volume": "dinloc_jax.geometry.tsdf",
     "empty_volume": "dinloc_jax.geometry.tsdf",

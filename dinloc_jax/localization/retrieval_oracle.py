@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from dinloc_jax.data.dataset import Dataset, load
-from dinloc_jax.geometry.view_overlap import sample_points, view_overlap
+from dinloc_jax.geometry.overlap import sample_points, view_overlap
 from dinloc_jax.localization.stage_types import Retrieved
 
 DEPTH_STRIDE_PX = 4          # database depth kept every 4 px (160 x 120 at 640 x 480)
