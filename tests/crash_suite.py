@@ -29,8 +29,10 @@ from pathlib import Path
 
 import numpy as np
 
+sys.path.insert(0, str(Path(__file__).parent))
+from fault_suite import link_tum_source  # noqa: E402
+
 ROOT = Path(__file__).resolve().parents[1]
-SHARED_DATA = ROOT.parent / "shared" / "data"
 VOLATILE = {"timings", "seconds", "stage_seconds"}          # JSON keys a rerun may change
 
 
@@ -130,18 +132,7 @@ def dinloc(*args: str) -> list[str]:
 
 def crashes(dataset: Path, map_dir: Path, work: Path) -> dict[str, Crash]:
     """The commands on `tiny` (and on frames of ../shared/data for the converter)."""
-    tum = work / "tum_src"
-    if not tum.exists() and SHARED_DATA.is_dir():
-        src = SHARED_DATA / "tum_fr1_desk"
-        lines = [ln for ln in (src / "associations.txt").read_text().splitlines() if not ln.startswith("#")][:24]
-        for sub in ("rgb", "depth"):
-            (tum / sub).mkdir(parents=True)
-        for ln in lines:
-            _, rgb, _, depth = ln.split()
-            (tum / rgb).symlink_to(src / rgb)
-            (tum / depth).symlink_to(src / depth)
-        (tum / "associations.txt").write_text("\n".join(lines) + "\n")
-        (tum / "groundtruth.txt").symlink_to(src / "groundtruth.txt")
+    tum = link_tum_source(work / "tum_src", 24)
     hard = work / "hard.txt"
     return {
         "generate": Crash("generate", lambda o: dinloc("generate", "--preset", "tiny", "--seed", "3", "--out", str(o)),

@@ -283,6 +283,23 @@ class Fixture:
     sevenscenes: Path
 
 
+def link_tum_source(tum: Path, frames: int) -> Path:
+    """`tum`: a TUM source folder of the first `frames` frames of ../shared/data's fr1/desk
+    (symlinked images, its own associations.txt), made once; left absent without ../shared."""
+    if not tum.exists() and SHARED_DATA.is_dir():
+        src = SHARED_DATA / "tum_fr1_desk"
+        lines = [ln for ln in (src / "associations.txt").read_text().splitlines() if not ln.startswith("#")][:frames]
+        for sub in ("rgb", "depth"):
+            (tum / sub).mkdir(parents=True)
+        for ln in lines:
+            _, rgb, _, depth = ln.split()
+            (tum / rgb).symlink_to(src / rgb)
+            (tum / depth).symlink_to(src / depth)
+        (tum / "associations.txt").write_text("\n".join(lines) + "\n")
+        (tum / "groundtruth.txt").symlink_to(src / "groundtruth.txt")
+    return tum
+
+
 def make_fixture(dataset: Path, map_dir: Path, work: Path) -> Fixture:
     from dinloc_jax.scoring.learned import DEFAULT_CHECKPOINT
 
@@ -296,18 +313,7 @@ def make_fixture(dataset: Path, map_dir: Path, work: Path) -> Fixture:
     ck.mkdir(exist_ok=True)
     for suffix in (".npz", ".json"):
         shutil.copyfile(Path(DEFAULT_CHECKPOINT).with_suffix(suffix), ck / f"ckpt{suffix}")
-    tum = work / "tum_src"
-    if not tum.exists() and SHARED_DATA.is_dir():
-        src = SHARED_DATA / "tum_fr1_desk"
-        lines = [ln for ln in (src / "associations.txt").read_text().splitlines() if not ln.startswith("#")][:8]
-        for sub in ("rgb", "depth"):
-            (tum / sub).mkdir(parents=True)
-        for ln in lines:
-            _, rgb, _, depth = ln.split()
-            (tum / rgb).symlink_to(src / rgb)
-            (tum / depth).symlink_to(src / depth)
-        (tum / "associations.txt").write_text("\n".join(lines) + "\n")
-        (tum / "groundtruth.txt").symlink_to(src / "groundtruth.txt")
+    tum = link_tum_source(work / "tum_src", 8)
     seven = work / "7scenes_src"
     if not seven.exists() and SHARED_DATA.is_dir():
         seven.mkdir()
