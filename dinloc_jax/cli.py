@@ -133,6 +133,15 @@ def _cmd_report(args) -> int:
     return 0
 
 
+def _focal(text: str) -> float | str:
+    if text == "auto":
+        return text
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: a focal length in pixels or 'auto'") from None
+
+
 def _cmd_convert(args) -> int:
     from dinloc_jax.data.convert import convert_7scenes, convert_tum
 
@@ -140,11 +149,12 @@ def _cmd_convert(args) -> int:
     if args.format == "tum":
         camera = args.intrinsics if args.intrinsics else args.camera
         s = convert_tum(args.src, args.out, camera=camera, max_time_diff=args.max_time_diff, frames=args.frames,
-                        force=args.force, **rule)
+                        start=args.start, force=args.force, **rule)
     else:
         if args.query_blocks is not None:
             rule["query_blocks"] = int(args.query_blocks)
-        s = convert_7scenes(args.src, args.out, frames=args.frames, force=args.force, **rule)
+        s = convert_7scenes(args.src, args.out, frames=args.frames, start=args.start, registration=args.registration,
+                            colour_focal=args.colour_focal, force=args.force, **rule)
     print(f"{args.out}: {s['db']} database and {s['query']} query frames (split 'db' and 'query'); "
           f"mean depth-hole fraction {s['depth_hole_fraction_mean']:.3f}"
           + ("; lens distortion removed" if s["distortion_removed"] else ""))
@@ -275,7 +285,14 @@ def _convert_parser(sub) -> None:
     cv.add_argument("--intrinsics", type=float, nargs="+", default=None, metavar="X",
                     help="TUM camera by numbers: fx fy cx cy [d0 .. d4] (overrides --camera)")
     cv.add_argument("--max-time-diff", type=float, default=0.02, help="TUM: largest rgb-to-ground-truth gap (s)")
-    cv.add_argument("--frames", type=int, default=None, help="convert the first N frames only")
+    cv.add_argument("--frames", type=int, default=None, help="convert N frames only (from --start)")
+    cv.add_argument("--start", type=int, default=0, help="skip the first N frames (a later part of the recording)")
+    cv.add_argument("--registration", default="focal", choices=("focal", "kinect", "none"),
+                    help="7scenes: depth re-projected into the colour camera by the two focal lengths (focal), also "
+                         "with the Kinect's depth-to-colour extrinsics (kinect), or used as recorded (none: f 585)")
+    cv.add_argument("--colour-focal", type=_focal, default=525.0,
+                    help="7scenes: the colour camera's focal length (px), or 'auto': estimated from the database "
+                         "frames' matches and poses")
     cv.add_argument("--force", action="store_true", help="replace a non-empty --out")
     cv.set_defaults(func=_cmd_convert)
 

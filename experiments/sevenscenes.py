@@ -23,6 +23,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--src", type=Path, default=HERE.parents[1] / "shared" / "data" / "sevenscenes_redkitchen_sample")
     add_experiment_arguments(ap, "out/sevenscenes", "alternate blocks of N frames between map and queries (default 10)")
+    ap.add_argument("--registration", default="focal", choices=("focal", "kinect", "none"),
+                    help="depth to colour registration (dinloc convert 7scenes --registration)")
     args = ap.parse_args(argv)
     if args.split_every is None and args.query_blocks is None:
         args.query_blocks = 10
@@ -31,7 +33,8 @@ def main(argv: list[str] | None = None) -> int:
         if rule["query_blocks"] is not None:
             rule["query_blocks"] = int(rule["query_blocks"])
         if not (data / "summary.json").exists():
-            print(convert_7scenes(args.src, data, frames=args.frames, force=True, **rule))
+            print(convert_7scenes(args.src, data, frames=args.frames, start=args.start,
+                                  registration=args.registration, force=True, **rule))
 
     return run_experiment(args, convert)
 

@@ -34,7 +34,8 @@ def main(argv: list[str] | None = None) -> int:
 
     def convert(data, rule):
         if not (data / "summary.json").exists():
-            print(convert_tum(args.src, data, camera=args.camera, frames=args.frames, force=True, **rule))
+            print(convert_tum(args.src, data, camera=args.camera, frames=args.frames, start=args.start,
+                              force=True, **rule))
 
     return run_experiment(args, convert)
 

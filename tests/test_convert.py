@@ -87,7 +87,7 @@ def test_tum_query_blocks_and_list(tmp_path):
 
 
 def test_sevenscenes(tmp_path):
-    s = convert_7scenes(SEVEN, tmp_path / "7s", query_blocks=10, progress=False)
+    s = convert_7scenes(SEVEN, tmp_path / "7s", query_blocks=10, registration="none", progress=False)
     ds = load(tmp_path / "7s")
     assert s["query"] == 20 and s["db"] == 30
     assert ds["query"].names[0] == "frame-000160"           # frames 160-169 are the second block
@@ -99,6 +99,35 @@ def test_sevenscenes(tmp_path):
     assert np.array_equal(mm, np.where(raw == 65535, 0, raw))
     intr = ds.intrinsics
     assert (intr.fx, intr.cx, intr.cy) == (585.0, 320.0, 240.0)
+
+
+@pytest.mark.parametrize("registration", ["focal", "kinect"])
+def test_sevenscenes_depth_registered_to_the_colour_camera(tmp_path, seed, registration):
+    """The colour camera has f 525, and each measured depth pixel lands where the two focal lengths
+    (and for "kinect" the Kinect's depth-to-colour transform) put it (float64 check on random
+    pixels), its value the depth in the colour camera."""
+    from dinloc_jax.data.depth_registration import KINECT_DEPTH_TO_COLOUR
+
+    convert_7scenes(SEVEN, tmp_path / "7s", query_blocks=10, frames=20, registration=registration, progress=False)
+    ds = load(tmp_path / "7s")
+    assert (ds.intrinsics.fx, ds.intrinsics.fy, ds.intrinsics.cx) == (525.0, 525.0, 320.0)
+    raw = cv2.imread(str(SEVEN / "frame-000160.depth.png"), cv2.IMREAD_UNCHANGED).astype(np.float64)
+    reg = cv2.imread(str(tmp_path / "7s" / "query" / "depth" / "frame-000160.png"), cv2.IMREAD_UNCHANGED)
+    R, t = KINECT_DEPTH_TO_COLOUR if registration == "kinect" else (np.eye(3), np.zeros(3))
+    rng = np.random.default_rng(seed)
+    v, u = np.nonzero((raw > 0) & (raw < 65535))
+    pick = rng.choice(len(u), 200, replace=False)
+    z = raw[v[pick], u[pick]] / 1000.0
+    x = np.stack([(u[pick] - 320.0) / 585.0 * z, (v[pick] - 240.0) / 585.0 * z, z], 1) @ R.T + t
+    pu, pv = 525.0 * x[:, 0] / x[:, 2] + 320.0, 525.0 * x[:, 1] / x[:, 2] + 240.0
+    inside = (pu >= 0) & (pu < 639) & (pv >= 0) & (pv < 479)
+    found = 0
+    for px, py, zz in zip(pu[inside], pv[inside], x[inside, 2]):
+        window = reg[int(py):int(py) + 2, int(px):int(px) + 2].astype(np.float64)
+        # the nearest surface wins each pixel: the value is this point's depth or a nearer one
+        assert window.min() <= np.round(zz * 1000) + 1, (px, py, zz, window)
+        found += np.any(np.abs(window - zz * 1000) <= 1)
+    assert found >= 0.9 * inside.sum(), (found, inside.sum())
 
 
 def _copy(src, dst, n=None):
@@ -140,6 +169,14 @@ def test_bad_input_names_the_file(tmp_path):
     convert_7scenes(SEVEN, out, frames=12, progress=False)
     with pytest.raises(ConvertError, match="not empty"):
         convert_7scenes(SEVEN, out, frames=12, progress=False)
+    with pytest.raises(ConvertError, match="--registration 'icp'"):
+        convert_7scenes(SEVEN, tmp_path / "o10", registration="icp")
+    with pytest.raises(ConvertError, match="--colour-focal"):
+        convert_7scenes(SEVEN, tmp_path / "o10", colour_focal=float("nan"))
+    with pytest.raises(ConvertError, match="--start 50: the source has 50 frames"):
+        convert_7scenes(SEVEN, tmp_path / "o10", start=50)
+    part = convert_7scenes(SEVEN, tmp_path / "o11", start=40, query_blocks=5, progress=False)
+    assert part["db"] + part["query"] == 10 and load(tmp_path / "o11")["db"].names[0] == "frame-000190"
 
 
 def test_cli_convert(tmp_path, capsys):
@@ -149,6 +186,35 @@ def test_cli_convert(tmp_path, capsys):
     assert "database" in capsys.readouterr().out
     assert main(["convert", "tum", str(tmp_path / "missing"), "--out", str(tmp_path / "d")]) == 2
     assert "missing" in capsys.readouterr().err
+
+
+def test_reprojected_depth_of_a_plane_and_a_box(seed):
+    """A box at z1 in front of a plane at z2 seen by a camera with focal f_d, re-projected into one
+    with focal f_c moved by (tx, 0, tz): the box's edge lands at f_c (u_d - c) / f_d + f_c tx / z1 + c
+    (analytic), its depth is z1 + tz, the nearer surface wins where they overlap, holes stay holes."""
+    from dinloc_jax.data.depth_registration import reproject_depth
+
+    rng = np.random.default_rng(seed)
+    f_d, f_c, tx, tz = 585.0, rng.uniform(500, 560), rng.uniform(-0.04, 0.04), rng.uniform(-0.01, 0.01)
+    z1, z2 = rng.uniform(0.8, 1.2), rng.uniform(2.0, 3.0)
+    K_d = np.array([[f_d, 0, 320.0], [0, f_d, 240.0], [0, 0, 1]])
+    K_c = np.array([[f_c, 0, 320.0], [0, f_c, 240.0], [0, 0, 1]])
+    depth = np.full((480, 640), int(z2 * 1000), np.uint16)
+    depth[200:280, 300:400] = int(z1 * 1000)
+    depth[:, :20] = 0
+    out = reproject_depth(depth, K_d, K_c, np.eye(3), np.array([tx, 0.0, tz]))
+    row = out[240].astype(np.float64)
+    box = np.nonzero(np.abs(row - round(z1 * 1000 + tz * 1000)) <= 1)[0]
+    left = f_c * ((300 - 320.0) / f_d * z1 + tx) / (z1 + tz) + 320.0
+    right = f_c * ((399 - 320.0) / f_d * z1 + tx) / (z1 + tz) + 320.0
+    assert abs(box.min() - left) <= 1.5 and abs(box.max() - right) <= 1.5, (box.min(), left, box.max(), right)
+    assert (row[int(left) + 2:int(right) - 1] < z2 * 1000 - 100).all()        # the box hides the plane
+    hole = f_c * ((19 - 320.0) / f_d * z2 + tx) / (z2 + tz) + 320.0
+    assert (out[240, :max(int(hole) - 2, 0)] == 0).all()                       # the hole is no measurement
+    same = reproject_depth(depth, K_d, K_d, np.eye(3), np.zeros(3))
+    off_edges = np.ones(depth.shape, bool)
+    off_edges[:, :22] = off_edges[199:282, 299:402] = False     # the 2 x 2 splat widens a near edge by a pixel
+    assert np.array_equal(same[off_edges], depth[off_edges])
 
 
 def test_depth_moved_to_the_colour_time(seed):

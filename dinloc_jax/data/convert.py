@@ -7,9 +7,14 @@
   to `intrinsics.json` (depth by nearest-neighbour remapping, so no value is invented at an edge).
 - `convert_7scenes(src, out, ...)`: the Microsoft 7-Scenes layout (`frame-XXXXXX.color.png|jpg`,
   `frame-XXXXXX.depth.png` in mm with 0 or 65535 = none, `frame-XXXXXX.pose.txt` 4x4
-  camera-to-world); f = 585, principal point (320, 240) unless `camera-intrinsics.txt` says
-  otherwise. Its depth is not registered to the colour image; it is used as registered (the
-  common approximation, a few pixels at depth edges).
+  camera-to-world). Its depth is not registered to the colour image: the depth camera has f = 585
+  (or what `camera-intrinsics.txt`, tsdf-fusion's layout, says), the colour camera f = 525 (the
+  value hloc, DSAC* and the pseudo-ground-truth study use), both centred at (320, 240), and they
+  sit 2.6 cm apart. `registration="focal"` (default) re-projects each depth image into the colour
+  camera with the two focal lengths, `"kinect"` also with the Kinect's depth-to-colour extrinsics,
+  `"none"` keeps the depth as recorded with f = 585 for both (this library's behaviour before 0.6).
+  The default was chosen on a tuning split (docs/results/real-data.md). The pose files stay the
+  benchmark's poses, as it is evaluated.
 
 Both write the splits `db` and `query` (`split_every` N: every N-th frame, counting from the
 first, is a query; `query_blocks`: alternate blocks (seconds for TUM, frames for 7-Scenes), even
@@ -31,7 +36,8 @@ from pathlib import Path
 import numpy as np
 
 from dinloc_jax.data.dataset import Intrinsics
-from dinloc_jax.data.depth_registration import pose_interpolator, register_depth_in_time
+from dinloc_jax.data.depth_registration import (KINECT_DEPTH_TO_COLOUR, pose_interpolator, register_depth_in_time,
+                                                reproject_depth)
 from dinloc_jax.geometry.pose import Pose, write_pose_file
 from dinloc_jax.locks import run_lock
 
@@ -43,7 +49,9 @@ TUM_CAMERAS = {
     "fr3": (535.4, 539.2, 320.1, 247.6, (0.0, 0.0, 0.0, 0.0, 0.0)),
 }
 TUM_DEPTH_FACTOR = 5000.0          # raw units per metre
-SEVENSCENES_K = (585.0, 585.0, 320.0, 240.0)
+SEVENSCENES_K = (585.0, 585.0, 320.0, 240.0)      # the depth camera
+SEVENSCENES_COLOUR_F = 525.0                      # the colour camera's focal length (px)
+SEVENSCENES_REGISTRATIONS = ("focal", "kinect", "none")
 TUM_DEFAULT_BLOCK_S = 2.0          # default split: alternate 2-second blocks (queries seconds away from the map)
 SEVENSCENES_DEFAULT_BLOCK = 10     # frames
 
@@ -214,6 +222,7 @@ def sevenscenes_frames(src: Path) -> list[Frame]:
 
 
 def sevenscenes_camera(src: Path) -> Camera:
+    """The depth camera of a 7-Scenes folder: `camera-intrinsics.txt` if there is one, else SEVENSCENES_K."""
     path = src / "camera-intrinsics.txt"
     fx, fy, cx, cy = SEVENSCENES_K
     if path.exists():
@@ -223,6 +232,30 @@ def sevenscenes_camera(src: Path) -> Camera:
         except (ValueError, IndexError):
             raise ConvertError(f"{path}: expected a 3x3 matrix") from None
     return Camera(640, 480, fx, fy, cx, cy)
+
+
+def _estimate_colour_focal(frames: list[Frame], depth_cam: Camera) -> float:
+    """The colour focal length (px) that the database frames' SIFT matches and poses agree with best."""
+    import cv2
+
+    from dinloc_jax.data.self_calibration import colour_focal_from_frames
+
+    grays = [_read_image(f.rgb, cv2.IMREAD_GRAYSCALE, np.uint8) for f in frames]
+    try:
+        f, _, _ = colour_focal_from_frames(grays, [(f.R_cw, f.C) for f in frames], depth_cam.cx, depth_cam.cy)
+    except ValueError as e:
+        raise ConvertError(f"--colour-focal auto: {e} (give the focal length in pixels)") from None
+    return round(f, 1)
+
+
+def _window(frames: list[Frame], start: int, count: int | None) -> list[Frame]:
+    """`count` frames (all when None) from the `start`-th: one part of a recording (a tuning part
+    and a test part that share no frame)."""
+    if start < 0 or start >= len(frames):
+        raise ConvertError(f"--start {start}: the source has {len(frames)} frames (0 .. {len(frames) - 1})")
+    if count is not None and count < 1:
+        raise ConvertError(f"--frames {count}: must be >= 1")
+    return frames[start:None if count is None else start + count]
 
 
 # -------------------------------------------------------------------------------------- splits
@@ -268,7 +301,7 @@ def undistort_maps(cam: Camera):
 
 
 def _write(frames: list[Frame], splits: list[str], cam: Camera, out: Path, depth_to_mm, source: dict,
-           force: bool, progress: bool, register_in_time: bool = False) -> dict:
+           force: bool, progress: bool, register=None) -> dict:
     """Writes the dataset into `out`.partial and renames it to `out` when complete (a killed
     conversion leaves no folder that looks finished; the next run starts the partial one over),
     holding `out`'s run lock."""
@@ -281,7 +314,7 @@ def _write(frames: list[Frame], splits: list[str], cam: Camera, out: Path, depth
     with run_lock(out, "dinloc convert"):
         shutil.rmtree(partial, ignore_errors=True)
         try:
-            summary = _write_frames(frames, splits, cam, partial, depth_to_mm, source, progress, register_in_time)
+            summary = _write_frames(frames, splits, cam, partial, depth_to_mm, source, progress, register)
         except BaseException:
             shutil.rmtree(partial, ignore_errors=True)
             raise
@@ -292,7 +325,8 @@ def _write(frames: list[Frame], splits: list[str], cam: Camera, out: Path, depth
 
 
 def _write_frames(frames: list[Frame], splits: list[str], cam: Camera, out: Path, depth_to_mm, source: dict,
-                  progress: bool, register_in_time: bool) -> dict:
+                  progress: bool, register) -> dict:
+    """`register(depth_mm, frame)`: the depth registered to the colour image (or None: as recorded)."""
     import cv2
     from tqdm import tqdm
 
@@ -313,8 +347,8 @@ def _write_frames(frames: list[Frame], splits: list[str], cam: Camera, out: Path
         if maps is not None:
             bgr = cv2.remap(bgr, *maps, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
             depth = cv2.remap(depth, *maps, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT)
-        if register_in_time and f.depth_pose is not None:
-            depth = register_depth_in_time(depth, cam.K, f.depth_pose, (f.R_cw, f.C))
+        if register is not None:
+            depth = register(depth, f)
         holes.append(float(np.mean(depth == 0)))
         cv2.imwrite(str(out / s / "rgb" / f"{f.name}.png"), bgr)
         cv2.imwrite(str(out / s / "depth" / f"{f.name}.png"), depth)
@@ -334,16 +368,16 @@ def _write_frames(frames: list[Frame], splits: list[str], cam: Camera, out: Path
 
 def convert_tum(src: str | Path, out: str | Path, *, camera: str | list[float] = "fr1", split_every: int | None = None,
                 query_blocks: float | None = None, queries: str | Path | None = None, max_time_diff: float = 0.02,
-                frames: int | None = None, register_depth_time: bool = True, force: bool = False,
+                frames: int | None = None, start: int = 0, register_depth_time: bool = True, force: bool = False,
                 progress: bool = True) -> dict:
-    """TUM RGB-D folder -> dataset folder (module docstring); `frames`: the first N only;
+    """TUM RGB-D folder -> dataset folder (module docstring); `start`, `frames`: N frames from the
+    `start`-th (0-based, in time order; default all);
     `register_depth_time`: move each depth image to its colour frame's time
     (`register_depth_in_time`, poses interpolated from the ground truth). Returns the summary."""
     src, out = Path(src), Path(out)
     if not src.is_dir():
         raise ConvertError(f"source folder {src} does not exist")
-    n_frames = frames
-    frames = tum_frames(src, max_time_diff)[:n_frames]
+    frames = _window(tum_frames(src, max_time_diff), start, frames)
     if split_every is None and query_blocks is None and queries is None:
         query_blocks = TUM_DEFAULT_BLOCK_S
     splits = assign_splits(frames, split_every=split_every, query_blocks=query_blocks,
@@ -353,23 +387,49 @@ def convert_tum(src: str | Path, out: str | Path, *, camera: str | list[float] =
             "register_depth_time": register_depth_time}
     return _write(frames, splits, cam, out, lambda raw: np.round(raw.astype(np.float64) * (1000.0 / TUM_DEPTH_FACTOR))
                   .astype(np.uint16), {"format": "tum", "path": str(src.resolve()), "camera": camera, **rule},
-                  force, progress, register_in_time=register_depth_time)
+                  force, progress, register=_in_time(cam) if register_depth_time else None)
+
+
+def _in_time(cam: Camera):
+    def register(depth, f):
+        return depth if f.depth_pose is None else register_depth_in_time(depth, cam.K, f.depth_pose, (f.R_cw, f.C))
+    return register
 
 
 def convert_7scenes(src: str | Path, out: str | Path, *, split_every: int | None = None,
                     query_blocks: int | None = None, queries: str | Path | None = None, frames: int | None = None,
+                    start: int = 0,
+                    registration: str = "focal", colour_focal: float | str = SEVENSCENES_COLOUR_F,
                     force: bool = False, progress: bool = True) -> dict:
-    """7-Scenes sequence folder -> dataset folder (module docstring); `frames`: the first N only.
-    Returns the summary."""
+    """7-Scenes sequence folder -> dataset folder (module docstring); `start`, `frames`: N frames from
+    the `start`-th (0-based, default all);
+    `registration`: one of SEVENSCENES_REGISTRATIONS; `colour_focal`: the colour camera's focal
+    length in pixels (registration "kinect" / "focal"), or "auto": estimated from the database
+    frames' matches and poses (`self_calibration.colour_focal_from_frames`; the queries' poses are
+    never read for it). Returns the summary."""
     src, out = Path(src), Path(out)
-    n_frames = frames
-    frames = sevenscenes_frames(src)[:n_frames]
+    if registration not in SEVENSCENES_REGISTRATIONS:
+        raise ConvertError(f"--registration {registration!r}: choose one of {', '.join(SEVENSCENES_REGISTRATIONS)}")
+    if colour_focal != "auto" and not (isinstance(colour_focal, (int, float)) and np.isfinite(colour_focal)
+                                       and colour_focal > 0):
+        raise ConvertError(f"--colour-focal {colour_focal}: must be a positive number of pixels or 'auto'")
+    frames = _window(sevenscenes_frames(src), start, frames)
     if split_every is None and query_blocks is None and queries is None:
         query_blocks = SEVENSCENES_DEFAULT_BLOCK
     splits = assign_splits(frames, split_every=split_every, query_blocks=query_blocks,
                            queries=Path(queries) if queries else None)
-    cam = sevenscenes_camera(src)
+    depth_cam = sevenscenes_camera(src)
+    cam, register = depth_cam, None
+    if registration != "none" and colour_focal == "auto":
+        colour_focal = _estimate_colour_focal([f for f, s in zip(frames, splits) if s == "db"], depth_cam)
+    if registration != "none":
+        cam = Camera(depth_cam.width, depth_cam.height, colour_focal, colour_focal, depth_cam.cx, depth_cam.cy)
+        R, t = KINECT_DEPTH_TO_COLOUR if registration == "kinect" else (np.eye(3), np.zeros(3))
+
+        def register(depth, f):
+            return reproject_depth(depth, depth_cam.K, cam.K, R, t)
     rule = {"split_every": split_every, "query_blocks_frames": query_blocks,
-            "queries": str(queries) if queries else None}
+            "queries": str(queries) if queries else None, "registration": registration,
+            "colour_focal": colour_focal if registration != "none" else depth_cam.fx}
     return _write(frames, splits, cam, out, lambda raw: np.where(raw == 65535, 0, raw).astype(np.uint16),
-                  {"format": "7scenes", "path": str(src.resolve()), **rule}, force, progress)
+                  {"format": "7scenes", "path": str(src.resolve()), **rule}, force, progress, register=register)

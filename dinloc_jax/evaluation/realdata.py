@@ -13,6 +13,7 @@ import numpy as np
 
 from dinloc_jax.data.dataset import load
 from dinloc_jax.evaluation.evaluate import hits_at, pose_errors
+from dinloc_jax.evaluation.real_misses import cause_counts, classify_misses, format_misses
 from dinloc_jax.evaluation.statistics import bootstrap_ci
 from dinloc_jax.geometry.pose import Pose, write_pose_file
 from dinloc_jax.jax_setup import enable_compilation_cache
@@ -93,7 +94,7 @@ def ground_truth_consistency(uv: np.ndarray, X: np.ndarray, K: np.ndarray, est: 
         int(inl.sum())
 
 
-def _angular_speed(ds, split: str) -> np.ndarray:
+def angular_speed(ds, split: str) -> np.ndarray:
     """(Q,) deg/s of each query camera from the ground truth of its neighbours in time (all
     splits' frames, names = timestamps), nan where names are not timestamps."""
     try:
@@ -115,8 +116,10 @@ def _angular_speed(ds, split: str) -> np.ndarray:
 
 
 def run_real(map_root: Path, data: Path, out: Path, variants: list[str], *, segmenter: str = "none",
-             refine: bool = False, seed: int = 0, split: str = "query", progress: bool = True) -> dict:
-    """Localizes `split` with each variant (the map's segmenter for those with masks), plus the
+             refine: bool = False, seed: int = 0, split: str = "query", progress: bool = True,
+             settings: dict | None = None) -> dict:
+    """Localizes `split` with each variant (the map's segmenter for those with masks; `settings`:
+    further LocalizeConfig fields, e.g. {"selection_tolerance": 0.0}), plus the
     peer estimator on the selected candidate's matches; writes out/<variant>.txt(.jsonl),
     out/table.md, out/metrics.json, out/failures/*.jpg (the worst queries). Returns the rows."""
     from tqdm import tqdm
@@ -128,7 +131,7 @@ def run_real(map_root: Path, data: Path, out: Path, variants: list[str], *, segm
     sp = ds[split]
     rows, timings = {}, {}
     for variant in variants:
-        cfg = LocalizeConfig(variant=variant, seed=seed, segmenter=segmenter, refine=refine)
+        cfg = LocalizeConfig(variant=variant, seed=seed, segmenter=segmenter, refine=refine, **(settings or {}))
         queries = DatasetQueries(Localizer(map_, cfg), ds, split)
         found, peer, recs, consistency = {}, {}, [], {}
         t0 = time.perf_counter()
@@ -163,8 +166,10 @@ def run_real(map_root: Path, data: Path, out: Path, variants: list[str], *, segm
         rows[label]["seconds_per_query"] = timings[variant]
         rows[label]["stage_seconds_per_query"] = stage
         _failure_pictures(queries.loc, ds, split, sp, found, pos, rot, out / "failures" / variant)
-        rows[label]["ground_truth_consistency"] = _consistency_summary(sp.names, pos, rot, consistency,
-                                                                       _angular_speed(ds, split))
+        speed = angular_speed(ds, split)
+        rows[label]["ground_truth_consistency"] = _consistency_summary(sp.names, pos, rot, consistency, speed)
+        rows[label]["misses"] = classify_misses({r.name: r for r in recs}, sp.names, sp.R, sp.t,
+                                                threshold=REAL_THRESHOLDS[0], angular_speed=speed)
     text = format_real(rows)
     diff = split_difficulty(ds, split)
     text += (f"\n\nNearest map camera to a query: median {diff['median_m']:.3f} m / {diff['median_deg']:.1f} deg "
@@ -172,6 +177,12 @@ def run_real(map_root: Path, data: Path, out: Path, variants: list[str], *, segm
     for variant in variants:
         label = variant + (" + refine" if refine else "")
         text += "\n" + format_consistency(label, rows[label]["ground_truth_consistency"])
+    for variant in variants:
+        label = variant + (" + refine" if refine else "")
+        counts = cause_counts(rows[label]["misses"])
+        text += (f"\n{label}, misses at ({REAL_THRESHOLDS[0][0]:g} m, {REAL_THRESHOLDS[0][1]:g} deg) by cause: "
+                 + ", ".join(f"{k} {v}" for k, v in counts.items()) + "\n\n" + format_misses(rows[label]["misses"])
+                 + "\n")
     for variant in variants:
         label = variant + (" + refine" if refine else "")
         st = rows[label]["stage_seconds_per_query"]
@@ -246,7 +257,8 @@ def add_experiment_arguments(ap, default_out: str, block_help: str) -> None:
     rule = ap.add_mutually_exclusive_group()
     rule.add_argument("--query-blocks", type=float, default=None, help=block_help)
     rule.add_argument("--split-every", type=int, default=None, help="every N-th frame is a query")
-    ap.add_argument("--frames", type=int, default=None, help="the first N frames only")
+    ap.add_argument("--frames", type=int, default=None, help="N frames only (from --start)")
+    ap.add_argument("--start", type=int, default=0, help="skip the first N frames")
     ap.add_argument("--variants", nargs="+", default=["inloc"],
                     help="variants with masks need a real segmenter (--segmenter yolo)")
     ap.add_argument("--segmenter", default="none", help="none | yolo (the optional extra)")
