@@ -48,6 +48,10 @@ LOCALIZE_OPTIONS = (
                                  "the true view: measures what better retrieval could reach; needs query depth)"),
     ("--seed", "seed", "seed of the RANSAC keys"),
     ("--refine", "refine", "refine the best candidates featuremetrically against renders of the map"),
+    ("--fuse", "fuse", "average the verified candidates that agree with the selected one (within --fuse-radius-m "
+                       "and --fuse-radius-deg), weighted by PnP inliers"),
+    ("--fuse-radius-m", "fuse_radius_m", "with --fuse: camera-centre distance (m) of an agreeing candidate"),
+    ("--fuse-radius-deg", "fuse_radius_deg", "with --fuse: rotation (deg) of an agreeing candidate"),
     ("--refine-top", "refine_top", "with --refine: candidates refined, best verified first"),
     ("--refine-texture", "refine_texture", "with --refine: database images whose colours are projected onto the "
                                            "renders (0: the mesh's vertex colours)"),
@@ -72,7 +76,8 @@ def _add_config_option(p, flag: str, field: str, help_text: str) -> None:
 
     default = getattr(LocalizeConfig(), field)
     if isinstance(default, bool):
-        p.add_argument(flag, dest=field, action="store_true", help=help_text)
+        p.add_argument(flag, dest=field, action=argparse.BooleanOptionalAction, default=default,
+                       help=help_text + f" (default: {'on' if default else 'off'})")
         return
     kind = {f.name: f.type for f in fields(LocalizeConfig)}[field]
     cast = float if "float" in str(kind) else int if "int" in str(kind) else str
@@ -143,7 +148,8 @@ def _focal(text: str) -> float | str:
 
 
 def _cmd_convert(args) -> int:
-    from dinloc_jax.data.convert import convert_7scenes, convert_tum
+    from dinloc_jax.data.convert import convert_tum
+    from dinloc_jax.data.sevenscenes import convert_7scenes
 
     rule = {"split_every": args.split_every, "query_blocks": args.query_blocks, "queries": args.queries}
     if args.format == "tum":

@@ -1,21 +1,24 @@
 """Real data on frames not used to choose: every real-data setting is chosen on a tuning split and
-reported on a test split that shares no frame with it (neither map nor query), plus cross splits
-(the map from one part of the recording, the queries from another).
+reported on a test split whose queries were never looked at to choose.
 
-    python experiments/real_protocol.py [--out out/real_protocol] [--data fr1 7scenes] [--configs NAME ...]
+    python experiments/real_protocol.py [--out out/real_protocol] [--data fr1 7scenes]
+        [--localize NAME ...] [--converters NAME ...] [--splits tune test ...]
 
 Splits (the shared frames, `../shared/data`):
 - fr1/desk (115 frames, every 5th of the recording): `tune` = the first 57 frames, `test` = the other
-  58, each converted and mapped on its own with alternate 2 s blocks (map / queries); `cross` = map
-  from the first 57 frames, queries all of the last 58 (a later pass over the desk).
-- 7-Scenes redkitchen sample (50 frames, 150-199): `tune` = frames 150-174, `test` = 175-199, each
-  in 12-frame blocks (12 map frames, then 12 queries 1-12 frames after them, and one more map frame);
-  `cross` = map 150-174 / queries 175-199 and `cross-back` = map 175-199 / queries 150-174 (queries
-  up to 25 frames from the map on one side, like the 60-frame blocks of a full sequence).
-The rule: per data set, the configuration with the highest rate at (5 cm, 2 deg) on `tune` (ties:
-the lower median position error) is the chosen one; `test` (and `cross`) are reported, never looked
-at to choose. Each (split, configuration) run keeps its results (OUT/<data>/<split>/<config>/), so
-a second call only adds what is missing. Writes OUT/table.md and OUT/metrics.json.
+  58, each converted and mapped on its own with alternate 2 s blocks (map / queries): no frame in
+  common; `cross` = map from the first 57 frames, queries all of the last 58 (a later pass over the
+  desk, a check beside the test split).
+- 7-Scenes redkitchen sample (50 frames, 150-199): `tune` = map 150-174, queries 175-199; `test` =
+  map 175-199, queries 150-174 (the halves swap roles: the test queries' poses were never used to
+  choose; 50 frames are too few for halves with blocks of their own, and queries next to their map
+  frames are all within (5 cm, 2 deg), which cannot separate settings).
+The rule, in two steps: (1) the 7-Scenes converter setting with the highest rate at (5 cm, 2 deg) on
+`tune` with the default localization; (2) the localization configuration with the most hits at
+(5 cm, 2 deg) on both `tune` splits together (fr1/desk with its converter, 7-Scenes with the one of
+step 1). Ties go to the lower median position error on `tune`. `test` and `cross` are reported, never
+used to choose. Each (split, setting) run keeps its results under OUT/<data>/<split>/, so a second
+call only adds what is missing. Writes OUT/table.md and OUT/metrics.json.
 """
 
 from __future__ import annotations
@@ -25,7 +28,10 @@ import json
 import sys
 from pathlib import Path
 
-from dinloc_jax.data.convert import convert_7scenes, convert_tum, sevenscenes_frames, tum_frames
+import numpy as np
+
+from dinloc_jax.data.convert import convert_tum, tum_frames
+from dinloc_jax.data.sevenscenes import convert_7scenes, sevenscenes_frames
 from dinloc_jax.evaluation.realdata import REAL_THRESHOLDS, run_real
 from dinloc_jax.jax_setup import enable_compilation_cache
 from dinloc_jax.localization.mapping import MapConfig, MapError, build_map, load_map
@@ -34,28 +40,35 @@ ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared" / "data"
 FR1_HALF = 57
 
-# name -> (convert overrides, LocalizeConfig settings, refine)
-CONFIGS = {
-    "fr1": {
-        "inloc, tolerance 0 (paper)": ({}, {"selection_tolerance": 0.0}, False),
-        "inloc, tolerance 0.002": ({}, {"selection_tolerance": 0.002}, False),
-        "inloc, tolerance 0.005 (default)": ({}, {}, False),
-        "inloc, tolerance 0.01": ({}, {"selection_tolerance": 0.01}, False),
-        "inloc, tolerance 0.02": ({}, {"selection_tolerance": 0.02}, False),
-        "inloc --refine": ({}, {}, True),
-        "inloc --refine, dsift features": ({}, {"refine_features": "dsift"}, True),
-    },
+# localize configurations: name -> (LocalizeConfig settings, refine); the same on every data set
+LOCALIZE = {
+    "inloc (default: tolerance 0.005)": ({}, False),
+    "inloc, tolerance 0 (paper)": ({"selection_tolerance": 0.0}, False),
+    "inloc, tolerance 0.002": ({"selection_tolerance": 0.002}, False),
+    "inloc, tolerance 0.01": ({"selection_tolerance": 0.01}, False),
+    "inloc, tolerance 0.02": ({"selection_tolerance": 0.02}, False),
+    "inloc --refine": ({}, True),
+    "inloc --refine, dsift features": ({"refine_features": "dsift"}, True),
+    "inloc --refine, dsift features, tolerance 0.01": ({"refine_features": "dsift", "selection_tolerance": 0.01},
+                                                       True),
+    "inloc --fuse": ({"fuse": True}, False),
+    "inloc --fuse --refine": ({"fuse": True}, True),
+}
+# converter settings: name -> `dinloc convert` overrides; the first is the default, the "before" the last release's
+CONVERTERS = {
+    "fr1": {"TUM converter (default)": {}},
     "7scenes": {
-        "inloc, depth as recorded, f 585 (before 0.6)": ({"registration": "none"}, {}, False),
-        "inloc, depth re-projected by focal lengths (default)": ({"registration": "focal"}, {}, False),
-        "inloc, depth registered (Kinect extrinsics)": ({"registration": "kinect"}, {}, False),
-        "inloc --refine, depth as recorded": ({"registration": "none"}, {}, True),
-        "inloc --refine, depth re-projected by focal lengths": ({"registration": "focal"}, {}, True),
-        "inloc --refine, depth registered": ({"registration": "kinect"}, {}, True),
+        "depth re-projected by the focal lengths 585 -> 525 (default)": {"registration": "focal"},
+        "depth registered with the Kinect extrinsics": {"registration": "kinect"},
+        "depth re-projected, colour focal auto": {"registration": "focal", "colour_focal": "auto"},
+        "depth as recorded, f 585 (before 0.6)": {"registration": "none"},
     },
 }
-SPLITS = {"fr1": ("tune", "test", "cross"), "7scenes": ("tune", "test", "cross", "cross-back")}
-SEVEN_HALF, SEVEN_BLOCK = 25, 12
+BEFORE = {"fr1": ("TUM converter (default)", "inloc (default: tolerance 0.005)"),
+          "7scenes": ("depth as recorded, f 585 (before 0.6)", "inloc (default: tolerance 0.005)")}
+SPLITS = {"fr1": ("tune", "test", "cross"), "7scenes": ("tune", "test")}
+
+SEVEN_HALF = 25
 
 
 def _queries_file(path: Path, names: list[str]) -> Path:
@@ -79,33 +92,73 @@ def convert_split(data: str, split: str, overrides: dict, out: Path) -> None:
         convert_tum(src, out, force=True, progress=False, **rule, **overrides)
     else:
         src = SHARED / "sevenscenes_redkitchen_sample"
-        if split in ("tune", "test"):
-            rule = {"query_blocks": SEVEN_BLOCK, "start": 0 if split == "tune" else SEVEN_HALF,
-                    "frames": SEVEN_HALF if split == "tune" else None}
-        else:
-            names = [f.name for f in sevenscenes_frames(src)]
-            queries = names[SEVEN_HALF:] if split == "cross" else names[:SEVEN_HALF]
-            rule = {"queries": _queries_file(out.parent / f"{out.name}.queries.txt", queries)}
-        convert_7scenes(src, out, force=True, progress=False, **rule, **overrides)
+        names = [f.name for f in sevenscenes_frames(src)]
+        queries = names[SEVEN_HALF:] if split == "tune" else names[:SEVEN_HALF]
+        convert_7scenes(src, out, queries=_queries_file(out.parent / f"{out.name}.queries.txt", queries), force=True,
+                        progress=False, **overrides)
 
 
-def run_one(data: str, split: str, config: str, out: Path) -> dict:
-    """The metrics row of one configuration on one split (computed once, then read back)."""
-    overrides, settings, refine = CONFIGS[data][config]
+def _dirs(data: str, split: str, converter: str, localize: str, out: Path) -> tuple[Path, Path]:
+    """(dataset folder, results folder) of one run; runs with the same settings share them."""
+    overrides = CONVERTERS[data][converter]
+    settings, refine = LOCALIZE[localize]
     tag = "-".join(f"{k}={v}" for k, v in sorted(overrides.items())) or "default"
-    data_dir, map_dir = out / data / f"{split}.{tag}" / "data", out / data / f"{split}.{tag}" / "map"
-    res_dir = out / data / split / config.replace(" ", "_").replace(",", "").replace("/", "_")
+    run = "-".join(f"{k}={v}" for k, v in sorted(settings.items())) or "defaults"
+    return out / data / f"{split}.{tag}" / "data", out / data / split / f"{tag}.{run}{'.refine' if refine else ''}"
+
+
+def run_one(data: str, split: str, converter: str, localize: str, out: Path) -> dict:
+    """The metrics row of one (converter, localization) setting on one split (computed once, then read back)."""
+    settings, refine = LOCALIZE[localize]
+    data_dir, res_dir = _dirs(data, split, converter, localize, out)
     done = res_dir / "metrics.json"
-    if done.exists():
-        return json.loads(done.read_text())["rows"]
-    convert_split(data, split, overrides, data_dir)
-    try:
-        m = load_map(map_dir)
-        if Path(m.info["dataset"]).resolve() != data_dir.resolve():
-            raise MapError("another dataset")
-    except MapError:
-        build_map(data_dir, map_dir, MapConfig(segmenter="none"), force=True, progress=False)
-    return run_real(map_dir, data_dir, res_dir, ["inloc"], refine=refine, settings=settings, progress=False)["rows"]
+    if not done.exists():
+        convert_split(data, split, CONVERTERS[data][converter], data_dir)
+        map_dir = data_dir.parent / "map"
+        try:
+            m = load_map(map_dir)
+            if Path(m.info["dataset"]).resolve() != data_dir.resolve():
+                raise MapError("another dataset")
+        except MapError:
+            build_map(data_dir, map_dir, MapConfig(segmenter="none"), force=True, progress=False)
+        run_real(map_dir, data_dir, res_dir, ["inloc"], refine=refine, settings=settings, progress=False)
+    rows = json.loads(done.read_text())["rows"]
+    return next(v for k, v in rows.items() if not k.startswith("PoseLib"))
+
+
+def _unrefined(localize: str) -> str | None:
+    """The localization configuration that differs from `localize` only by not refining."""
+    settings, refine = LOCALIZE[localize]
+    plain = {k: v for k, v in settings.items() if not k.startswith("refine")}
+    return next((c for c, (s, r) in LOCALIZE.items() if refine and not r and s == plain), None)
+
+
+def hits(data: str, split: str, converter: str, localize: str, out: Path, threshold: tuple[float, float]):
+    """(Q,) bool: the queries of one run within `threshold` (metres, degrees)."""
+    from dinloc_jax.data.dataset import load
+    from dinloc_jax.evaluation.evaluate import hits_at, pose_errors, read_results
+
+    data_dir, res_dir = _dirs(data, split, converter, localize, out)
+    q = load(data_dir, splits=("query",), check_files=False)["query"]
+    return hits_at(*pose_errors(read_results(res_dir / "inloc.txt"), q.names, q.R, q.t), *threshold)
+
+
+def misses(data: str, split: str, converter: str, localize: str, out: Path) -> list[dict]:
+    """The per-miss rows (`real_misses.classify_misses`) of one run; the `refinement` cause against
+    the same configuration without refinement when it was run."""
+    from dinloc_jax.data.dataset import load
+    from dinloc_jax.evaluation.evaluate import read_results
+    from dinloc_jax.evaluation.real_misses import classify_misses
+    from dinloc_jax.evaluation.realdata import angular_speed
+    from dinloc_jax.localization.records import read_records
+
+    data_dir, res_dir = _dirs(data, split, converter, localize, out)
+    ds = load(data_dir, splits=("db", "query"), check_files=False)
+    plain = _unrefined(localize)
+    base = _dirs(data, split, converter, plain, out)[1] / "inloc.txt" if plain else None
+    return classify_misses(read_records(res_dir / "inloc.txt.jsonl"), ds["query"].names, ds["query"].R,
+                           ds["query"].t, threshold=REAL_THRESHOLDS[0], angular_speed=angular_speed(ds, "query"),
+                           unrefined=read_results(base) if base is not None and base.exists() else None)
 
 
 def _cell(row: dict, d: float, a: float) -> str:
@@ -113,45 +166,109 @@ def _cell(row: dict, d: float, a: float) -> str:
     return f"{r['recall']:.1f} [{r['ci95'][0]:.1f}, {r['ci95'][1]:.1f}]"
 
 
-def table(data: str, results: dict) -> tuple[str, str]:
-    """Markdown table of one data set's configurations by split, and the chosen configuration."""
+def _rank(rows: list[dict]) -> tuple[float, float]:
+    """Sort key of the rule: (hits at the first threshold, -median position error), pooled over rows."""
     d, a = REAL_THRESHOLDS[0]
-    key = f"{d:g}m_{a:g}deg"
-    tune = {c: r["tune"] for c, r in results.items()}
-    chosen = max(tune, key=lambda c: (tune[c][key]["recall"], -tune[c]["median_position_m"]))
-    splits = SPLITS[data]
+    k = f"{d:g}m_{a:g}deg"
+    return (sum(r[k]["recall"] * r["queries"] / 100 for r in rows),
+            -float(np.median([r["median_position_m"] for r in rows])))
+
+
+def format_rows(results: dict[str, dict[str, dict]], splits: list[str], chosen: str | None) -> str:
+    """Markdown: one line a setting, per split the rate at (5 cm, 2 deg) [95 % CI] (queries), then
+    the last split's (10 cm, 5 deg), medians and seconds a query."""
+    d, a = REAL_THRESHOLDS[0]
+    last = splits[-1]
     head = " | ".join(f"{s} ({d:g} m, {a:g} deg)" for s in splits)
-    lines = [f"| configuration | {head} | test (10 cm, 5 deg) | test median (cm, deg) | test s / query |",
+    lines = [f"| setting | {head} | {last} (10 cm, 5 deg) | {last} median (cm, deg) | {last} s / query |",
              "|" + "---|" * (len(splits) + 4)]
     for c, r in results.items():
-        t = r["test"]
+        t = r[last]
         mark = " **(chosen on tune)**" if c == chosen else ""
         lines.append(f"| {c}{mark} | " + " | ".join(_cell(r[s], d, a) + f" ({r[s]['queries']})" for s in splits)
                      + f" | {_cell(t, 0.1, 5.0)} | {100 * t['median_position_m']:.2f}, {t['median_rotation_deg']:.2f}"
                      f" | {t.get('seconds_per_query', float('nan')):.2f} |")
-    return "\n".join(lines), chosen
+    return "\n".join(lines)
+
+
+def miss_report(data: str, splits: list[str], chosen: tuple[str, str], out: Path) -> str:
+    """Misses by cause before (BEFORE) and after (the chosen setting) on each reported split, and
+    the chosen one's misses one by one."""
+    from dinloc_jax.evaluation.real_misses import cause_counts, format_misses
+
+    d, a = REAL_THRESHOLDS[0]
+    names = list(cause_counts([]))
+    lines = [f"Misses at ({d:g} m, {a:g} deg) by cause:", "", "| split | setting | " + " | ".join(names) + " |",
+             "|" + "---|" * (2 + len(names))]
+    detail = []
+    for s in splits:
+        for setting, label in ((BEFORE[data], "before"), (chosen, "chosen")):
+            rows = misses(data, s, *setting, out)
+            lines.append(f"| {s} | {label}: {' + '.join(setting)} | "
+                         + " | ".join(str(v) for v in cause_counts(rows).values()) + " |")
+            if label == "chosen" and rows:
+                detail.append(f"\n{s}, {' + '.join(setting)}:\n\n" + format_misses(rows))
+    return "\n".join(lines) + "\n" + "\n".join(detail) + "\n"
+
+
+def paired_report(data: str, splits: list[str], chosen: tuple[str, str], localize: list[str], out: Path) -> str:
+    """Paired differences (percentage points, 95 % paired-bootstrap interval) per split and
+    threshold: the chosen setting against BEFORE, and every refining configuration against the same
+    without refinement (both with the chosen converter)."""
+    from dinloc_jax.evaluation.statistics import paired_comparison
+
+    conv = chosen[0]
+    pairs = [(BEFORE[data], chosen)] if chosen != BEFORE[data] else []
+    pairs += [((conv, p), (conv, c)) for c in localize if (p := _unrefined(c)) in localize]
+    head = " | ".join(f"{s} ({d:g} m, {a:g} deg)" for s in splits for d, a in REAL_THRESHOLDS[:2])
+    lines = [f"| B against A | {head} |", "|" + "---|" * (1 + 2 * len(splits))]
+    for sa, sb in pairs:
+        cells = [paired_comparison(hits(data, s, *sa, out, t), hits(data, s, *sb, out, t)).describe()
+                 for s in splits for t in REAL_THRESHOLDS[:2]]
+        lines.append(f"| {' + '.join(sb)} against {' + '.join(sa)} | " + " | ".join(cells) + " |")
+    return "Paired (B - A, the same queries):\n\n" + "\n".join(lines) + "\n"
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", type=Path, default=Path("out/real_protocol"))
-    ap.add_argument("--data", nargs="+", default=list(CONFIGS), choices=list(CONFIGS))
-    ap.add_argument("--configs", nargs="+", default=None, help="configuration names (default: all of the data set)")
+    ap.add_argument("--data", nargs="+", default=list(CONVERTERS), choices=list(CONVERTERS))
+    ap.add_argument("--localize", nargs="+", default=list(LOCALIZE), choices=list(LOCALIZE))
+    ap.add_argument("--converters", nargs="+", default=None, help="7-Scenes converter settings (default: all)")
+    ap.add_argument("--splits", nargs="+", default=None, help="these splits only (default: all; the rule needs tune)")
     args = ap.parse_args(argv)
     from tqdm import tqdm
 
     enable_compilation_cache()
-    report, metrics = [], {}
+    splits = {d: [s for s in SPLITS[d] if args.splits is None or s in args.splits] for d in args.data}
+    default_loc = next(iter(LOCALIZE))
+    report, metrics, converter = [], {}, {}
+    for data in args.data:                                   # step 1: the converter setting
+        convs = [c for c in CONVERTERS[data] if args.converters is None or c in args.converters
+                 or c == next(iter(CONVERTERS[data]))]
+        res = {c: {s: run_one(data, s, c, default_loc, args.out) for s in splits[data]}
+               for c in tqdm(convs, desc=f"{data}: converter settings", unit="setting")}
+        converter[data] = max(convs, key=lambda c: _rank([res[c]["tune"]])) if "tune" in splits[data] else convs[0]
+        if len(convs) > 1:
+            report.append(f"## {data}: converter settings (with `{default_loc}`)\n\n"
+                          + format_rows(res, splits[data], converter[data]) + "\n")
+        metrics[data] = {"converters": res, "converter": converter[data]}
+    loc_res = {}
+    for data in args.data:                                   # step 2: the localization configuration
+        loc_res[data] = {c: {s: run_one(data, s, converter[data], c, args.out) for s in splits[data]}
+                         for c in tqdm(args.localize, desc=f"{data}: localization settings", unit="setting")}
+    pooled = [d for d in args.data if "tune" in splits[d]]
+    chosen = max(args.localize, key=lambda c: _rank([loc_res[d][c]["tune"] for d in pooled])) if pooled else None
     for data in args.data:
-        configs = [c for c in CONFIGS[data] if args.configs is None or c in args.configs]
-        jobs = [(c, s) for c in configs for s in SPLITS[data]]
-        results: dict = {c: {} for c in configs}
-        for c, s in tqdm(jobs, desc=f"{data} splits x configurations", unit="run"):
-            rows = run_one(data, s, c, args.out)
-            results[c][s] = next(v for k, v in rows.items() if not k.startswith("PoseLib"))
-        text, chosen = table(data, results)
-        report.append(f"## {data}\n\n{text}\n\nChosen on `tune`: {chosen}.\n")
-        metrics[data] = {"results": results, "chosen": chosen}
+        report.append(f"## {data}: localization settings (converter: {converter[data]})\n\n"
+                      + format_rows(loc_res[data], splits[data], chosen) + "\n")
+        metrics[data].update({"localize": loc_res[data], "chosen": chosen})
+        reported = [s for s in splits[data] if s != "tune"]
+        if chosen is not None and reported:
+            setting = (converter[data], chosen)
+            report.append(miss_report(data, reported, setting, args.out))
+            report.append(paired_report(data, splits[data], setting, args.localize, args.out))
+    report.insert(0, f"Chosen on the tuning splits: {chosen}; 7-Scenes converter: {converter.get('7scenes')}.\n")
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "table.md").write_text("\n".join(report))
     (args.out / "metrics.json").write_text(json.dumps(metrics, indent=1))

@@ -13,7 +13,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from dinloc_jax.data.convert import convert_7scenes
+from dinloc_jax.data.sevenscenes import convert_7scenes
 from dinloc_jax.evaluation.realdata import add_experiment_arguments, run_experiment
 
 HERE = Path(__file__).resolve().parent

@@ -9,8 +9,9 @@ import cv2
 import numpy as np
 import pytest
 
-from dinloc_jax.data.convert import ConvertError, convert_7scenes, convert_tum, tum_camera, undistort_maps
+from dinloc_jax.data.convert import ConvertError, convert_tum, tum_camera, undistort_maps
 from dinloc_jax.data.dataset import load
+from dinloc_jax.data.sevenscenes import convert_7scenes
 
 from conftest import SHARED
 

@@ -22,7 +22,8 @@ def _script(name: str):
 def test_every_script_is_covered():
     assert {p.stem for p in EXPERIMENTS.glob("*.py")} == {"ablation", "benchmark", "curves", "mask_accuracy",
                                                            "occupancy", "refine_basin", "refine_references",
-                                                           "tum_fr1_desk", "sevenscenes", "retrieval_recall"}
+                                                           "tum_fr1_desk", "sevenscenes", "retrieval_recall",
+                                                           "real_protocol"}
 
 
 @pytest.fixture(scope="module")
@@ -146,6 +147,26 @@ def test_tum_fr1_desk_script(tmp_path):
     assert row["median_position_m"] < 0.05 and row["median_rotation_deg"] < 2.0   # near frames: cm precision
     assert 0 < metrics["split"]["median_m"] < 0.5
     assert (tmp_path / "results" / "table.md").read_text().count("|") > 20
+
+
+@pytest.mark.slow
+@pytest.mark.shared_data
+def test_real_protocol_script(tmp_path):
+    """One setting on the 7-Scenes tuning split (map frames 150-174, queries 175-199): converted with
+    the depth re-projected into the colour camera, localized, tabled with the rule's choice."""
+    mod = _script("real_protocol")
+    loc = "inloc (default: tolerance 0.005)"
+    conv = next(iter(mod.CONVERTERS["7scenes"]))
+    assert mod.main(["--out", str(tmp_path), "--data", "7scenes", "--localize", loc, "--converters", conv,
+                     "--splits", "tune"]) == 0
+    m = json.loads((tmp_path / "metrics.json").read_text())["7scenes"]
+    row = m["localize"][loc]["tune"]
+    assert m["chosen"] == loc and m["converter"] == conv and list(m["converters"]) == [conv]
+    assert row["queries"] == 25 and row["localized"] == 25
+    assert row["0.25m_10deg"]["recall"] == 100.0                     # 1-25 frames from the map
+    summary = json.loads((tmp_path / "7scenes" / "tune.registration=focal" / "data" / "summary.json").read_text())
+    assert summary["source"]["registration"] == "focal"
+    assert "(chosen on tune)" in (tmp_path / "table.md").read_text()
 
 
 def test_retrieval_recall_script(tiny_map, tiny_dataset, tmp_path):

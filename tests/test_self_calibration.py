@@ -54,7 +54,7 @@ def test_too_few_matches_is_an_error():
 def test_sevenscenes_colour_focal_is_not_the_depth_cameras():
     """On the shared redkitchen frames (the first 25, as the tuning split): well below the depth
     camera's 585, near the 525 quoted for the colour camera."""
-    from dinloc_jax.data.convert import _estimate_colour_focal, sevenscenes_camera, sevenscenes_frames
+    from dinloc_jax.data.sevenscenes import _estimate_colour_focal, sevenscenes_camera, sevenscenes_frames
 
     f = _estimate_colour_focal(sevenscenes_frames(SEVEN)[:25], sevenscenes_camera(SEVEN))
     print("estimated colour focal length", f)

@@ -31,6 +31,9 @@ class LocalizeConfig:
     selection_tolerance: float | None = None  # errors this close to the lowest tie -> most inliers (None: scorer's)
     segmenter: str = "oracle"
     scorer_checkpoint: str | None = None   # the learned scorers' checkpoint (None: the one shipped)
+    fuse: bool = False               # average the candidates that agree with the selected one (pose_fusion)
+    fuse_radius_m: float = 0.05      # ... within this distance of its camera centre
+    fuse_radius_deg: float = 2.0     # ... and this rotation of it
     refine: bool = False             # featuremetric refinement of the best candidates (dinloc_jax.localization.refine)
     refine_top: int = 1              # candidates refined, in selection order (1: the selected one)
     refine_keep_inliers: float = 0.95  # a refined pose must keep this share of its PnP pose's inliers

@@ -25,6 +25,7 @@ from dinloc_jax.geometry.pose import Pose
 from dinloc_jax.localization import stages
 from dinloc_jax.localization.config import LocalizeConfig
 from dinloc_jax.localization.mapping import Map, cache_dir, load_map
+from dinloc_jax.localization.pose_fusion import fuse_agreeing
 from dinloc_jax.localization.records import Candidate, QueryRecord
 from dinloc_jax.localization.refinement_step import refine_selected
 from dinloc_jax.masks.segmenters import Segmenter, make_segmenter
@@ -249,8 +250,23 @@ class Localizer:
         if cfg.refine:
             best = refine_selected(self, front.rgb, dynamic, corr, poses, order, errors, ranking, out.refinement)
             tick("refinement")
+        if cfg.fuse:
+            best = self._fused(best, poses, order, errors)
         out.pose, out.num_inliers, out.selected = Pose(best.R, best.t), best.num_inliers, best.index
         out.renders = renders if keep_renders else None
+
+    def _fused(self, best: stages.Selection, poses, order: np.ndarray, errors: np.ndarray) -> stages.Selection:
+        """`best` averaged with the scored shortlisted candidates that agree with it (`fuse_agreeing`)."""
+        cfg = self.config
+        scored = order[np.isfinite(errors)]
+        if scored.size < 2:
+            return best
+        R = np.concatenate([best.R[None], poses.R[scored]])
+        t = np.concatenate([best.t[None], poses.t[scored]])
+        w = np.concatenate([[best.num_inliers], poses.num_inliers[scored]]).astype(np.float64)
+        w[1:][scored == order[best.index]] = 0.0           # the selected one counts once (refined or not)
+        Rf, tf, _ = fuse_agreeing(R, t, w, 0, cfg.fuse_radius_m, cfg.fuse_radius_deg)
+        return stages.Selection(best.index, Rf, tf, best.num_inliers)
 
     def texture_views(self, n: int):
         """A `texture_views` function giving the n database images nearest a pose (None for n = 0)."""
