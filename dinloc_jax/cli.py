@@ -98,13 +98,15 @@ def _map_segmenter(map_root: str) -> str:
 
 def _cmd_localize(args) -> int:
     from dinloc_jax.jax_setup import enable_compilation_cache
-    from dinloc_jax.localization.config import LocalizeConfig
+    from dinloc_jax.localization.config import LocalizeConfig, apply_preset
     from dinloc_jax.localization.pipeline import localize
 
     enable_compilation_cache()
     segmenter = args.segmenter or _map_segmenter(args.map)
-    cfg = LocalizeConfig(variant=args.variant, scorer=args.scorer, segmenter=segmenter,
-                         **{field: getattr(args, field) for _, field, _ in LOCALIZE_OPTIONS})
+    given = {field: getattr(args, field) for _, field, _ in LOCALIZE_OPTIONS}
+    if args.preset:                # the preset's settings, except where a flag asks for another value
+        given = apply_preset(given, args.preset)
+    cfg = LocalizeConfig(variant=args.variant, scorer=args.scorer, segmenter=segmenter, **given)
     summary = localize(args.map, args.dataset, args.split, args.out, cfg, limit=args.limit, workers=args.workers,
                        ray_address=args.ray_address)
     print(f"{args.out}: {summary['localized']} of {summary['queries']} queries localized")
@@ -208,7 +210,7 @@ def _add_ray_arguments(p) -> None:
 
 
 def _localize_parser(sub) -> None:
-    from dinloc_jax.localization.config import LocalizeConfig
+    from dinloc_jax.localization.config import PRESETS, LocalizeConfig
     from dinloc_jax.masks.segmenters import SEGMENTERS
     from dinloc_jax.plugins import scorer_names, variant_names
 
@@ -227,6 +229,9 @@ def _localize_parser(sub) -> None:
     for flag, field, help_text in LOCALIZE_OPTIONS:
         _add_config_option(lo, flag, field, help_text)
     lo.add_argument("--limit", type=int, default=None, help="only the first N queries")
+    lo.add_argument("--preset", default=None, choices=list(PRESETS),
+                    help="named settings; real: photographs of real recordings (--refine --refine-features dsift "
+                         "--selection-tolerance 0.01, chosen on the real-data tuning splits); flags override it")
     _add_ray_arguments(lo)
     lo.set_defaults(func=_cmd_localize)
 

@@ -95,6 +95,8 @@ _EXPORTS = {
     "localize": "dinloc_jax.localization.pipeline",
     "rotation_mean": "dinloc_jax.localization.pose_fusion",
     "fuse_agreeing": "dinloc_jax.localization.pose_fusion",
+    "PRESETS": "dinloc_jax.localization.config",
+    "apply_preset": "dinloc_jax.localization.config",
 }
 __all__ = [
     "Candidate",
@@ -111,6 +113,7 @@ __all__ = [
     "Map",
     "MapConfig",
     "MapError",
+    "PRESETS",
     "PoseCandidates",
     "QueryFront",
     "QueryMasks",
@@ -130,6 +133,7 @@ __all__ = [
     "TSDF_SHARD_IMAGES",
     "VARIANTS",
     "Variant",
+    "apply_preset",
     "build_map",
     "cache_dir",
     "correspondence_padding",

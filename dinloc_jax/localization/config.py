@@ -10,6 +10,13 @@ from dinloc_jax.plugins import get_variant, scorer_names
 
 RETRIEVALS = ("global", "oracle")
 
+# Named groups of settings (`dinloc localize --preset NAME`, `LocalizeConfig.from_preset`).
+# "real": photographs of real RGB-D recordings judged at (5 cm, 2 deg); chosen on the real-data
+# tuning splits and reported on test splits (experiments/real_protocol.py, docs/results/real-data.md).
+PRESETS = {
+    "real": {"refine": True, "refine_features": "dsift", "selection_tolerance": 0.01},
+}
+
 
 @dataclass(frozen=True)
 class LocalizeConfig:
@@ -53,6 +60,13 @@ class LocalizeConfig:
             if self.scorer not in scorer_names():
                 raise ValueError(f"unknown scorer {self.scorer!r}; choose one of {', '.join(scorer_names())}")
 
+    @classmethod
+    def from_preset(cls, name: str, **fields) -> LocalizeConfig:
+        """The settings of PRESETS[name], with `fields` on top."""
+        if name not in PRESETS:
+            raise ValueError(f"preset {name!r}: choose one of {', '.join(PRESETS)}")
+        return cls(**{**PRESETS[name], **fields})
+
     @property
     def scorer_name(self) -> str:
         """The scorer in force: `scorer`, or the variant's."""
@@ -62,6 +76,15 @@ class LocalizeConfig:
         """The selection tolerance in force with `scorer` (a `scoring.Scorer`): `selection_tolerance`,
         or the scorer's resolution when it is None."""
         return scorer.resolution if self.selection_tolerance is None else float(self.selection_tolerance)
+
+
+def apply_preset(fields: dict, name: str) -> dict:
+    """`fields` (LocalizeConfig field -> value, e.g. from command-line flags) with PRESETS[name]'s
+    settings wherever a field still has LocalizeConfig's default (a flag set to another value wins)."""
+    if name not in PRESETS:
+        raise ValueError(f"preset {name!r}: choose one of {', '.join(PRESETS)}")
+    base = LocalizeConfig()
+    return {**fields, **{k: v for k, v in PRESETS[name].items() if fields.get(k, getattr(base, k)) == getattr(base, k)}}
 
 
 class LocalizeError(ValueError):

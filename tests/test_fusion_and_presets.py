@@ -1,5 +1,6 @@
 """Pose fusion (dinloc_jax.localization.pose_fusion): the weighted chordal mean against scipy's
-quaternion mean (an independent method that agrees for nearby rotations), agreement radii, edge cases."""
+quaternion mean (an independent method that agrees for nearby rotations), agreement radii, edge
+cases; the localize presets."""
 
 from __future__ import annotations
 
@@ -46,3 +47,19 @@ def test_rotation_mean_is_a_rotation(seed):
     R = Rotation.random(5, random_state=seed % 2**32).as_matrix()
     M = rotation_mean(R, np.ones(5))
     assert np.allclose(M @ M.T, np.eye(3), atol=1e-9) and np.isclose(np.linalg.det(M), 1.0)
+
+
+def test_presets_fill_defaults_and_flags_win():
+    """`--preset real`: its settings where a flag kept the default, the flag's value where it did not."""
+    import pytest
+
+    from dinloc_jax.localization.config import PRESETS, LocalizeConfig, apply_preset
+
+    cfg = LocalizeConfig.from_preset("real")
+    assert (cfg.refine, cfg.refine_features, cfg.selection_tolerance) == (True, "dsift", 0.01)
+    given = {"refine": False, "refine_features": "intensity", "selection_tolerance": 0.002, "candidates": 5}
+    merged = apply_preset(given, "real")
+    assert merged == {"refine": True, "refine_features": "dsift", "selection_tolerance": 0.002, "candidates": 5}
+    assert set(PRESETS) == {"real"}
+    with pytest.raises(ValueError, match="preset 'nope'"):
+        apply_preset({}, "nope")
