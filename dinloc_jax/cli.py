@@ -10,6 +10,9 @@ import sys
 import warnings
 from pathlib import Path
 
+from dinloc_jax.cli_convert import convert_parser
+from dinloc_jax.cli_ranker import train_ranker_parser
+
 
 def _cmd_generate(args) -> int:
     from render.generate import format_summary, generate
@@ -140,35 +143,6 @@ def _cmd_report(args) -> int:
     return 0
 
 
-def _focal(text: str) -> float | str:
-    if text == "auto":
-        return text
-    try:
-        return float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: a focal length in pixels or 'auto'") from None
-
-
-def _cmd_convert(args) -> int:
-    from dinloc_jax.data.convert import convert_tum
-    from dinloc_jax.data.sevenscenes import convert_7scenes
-
-    rule = {"split_every": args.split_every, "query_blocks": args.query_blocks, "queries": args.queries}
-    if args.format == "tum":
-        camera = args.intrinsics if args.intrinsics else args.camera
-        s = convert_tum(args.src, args.out, camera=camera, max_time_diff=args.max_time_diff, frames=args.frames,
-                        start=args.start, force=args.force, **rule)
-    else:
-        if args.query_blocks is not None:
-            rule["query_blocks"] = int(args.query_blocks)
-        s = convert_7scenes(args.src, args.out, frames=args.frames, start=args.start, registration=args.registration,
-                            colour_focal=args.colour_focal, force=args.force, **rule)
-    print(f"{args.out}: {s['db']} database and {s['query']} query frames (split 'db' and 'query'); "
-          f"mean depth-hole fraction {s['depth_hole_fraction_mean']:.3f}"
-          + ("; lens distortion removed" if s["distortion_removed"] else ""))
-    return 0
-
-
 def _cmd_train_scorer(args) -> int:
     from dinloc_jax.jax_setup import enable_compilation_cache
     from dinloc_jax.scoring.learned import ScorerConfig
@@ -281,33 +255,6 @@ def _evaluate_parser(sub) -> None:
     e.set_defaults(func=_cmd_evaluate)
 
 
-def _convert_parser(sub) -> None:
-    cv = sub.add_parser("convert", help="convert a TUM RGB-D or 7-Scenes folder into the dataset format")
-    cv.add_argument("format", choices=("tum", "7scenes"))
-    cv.add_argument("src", help="source folder (TUM: rgb/, depth/, associations.txt, groundtruth.txt; "
-                                "7-Scenes: frame-XXXXXX.{color,depth}.png, .pose.txt)")
-    cv.add_argument("--out", required=True, help="dataset folder to write (splits db and query)")
-    rule = cv.add_mutually_exclusive_group()
-    rule.add_argument("--split-every", type=int, default=None, help="every N-th frame is a query")
-    rule.add_argument("--query-blocks", type=float, default=None,
-                      help="alternate blocks between db (even) and query (odd): seconds (tum) or frames (7scenes)")
-    rule.add_argument("--queries", default=None, help="file listing the query frames (rgb timestamps or frame names)")
-    cv.add_argument("--camera", default="fr1", help="TUM camera by name: fr1 | fr2 | fr3 (intrinsics + distortion)")
-    cv.add_argument("--intrinsics", type=float, nargs="+", default=None, metavar="X",
-                    help="TUM camera by numbers: fx fy cx cy [d0 .. d4] (overrides --camera)")
-    cv.add_argument("--max-time-diff", type=float, default=0.02, help="TUM: largest rgb-to-ground-truth gap (s)")
-    cv.add_argument("--frames", type=int, default=None, help="convert N frames only (from --start)")
-    cv.add_argument("--start", type=int, default=0, help="skip the first N frames (a later part of the recording)")
-    cv.add_argument("--registration", default="focal", choices=("focal", "kinect", "none"),
-                    help="7scenes: depth re-projected into the colour camera by the two focal lengths (focal), also "
-                         "with the Kinect's depth-to-colour extrinsics (kinect), or used as recorded (none: f 585)")
-    cv.add_argument("--colour-focal", type=_focal, default=525.0,
-                    help="7scenes: the colour camera's focal length (px), or 'auto': estimated from the database "
-                         "frames' matches and poses")
-    cv.add_argument("--force", action="store_true", help="replace a non-empty --out")
-    cv.set_defaults(func=_cmd_convert)
-
-
 def _train_scorer_parser(sub) -> None:
     ts = sub.add_parser("train-scorer", help="train the learned pose scorer on pairs rendered from maps")
     ts.add_argument("dataset", nargs="+", help="training-seed datasets (never ones you evaluate on)")
@@ -365,8 +312,9 @@ def build_parser() -> argparse.ArgumentParser:
     _build_map_parser(sub)
     _localize_parser(sub)
     _evaluate_parser(sub)
-    _convert_parser(sub)
+    convert_parser(sub)
     _train_scorer_parser(sub)
+    train_ranker_parser(sub)
     _report_parser(sub)
     _demo_parser(sub)
     return p
@@ -387,12 +335,13 @@ def main(argv: list[str] | None = None) -> int:
     from dinloc_jax.localization.mapping import MapError
     from dinloc_jax.locks import LockError
     from dinloc_jax.scoring.learned import CheckpointError
+    from dinloc_jax.scoring.ranker import RankerError
     from render.generate import GenerateError
 
     try:
         return args.func(args)
-    except (GenerateError, ConvertError, CheckpointError, DatasetError, MapError, LocalizeError, EvaluateError,
-            FeatureError, LockError, ValueError) as e:
+    except (GenerateError, ConvertError, CheckpointError, RankerError, DatasetError, MapError, LocalizeError,
+            EvaluateError, FeatureError, LockError, ValueError) as e:
         print(f"dinloc {args.command}: error: {e}", file=sys.stderr)
         return 2
 

@@ -127,7 +127,9 @@ def test_sevenscenes_depth_registered_to_the_colour_camera(tmp_path, seed, regis
         window = reg[int(py):int(py) + 2, int(px):int(px) + 2].astype(np.float64)
         # the nearest surface wins each pixel: the value is this point's depth or a nearer one
         assert window.min() <= np.round(zz * 1000) + 1, (px, py, zz, window)
-        found += np.any(np.abs(window - zz * 1000) <= 1)
+        # ... and for most points its own surface: several source pixels land on one target pixel (f 585 -> 525)
+        # and the nearest of them wins, a few mm nearer on a slanted surface
+        found += np.any(np.abs(window - zz * 1000) <= max(1.0, 0.02 * zz * 1000))
     assert found >= 0.9 * inside.sum(), (found, inside.sum())
 
 

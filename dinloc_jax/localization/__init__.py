@@ -23,6 +23,7 @@ _SUBMODULES = (
     "localizer",
     "pipeline",
     "pose_fusion",
+    "verification_cues",
 )
 _EXPORTS = {
     "Variant": "dinloc_jax.localization.variants",
@@ -97,8 +98,13 @@ _EXPORTS = {
     "fuse_agreeing": "dinloc_jax.localization.pose_fusion",
     "PRESETS": "dinloc_jax.localization.config",
     "apply_preset": "dinloc_jax.localization.config",
+    "CUE_NAMES": "dinloc_jax.localization.verification_cues",
+    "coverage": "dinloc_jax.localization.verification_cues",
+    "agreement_counts": "dinloc_jax.localization.verification_cues",
+    "candidate_cues": "dinloc_jax.localization.verification_cues",
 }
 __all__ = [
+    "CUE_NAMES",
     "Candidate",
     "CandidatePose",
     "Correspondences",
@@ -133,13 +139,16 @@ __all__ = [
     "TSDF_SHARD_IMAGES",
     "VARIANTS",
     "Variant",
+    "agreement_counts",
     "apply_preset",
     "build_map",
     "cache_dir",
+    "verification_cues",
     "correspondence_padding",
     "correspondences_2d3d",
     "correspondences_from_matches",
     "count_inliers",
+    "coverage",
     "default_segmenter",
     "estimate_poses",
     "feature_map",

@@ -11,7 +11,7 @@ or its two halves, `Localizer.front` (segmentation, keypoints, retrieval, raw ma
 
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import NamedTuple
 
@@ -28,6 +28,7 @@ from dinloc_jax.localization.mapping import Map, cache_dir, load_map
 from dinloc_jax.localization.pose_fusion import fuse_agreeing
 from dinloc_jax.localization.records import Candidate, QueryRecord
 from dinloc_jax.localization.refinement_step import refine_selected
+from dinloc_jax.localization.verification_cues import candidate_cues
 from dinloc_jax.masks.segmenters import Segmenter, make_segmenter
 from dinloc_jax.plugins import get_variant, make_scorer
 from dinloc_jax.rendering.mesh import ColoredMeshRenderer
@@ -45,6 +46,7 @@ class CandidatePose:
     inliers: int
     error: float
     rank: int
+    cues: dict | None = None
 
 
 @dataclass
@@ -86,8 +88,8 @@ class Localization:
         rec = QueryRecord(name, failure=self.failure, reason=self.reason, timings=dict(self.timings),
                           retrieved=list(self.retrieved), matches=list(self.matches), inliers=list(self.inliers),
                           candidates=[Candidate(c.db, c.inliers, c.error if np.isfinite(c.error) else None,
-                                                np.asarray(c.pose.R).tolist(), np.asarray(c.pose.t).tolist())
-                                      for c in self.candidates],
+                                                np.asarray(c.pose.R).tolist(), np.asarray(c.pose.t).tolist(),
+                                                c.cues) for c in self.candidates],
                           refinement=list(self.refinement), num_inliers=self.num_inliers, selected=self.selected)
         if self.pose is not None:
             rec.R, rec.t = np.asarray(self.pose.R).tolist(), np.asarray(self.pose.t).tolist()
@@ -252,6 +254,9 @@ class Localizer:
             tick("refinement")
         if cfg.fuse:
             best = self._fused(best, poses, order, errors)
+        cues = candidate_cues(corr, poses, order, errors, front.retrieved.similarity, self.K, self.size,
+                              cfg.pnp_threshold_px, dynamic, getattr(renders, "valid", None), out.refinement)
+        out.candidates = [replace(c, cues=q) for c, q in zip(out.candidates, cues)]
         out.pose, out.num_inliers, out.selected = Pose(best.R, best.t), best.num_inliers, best.index
         out.renders = renders if keep_renders else None
 

@@ -17,12 +17,15 @@ from pathlib import Path
 @dataclass
 class Candidate:
     """One verified candidate: the database image it came from, its PnP inliers, its error
-    (None when nothing could be compared) and its world-to-camera pose R (3x3 list), t (3 list)."""
+    (None when nothing could be compared), its world-to-camera pose R (3x3 list), t (3 list) and
+    its verification cues ({name: number or None}, `verification_cues.CUE_NAMES`; None in records
+    written before they were recorded)."""
     db: str
     inliers: int
     error: float | None
     R: list
     t: list
+    cues: dict | None = None
 
 
 @dataclass
@@ -65,6 +68,10 @@ class QueryRecord:
             if c.get("error") is not None and not _is_number(c["error"]):
                 raise RecordError(f"candidate {i}: `error` is not a number")
             _check_pose(c.get("R"), c.get("t"), f"candidate {i}")
+            cues = c.get("cues")
+            if cues is not None and not (isinstance(cues, dict) and all(
+                    isinstance(k, str) and (v is None or _is_number(v)) for k, v in cues.items())):
+                raise RecordError(f"candidate {i}: `cues` is not an object of finite numbers (or nulls)")
         for key in ("matches", "inliers"):
             if not isinstance(d.get(key, []), list) or not all(_is_int(v) for v in d.get(key, [])):
                 raise RecordError(f"`{key}` is not a list of integers")

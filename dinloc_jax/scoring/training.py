@@ -36,6 +36,7 @@ import numpy as np
 
 from dinloc_jax.features.efficientnet import encode
 from dinloc_jax.locks import run_lock
+from dinloc_jax.scoring.adam import adam_update
 from dinloc_jax.scoring.gate import (  # noqa: F401
     GATE_CORRECT,
     GATE_RECALL,
@@ -75,14 +76,6 @@ RANK_TEMPERATURE = 0.05
 
 
 
-def _adam(grads, state, lr, b1=0.9, b2=0.999, eps=1e-8):
-    m, v, step = state
-    step = step + 1
-    m = jax.tree_util.tree_map(lambda a, g: b1 * a + (1 - b1) * g, m, grads)
-    v = jax.tree_util.tree_map(lambda a, g: b2 * a + (1 - b2) * g * g, v, grads)
-    upd = jax.tree_util.tree_map(lambda a, b: -lr * (a / (1 - b1 ** step)) / (jnp.sqrt(b / (1 - b2 ** step)) + eps),
-                                 m, v)
-    return upd, (m, v, step)
 
 
 
@@ -119,7 +112,7 @@ def _adam_step(loss, lr: float):
     @jax.jit
     def step(tp, state, *inputs):
         val, g = jax.value_and_grad(loss)(tp, *inputs)
-        upd, state = _adam(g, state, lr)
+        upd, state = adam_update(g, state, lr)
         return jax.tree_util.tree_map(jnp.add, tp, upd), state, val
     return step
 

@@ -1,0 +1,111 @@
+"""The ranker over candidate cues (dinloc_jax.scoring.ranker): the listwise loss against a float64
+NumPy reference, training that recovers a known cue-to-error relation better than the dense error
+alone on held-out queries, the checkpoint round trip and its refusals, `dinloc train-ranker` on the
+records of a `tiny` run."""
+
+from __future__ import annotations
+
+import json
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dinloc_jax.localization.verification_cues import CUE_NAMES
+from dinloc_jax.scoring.ranker import (
+    RANKER_FEATURES,
+    RankerError,
+    listwise_loss,
+    load_ranker,
+    picked_best,
+    rank_candidates,
+    ranker_features,
+    save_ranker,
+    train_ranker,
+)
+
+
+def test_listwise_loss_against_numpy(seed):
+    rng = np.random.default_rng(seed)
+    s, e = rng.normal(size=7), rng.uniform(0, 3, 7)
+    valid = np.ones(7, bool)
+    valid[[2, 5]] = False
+    p = np.exp(-e[valid] / 0.5) / np.exp(-e[valid] / 0.5).sum()
+    logq = s[valid] - np.log(np.exp(s[valid]).sum())
+    ref = -(p * logq).sum()
+    got = float(listwise_loss(jnp.asarray(s), jnp.asarray(e), jnp.asarray(valid), 0.5))
+    assert got == pytest.approx(ref, rel=1e-5)
+    one = np.zeros(7, bool)
+    one[0] = True
+    assert float(listwise_loss(jnp.asarray(s), jnp.asarray(e), jnp.asarray(one))) == 0.0     # nothing to rank
+
+
+def _synthetic(rng, queries, C=8):
+    """Candidates whose true error shows weakly in the dense error and strongly in inliers + agreement."""
+    cues, errs = [], []
+    for _ in range(queries):
+        e = rng.uniform(0, 3, C)
+        q = []
+        for k in range(C):
+            d = {n: None for n in CUE_NAMES}
+            d.update(dense_error=0.30 + 0.01 * e[k] + rng.normal(0, 0.02), inliers=int(800 * np.exp(-e[k]) + 20),
+                     inlier_ratio=float(np.exp(-e[k])), coverage=0.5, retrieval_rank=k, dynamic_share=0.0,
+                     agreement=int(rng.integers(0, 3) + (e[k] < 0.5) * 3))
+            q.append(d)
+        cues.append(q)
+        errs.append(e)
+    return cues, np.array(errs, np.float32)
+
+
+def test_training_beats_the_dense_error_alone(seed):
+    rng = np.random.default_rng(seed)
+    cues, err = _synthetic(rng, 120)
+    x = np.stack([ranker_features(q) for q in cues])
+    assert x.shape == (120, 8, len(RANKER_FEATURES))
+    valid = np.ones(err.shape, bool)
+    params, report = train_ranker(x, err, valid, epochs=300, seed=seed % 1000)
+    dense = x[:, :, list(RANKER_FEATURES).index("dense_error")]
+    by_dense = float(np.mean(err[np.arange(len(err)), dense.argmin(1)] <= err.min(1) + 1e-9))
+    assert report["held_out_picked_best"] > by_dense + 0.15, (report, by_dense)
+    order = rank_candidates(params, cues[0])
+    assert sorted(order.tolist()) == list(range(8))
+
+
+def test_checkpoint_round_trip_and_refusals(tmp_path, seed):
+    rng = np.random.default_rng(seed)
+    cues, err = _synthetic(rng, 12)
+    x = np.stack([ranker_features(q) for q in cues])
+    params, _ = train_ranker(x, err, np.ones(err.shape, bool), epochs=5, model="mlp", hidden=4)
+    path = save_ranker(tmp_path / "r", params, {"seed": 0})
+    back, prov = load_ranker(path)
+    assert prov == {"seed": 0} and all(np.array_equal(back[k], np.asarray(params[k], np.float32)) for k in params)
+    z = np.asarray((x - back["mean"]) / back["std"], np.float32)
+    model = {k: v for k, v in back.items() if k not in ("mean", "std")}
+    assert 0.0 <= picked_best(model, z, err, np.ones(err.shape, bool)) <= 1.0
+    meta = json.loads((tmp_path / "r.json").read_text())
+    meta["features"] = meta["features"][:-1]
+    (tmp_path / "r.json").write_text(json.dumps(meta))
+    with pytest.raises(RankerError, match="other features"):
+        load_ranker(path)
+    (tmp_path / "r.npz").write_bytes(b"not a zip")
+    with pytest.raises(RankerError, match="not a ranker checkpoint"):
+        load_ranker(path)
+    with pytest.raises(RankerError, match="does not exist"):
+        load_ranker(tmp_path / "none")
+    with pytest.raises(RankerError, match="need"):
+        train_ranker(x[:2], err[:2], np.ones((2, 8), bool))
+
+
+@pytest.mark.slow
+def test_train_ranker_command_on_tiny_records(tiny_map, tiny_dataset, tmp_path, capsys):
+    from dinloc_jax import LocalizeConfig, localize
+    from dinloc_jax.cli import main
+
+    out = tmp_path / "r.txt"
+    localize(tiny_map, tiny_dataset, "query_static", out, LocalizeConfig(variant="inloc"), progress=False, limit=6)
+    assert main(["train-ranker", str(out), "--out", str(tmp_path / "rk"), "--epochs", "20"]) == 0
+    assert "ranker on" in capsys.readouterr().out
+    params, prov = load_ranker(tmp_path / "rk")
+    assert prov["queries"] >= 4 and prov["results"][0].endswith("r.txt.jsonl")
+    assert main(["train-ranker", str(tmp_path / "missing.txt"), "--out", str(tmp_path / "x")]) == 2
+    assert "does not exist" in capsys.readouterr().err
