@@ -143,7 +143,7 @@ __all__ = [
     "apply_preset",
     "build_map",
     "cache_dir",
-    "verification_cues",
+    "candidate_cues",
     "correspondence_padding",
     "correspondences_2d3d",
     "correspondences_from_matches",
