@@ -24,6 +24,7 @@ call only adds what is missing. Writes OUT/table.md and OUT/metrics.json.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import sys
 from pathlib import Path
@@ -133,27 +134,33 @@ def _unrefined(localize: str) -> str | None:
     return next((c for c, (s, r) in LOCALIZE.items() if refine and not r and s == plain), None)
 
 
+@functools.lru_cache(maxsize=None)
+def _dataset(data_dir: Path):
+    """A converted split's dataset (db and query), read once per run of this script."""
+    from dinloc_jax.data.dataset import load
+
+    return load(data_dir, splits=("db", "query"), check_files=False)
+
+
 def hits(data: str, split: str, converter: str, localize: str, out: Path, threshold: tuple[float, float]):
     """(Q,) bool: the queries of one run within `threshold` (metres, degrees)."""
-    from dinloc_jax.data.dataset import load
     from dinloc_jax.evaluation.evaluate import hits_at, pose_errors, read_results
 
     data_dir, res_dir = _dirs(data, split, converter, localize, out)
-    q = load(data_dir, splits=("query",), check_files=False)["query"]
+    q = _dataset(data_dir)["query"]
     return hits_at(*pose_errors(read_results(res_dir / "inloc.txt"), q.names, q.R, q.t), *threshold)
 
 
 def misses(data: str, split: str, converter: str, localize: str, out: Path) -> list[dict]:
     """The per-miss rows (`real_misses.classify_misses`) of one run; the `refinement` cause against
     the same configuration without refinement when it was run."""
-    from dinloc_jax.data.dataset import load
     from dinloc_jax.evaluation.evaluate import read_results
     from dinloc_jax.evaluation.real_misses import classify_misses
     from dinloc_jax.evaluation.realdata import angular_speed
     from dinloc_jax.localization.records import read_records
 
     data_dir, res_dir = _dirs(data, split, converter, localize, out)
-    ds = load(data_dir, splits=("db", "query"), check_files=False)
+    ds = _dataset(data_dir)
     plain = _unrefined(localize)
     base = _dirs(data, split, converter, plain, out)[1] / "inloc.txt" if plain else None
     return classify_misses(read_records(res_dir / "inloc.txt.jsonl"), ds["query"].names, ds["query"].R,

@@ -169,7 +169,6 @@ def tum_frames(src: Path, max_time_diff: float = 0.02) -> list[Frame]:
     return frames
 
 
-
 def _window(frames: list[Frame], start: int, count: int | None) -> list[Frame]:
     """`count` frames (all when None) from the `start`-th: one part of a recording (a tuning part
     and a test part that share no frame)."""

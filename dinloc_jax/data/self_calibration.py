@@ -51,12 +51,16 @@ def focal_from_matches(pairs: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.
     lo, hi = grid[max(k - 1, 0)], grid[min(k + 1, len(grid) - 1)]
     g = (np.sqrt(5.0) - 1) / 2
     a, b = hi - g * (hi - lo), lo + g * (hi - lo)
-    for _ in range(30):
-        if cost(a) < cost(b):
-            hi = b
+    ca, cb = cost(a), cost(b)
+    for _ in range(30):                       # golden section: one new evaluation a step
+        if ca < cb:
+            hi, b, cb = b, a, ca
+            a = hi - g * (hi - lo)
+            ca = cost(a)
         else:
-            lo = a
-        a, b = hi - g * (hi - lo), lo + g * (hi - lo)
+            lo, a, ca = a, b, cb
+            b = lo + g * (hi - lo)
+            cb = cost(b)
     f = (lo + hi) / 2
     return float(f), cost(f)
 

@@ -119,9 +119,9 @@ def convert_7scenes(src: str | Path, out: str | Path, *, split_every: int | None
                            queries=Path(queries) if queries else None)
     depth_cam = sevenscenes_camera(src)
     cam, register = depth_cam, None
-    if registration != "none" and colour_focal == "auto":
-        colour_focal = _estimate_colour_focal([f for f, s in zip(frames, splits) if s == "db"], depth_cam)
     if registration != "none":
+        if colour_focal == "auto":
+            colour_focal = _estimate_colour_focal([f for f, s in zip(frames, splits) if s == "db"], depth_cam)
         cam = Camera(depth_cam.width, depth_cam.height, colour_focal, colour_focal, depth_cam.cx, depth_cam.cy)
         R, t = KINECT_DEPTH_TO_COLOUR if registration == "kinect" else (np.eye(3), np.zeros(3))
 
@@ -129,6 +129,6 @@ def convert_7scenes(src: str | Path, out: str | Path, *, split_every: int | None
             return reproject_depth(depth, depth_cam.K, cam.K, R, t)
     rule = {"split_every": split_every, "query_blocks_frames": query_blocks,
             "queries": str(queries) if queries else None, "registration": registration,
-            "colour_focal": colour_focal if registration != "none" else depth_cam.fx}
+            "colour_focal": cam.fx}
     return _write(frames, splits, cam, out, lambda raw: np.where(raw == 65535, 0, raw).astype(np.uint16),
                   {"format": "7scenes", "path": str(src.resolve()), **rule}, force, progress, register=register)

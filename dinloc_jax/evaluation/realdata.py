@@ -129,6 +129,7 @@ def run_real(map_root: Path, data: Path, out: Path, variants: list[str], *, segm
     ds = load(data, splits=("db", split), check_files=False)
     map_ = load_map(map_root)
     sp = ds[split]
+    speed = angular_speed(ds, split)
     rows, timings = {}, {}
     for variant in variants:
         cfg = LocalizeConfig(variant=variant, seed=seed, segmenter=segmenter, refine=refine, **(settings or {}))
@@ -166,7 +167,6 @@ def run_real(map_root: Path, data: Path, out: Path, variants: list[str], *, segm
         rows[label]["seconds_per_query"] = timings[variant]
         rows[label]["stage_seconds_per_query"] = stage
         _failure_pictures(queries.loc, ds, split, sp, found, pos, rot, out / "failures" / variant)
-        speed = angular_speed(ds, split)
         rows[label]["ground_truth_consistency"] = _consistency_summary(sp.names, pos, rot, consistency, speed)
         rows[label]["misses"] = classify_misses({r.name: r for r in recs}, sp.names, sp.R, sp.t,
                                                 threshold=REAL_THRESHOLDS[0], angular_speed=speed)
@@ -177,8 +177,6 @@ def run_real(map_root: Path, data: Path, out: Path, variants: list[str], *, segm
     for variant in variants:
         label = variant + (" + refine" if refine else "")
         text += "\n" + format_consistency(label, rows[label]["ground_truth_consistency"])
-    for variant in variants:
-        label = variant + (" + refine" if refine else "")
         counts = cause_counts(rows[label]["misses"])
         text += (f"\n{label}, misses at ({REAL_THRESHOLDS[0][0]:g} m, {REAL_THRESHOLDS[0][1]:g} deg) by cause: "
                  + ", ".join(f"{k} {v}" for k, v in counts.items()) + "\n\n" + format_misses(rows[label]["misses"])

@@ -63,9 +63,7 @@ class LocalizeConfig:
     @classmethod
     def from_preset(cls, name: str, **fields) -> LocalizeConfig:
         """The settings of PRESETS[name], with `fields` on top."""
-        if name not in PRESETS:
-            raise ValueError(f"preset {name!r}: choose one of {', '.join(PRESETS)}")
-        return cls(**{**PRESETS[name], **fields})
+        return cls(**{**_preset(name), **fields})
 
     @property
     def scorer_name(self) -> str:
@@ -81,10 +79,14 @@ class LocalizeConfig:
 def apply_preset(fields: dict, name: str) -> dict:
     """`fields` (LocalizeConfig field -> value, e.g. from command-line flags) with PRESETS[name]'s
     settings wherever a field still has LocalizeConfig's default (a flag set to another value wins)."""
+    base = LocalizeConfig()
+    return {**fields, **{k: v for k, v in _preset(name).items() if fields.get(k, getattr(base, k)) == getattr(base, k)}}
+
+
+def _preset(name: str) -> dict:
     if name not in PRESETS:
         raise ValueError(f"preset {name!r}: choose one of {', '.join(PRESETS)}")
-    base = LocalizeConfig()
-    return {**fields, **{k: v for k, v in PRESETS[name].items() if fields.get(k, getattr(base, k)) == getattr(base, k)}}
+    return PRESETS[name]
 
 
 class LocalizeError(ValueError):
