@@ -12,6 +12,7 @@ from pathlib import Path
 
 from dinloc_jax.cli_convert import convert_parser
 from dinloc_jax.cli_ranker import train_ranker_parser
+from dinloc_jax.cli_retrieval import train_retrieval_parser
 
 
 def _cmd_generate(args) -> int:
@@ -47,8 +48,9 @@ def _cmd_build_map(args) -> int:
 LOCALIZE_OPTIONS = (
     ("--k", "retrieval_k", "retrieved database images per query"),
     ("--candidates", "candidates", "poses verified by rendering (l)"),
-    ("--retrieval", "retrieval", "global (the global descriptor) or oracle (the k database images that see most of "
-                                 "the true view: measures what better retrieval could reach; needs query depth)"),
+    ("--retrieval", "retrieval", "global (the global descriptor), learned (through the map's learned head, "
+                                 "`dinloc train-retrieval`) or oracle (the k database images that see most of the "
+                                 "true view: measures what better retrieval could reach; needs query depth)"),
     ("--seed", "seed", "seed of the RANSAC keys"),
     ("--refine", "refine", "refine the best candidates featuremetrically against renders of the map"),
     ("--fuse", "fuse", "average the verified candidates that agree with the selected one (within --fuse-radius-m "
@@ -315,6 +317,7 @@ def build_parser() -> argparse.ArgumentParser:
     convert_parser(sub)
     _train_scorer_parser(sub)
     train_ranker_parser(sub)
+    train_retrieval_parser(sub)
     _report_parser(sub)
     _demo_parser(sub)
     return p

@@ -26,16 +26,20 @@ from dinloc_jax.localization.config import LocalizeConfig
 from dinloc_jax.localization.localizer import Localizer
 from dinloc_jax.localization.mapping import load_map
 from dinloc_jax.localization.retrieval_oracle import RetrievalOracle
+from dinloc_jax.localization.retrieval_training import load_retrieval_head
 
 
 def split_recall(loc: Localizer, dataset_root: Path, split: str, ks: list[int], min_overlap: float,
-                 limit: int | None = None) -> dict:
-    """{"queries", "any": hits (Q,), "unmasked": {k: hits (Q,)}, "masked": {k: hits}, "best_rank":
-    {how: (Q,) rank of the first image over min_overlap, -1 none}} for one split."""
+                 limit: int | None = None, head=None) -> dict:
+    """{"queries", "any": hits (Q,), HOW: {k: hits (Q,)}, HOW_first_rank: (Q,) rank of the first
+    image over min_overlap (-1 none)} for one split; HOW is "unmasked" and "masked" (the global
+    descriptor), and "learned unmasked" / "learned masked" through `head` (a RetrievalHead) when given."""
     ds = load(dataset_root, splits=(split, "db"), check_files=False)
     names = ds[split].names[:limit] if limit else ds[split].names
     oracle = RetrievalOracle(ds, split, loc.db_names)
-    ranks = {"unmasked": [], "masked": []}
+    hows = ["unmasked", "masked"] + (["learned unmasked", "learned masked"] if head is not None else [])
+    ranks = {h: [] for h in hows}
+    db_learned = head.apply(loc.map.global_desc) if head is not None else None
     any_hit = []
     for name in tqdm(names, desc=f"recall {split}", unit="query"):
         rgb = stages.read_query(ds, split, name, loc.size)
@@ -45,10 +49,15 @@ def split_recall(loc: Localizer, dataset_root: Path, split: str, ks: list[int], 
         qm = stages.segment_query(loc.segmenter, ds, split, name, rgb, loc.config.gamma) \
             if "instances" in {p.name for p in ds[split].root.iterdir()} else None
         for how, keep in (("unmasked", None), ("masked", None if qm is None else ~qm.dynamic)):
-            sim = cosine_similarity(loc.describer(rgb, keep)[None], loc.map.global_desc)[0]
-            order = np.lexsort((np.arange(len(sim)), -sim))
-            hit_at = np.flatnonzero(good[order])
-            ranks[how].append(int(hit_at[0]) if len(hit_at) else -1)
+            g = loc.describer(rgb, keep)
+            pairs = [(how, g, loc.map.global_desc)]
+            if head is not None:
+                pairs.append((f"learned {how}", head.apply(g), db_learned))
+            for label, q, db in pairs:
+                sim = cosine_similarity(q[None], db)[0]
+                order = np.lexsort((np.arange(len(sim)), -sim))
+                hit_at = np.flatnonzero(good[order])
+                ranks[label].append(int(hit_at[0]) if len(hit_at) else -1)
     out = {"queries": len(names), "any": np.array(any_hit)}
     for how, r in ranks.items():
         r = np.array(r)
@@ -66,7 +75,7 @@ def format_table(results: dict[str, dict], ks: list[int], seed: int = 0) -> str:
             "|---|---|---|" + "---|" * (len(ks) + 1) + "\n")
     rows = []
     for split, r in results.items():
-        for how in ("unmasked", "masked"):
+        for how in [h for h in r if not h.endswith("_first_rank") and h not in ("queries", "any")]:
             rows.append(f"| {split} | {how} | {r['queries']} | " + " | ".join(cell(r[how][k]) for k in ks)
                         + f" | {cell(r['any'])} |")
     return head + "\n".join(rows) + "\n"
@@ -80,16 +89,19 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--ks", type=int, nargs="+", default=[1, 5, 10, 25, 50])
     p.add_argument("--min-overlap", type=float, default=0.3)
     p.add_argument("--limit", type=int, default=None)
+    p.add_argument("--no-learned", action="store_true", help="only the global descriptor (a map without a head)")
     p.add_argument("--out", type=Path, required=True)
     a = p.parse_args(argv)
-    loc = Localizer(load_map(a.map), LocalizeConfig(variant="d-inloc"))
-    results = {s: split_recall(loc, a.dataset, s, a.ks, a.min_overlap, a.limit) for s in a.splits}
+    map_ = load_map(a.map)
+    loc = Localizer(map_, LocalizeConfig(variant="d-inloc"))
+    head = None if a.no_learned else load_retrieval_head(map_)
+    results = {s: split_recall(loc, a.dataset, s, a.ks, a.min_overlap, a.limit, head) for s in a.splits}
     text = format_table(results, a.ks)
     a.out.mkdir(parents=True, exist_ok=True)
     (a.out / "recall.md").write_text(text)
     (a.out / "recall.json").write_text(json.dumps(
         {s: {"queries": r["queries"], "any": r["any"].tolist(),
-             **{f"{how}_first_rank": r[f"{how}_first_rank"].tolist() for how in ("unmasked", "masked")}}
+             **{k: v.tolist() for k, v in r.items() if k.endswith("_first_rank")}}
          for s, r in results.items()}, indent=1))
     print(text)
     return 0

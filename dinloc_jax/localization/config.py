@@ -8,7 +8,7 @@ from dataclasses import dataclass
 
 from dinloc_jax.plugins import get_variant, scorer_names
 
-RETRIEVALS = ("global", "oracle")
+RETRIEVALS = ("global", "learned", "oracle")
 
 # Named groups of settings (`dinloc localize --preset NAME`, `LocalizeConfig.from_preset`).
 # "real": photographs of real RGB-D recordings judged at (5 cm, 2 deg); chosen on the real-data
@@ -23,7 +23,8 @@ class LocalizeConfig:
     variant: str = "inloc"           # a registered variant (`register_variant`): which masks go where
     scorer: str | None = None        # a registered scorer overriding the variant's (None: the variant's)
     retrieval_k: int = 10            # database images per query (k)
-    retrieval: str = "global"        # "global": by the global descriptor; "oracle": the k that see most of the
+    retrieval: str = "global"        # "global": by the global descriptor; "learned": through the map's learned
+    #                                  head (`dinloc train-retrieval`); "oracle": the k that see most of the
     #                                  true view (a measurement: needs the dataset's query depth and poses)
     candidates: int = 10             # poses verified by rendering (l)
     gamma: int = 400                 # px, query masks smaller than this become static (paper: 'gamma')

@@ -28,6 +28,7 @@ from dinloc_jax.localization.mapping import Map, cache_dir, load_map
 from dinloc_jax.localization.pose_fusion import fuse_agreeing
 from dinloc_jax.localization.records import Candidate, QueryRecord
 from dinloc_jax.localization.refinement_step import refine_selected
+from dinloc_jax.localization.retrieval_training import load_retrieval_head
 from dinloc_jax.localization.verification_cues import candidate_cues
 from dinloc_jax.masks.segmenters import Segmenter, make_segmenter
 from dinloc_jax.plugins import get_variant, make_scorer
@@ -143,6 +144,9 @@ class Localizer:
         self.db_cache = FeatureCache(cache_dir(self.map.root, Path(self.map.info["dataset"])), mcfg.features,
                                      writable=write_caches)
         self.describer = GlobalDescriptor(mcfg.retrieval_width)
+        self.retrieval_head = load_retrieval_head(self.map) if config.retrieval == "learned" else None
+        self.database_desc = (self.map.global_desc if self.retrieval_head is None
+                              else self.retrieval_head.apply(self.map.global_desc))
         self.segmenter = segmenter if segmenter is not None else make_segmenter(config.segmenter)
         self.renderer = ColoredMeshRenderer(self.map.mesh_vertices, self.map.mesh_faces, self.map.mesh_colors)
         self.scorer = scorer if scorer is not None else make_scorer(config.scorer_name, config.scorer_checkpoint)
@@ -164,6 +168,12 @@ class Localizer:
                 self.store(self.db_cache, f"db/{name}", feat)
             self._db_features[i] = feat
         return self._db_features[i]
+
+    def describe(self, rgb: np.ndarray, keep: np.ndarray | None = None) -> np.ndarray:
+        """The photo's retrieval descriptor, comparable with `database_desc`: the global one, through
+        the map's learned head with `retrieval="learned"`; `keep` (H, W) bool: pixels to describe."""
+        g = self.describer(rgb, keep)
+        return g if self.retrieval_head is None else self.retrieval_head.apply(g)
 
     def store(self, cache: FeatureCache, key: str, feat: Features) -> None:
         """Writes `feat` to `cache`, or keeps it in `fresh` when this Localizer may not write."""
@@ -212,8 +222,8 @@ class Localizer:
             raise stages.StageFailure("no_ground_truth", "retrieval 'oracle' needs the query's true pose and depth: "
                                                          "run it through the dataset loop (`localize`)")
         if retrieved is None:
-            retrieved = stages.retrieve(self.describer, rgb, ~qm.dynamic if var.masks_in_retrieval else None,
-                                        self.map.global_desc, cfg.retrieval_k)
+            retrieved = stages.retrieve(self.describe, rgb, ~qm.dynamic if var.masks_in_retrieval else None,
+                                        self.database_desc, cfg.retrieval_k)
         tick("retrieval")
         raw = stages.match_2d3d(self.extractor, feat, retrieved, [self.db_features(int(i)) for i in retrieved.indices],
                                 self.map, image_size=self.size, max_correspondences=cfg.max_correspondences)

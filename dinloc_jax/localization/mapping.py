@@ -14,6 +14,7 @@ import json
 import os
 import shutil
 import time
+import warnings
 from dataclasses import asdict
 from pathlib import Path
 
@@ -188,7 +189,20 @@ def build_map(dataset_root: str | Path, out: str | Path, config: MapConfig = Map
         stack.enter_context(run_lock(out, "dinloc build-map"))
         if distributed.wanted(workers, ray_address):
             stack.enter_context(distributed.ray_session(workers, ray_address))
-        return _build_map(dataset_root, out, config, progress, force, workers, ray_address)
+        map_ = _build_map(dataset_root, out, config, progress, force, workers, ray_address)
+        _train_head(out, progress)
+        return map_
+
+
+def _train_head(out: str | Path, progress: bool) -> None:
+    """The map's learned retrieval head (`retrieval_training.train_retrieval`), or a warning when
+    the map is too small to learn one (localizing with retrieval "learned" then says so)."""
+    from dinloc_jax.localization.retrieval_training import train_retrieval
+
+    try:
+        train_retrieval(out, progress=progress)
+    except MapError as e:
+        warnings.warn(f"no learned retrieval head: {e}", stacklevel=3)
 
 
 def _build_map(dataset_root, out, config: MapConfig, progress: bool, force: bool, workers: int,
