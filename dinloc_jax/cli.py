@@ -52,6 +52,9 @@ LOCALIZE_OPTIONS = (
                                  "`dinloc train-retrieval`) or oracle (the k database images that see most of the "
                                  "true view: measures what better retrieval could reach; needs query depth)"),
     ("--seed", "seed", "seed of the RANSAC keys"),
+    ("--pool", "pool", "add a PnP candidate from the matches of all k retrieved images pooled (hloc's problem)"),
+    ("--ranker", "ranker", "a ranker checkpoint (`dinloc train-ranker`): order the verified candidates by their cues "
+                           "(default: lowest error, near-ties to most inliers)"),
     ("--refine", "refine", "refine the best candidates featuremetrically against renders of the map"),
     ("--fuse", "fuse", "average the verified candidates that agree with the selected one (within --fuse-radius-m "
                        "and --fuse-radius-deg), weighted by PnP inliers"),

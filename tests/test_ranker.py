@@ -109,3 +109,30 @@ def test_train_ranker_command_on_tiny_records(tiny_map, tiny_dataset, tmp_path, 
     assert prov["queries"] >= 4 and prov["results"][0].endswith("r.txt.jsonl")
     assert main(["train-ranker", str(tmp_path / "missing.txt"), "--out", str(tmp_path / "x")]) == 2
     assert "does not exist" in capsys.readouterr().err
+
+
+def test_localizer_selects_by_a_ranker_checkpoint(tiny_map, tiny_dataset, tmp_path):
+    """A hand-set linear ranker that prefers the fewest PnP inliers must select the shortlisted
+    candidate with the fewest; one that prefers the most, the one with the most; an unreadable
+    checkpoint is named."""
+    from dinloc_jax import LocalizeConfig, Localizer, load_dataset
+
+    col = list(RANKER_FEATURES).index("inliers")
+    ds = load_dataset(tiny_dataset)
+    rgb = ds.read_rgb("query_static", ds["query_static"].names[1])
+    for sign in (-1.0, 1.0):
+        w = np.zeros(len(RANKER_FEATURES), np.float32)
+        w[col] = sign
+        params = {"w": w, "b": np.zeros((), np.float32), "mean": np.zeros(len(RANKER_FEATURES), np.float32),
+                  "std": np.ones(len(RANKER_FEATURES), np.float32)}
+        path = save_ranker(tmp_path / f"hand{sign:+.0f}", params, {"hand-set": True})
+        res = Localizer(tiny_map, LocalizeConfig(variant="inloc", ranker=str(path))).localize(rgb)
+        inliers = [c.inliers for c in res.candidates]
+        assert len(inliers) >= 2
+        chosen = res.candidates[res.selected].inliers
+        assert chosen == (min(inliers) if sign < 0 else max(inliers))
+        assert res.candidates[res.selected].rank == 0
+    (tmp_path / "bad.npz").write_bytes(b"x")
+    (tmp_path / "bad.json").write_text("{}")
+    with pytest.raises(RankerError, match="bad"):
+        Localizer(tiny_map, LocalizeConfig(variant="inloc", ranker=str(tmp_path / "bad")))

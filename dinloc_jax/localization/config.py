@@ -27,6 +27,7 @@ class LocalizeConfig:
     #                                  head (`dinloc train-retrieval`); "oracle": the k that see most of the
     #                                  true view (a measurement: needs the dataset's query depth and poses)
     candidates: int = 10             # poses verified by rendering (l)
+    pool: bool = False               # one more PnP candidate from all k images' matches pooled (pooled_candidates)
     gamma: int = 400                 # px, query masks smaller than this become static (paper: 'gamma')
     delta: float = 3e-5              # beta threshold for unknown masks (ratio form, see masks.py)
     min_track_length: int = 3
@@ -39,6 +40,8 @@ class LocalizeConfig:
     selection_tolerance: float | None = None  # errors this close to the lowest tie -> most inliers (None: scorer's)
     segmenter: str = "oracle"
     scorer_checkpoint: str | None = None   # the learned scorers' checkpoint (None: the one shipped)
+    ranker: str | None = None        # a ranker checkpoint (`dinloc train-ranker`) ordering the verified candidates
+    #                                  by their cues instead of the error-and-inliers rule (None: that rule)
     fuse: bool = False               # average the candidates that agree with the selected one (pose_fusion)
     fuse_radius_m: float = 0.05      # ... within this distance of its camera centre
     fuse_radius_deg: float = 2.0     # ... and this rotation of it

@@ -25,6 +25,7 @@ from dinloc_jax.geometry.pose import Pose
 from dinloc_jax.localization import stages
 from dinloc_jax.localization.config import LocalizeConfig
 from dinloc_jax.localization.mapping import Map, cache_dir, load_map
+from dinloc_jax.localization.pooled_candidates import POOLED, with_pooled_candidate
 from dinloc_jax.localization.pose_fusion import fuse_agreeing
 from dinloc_jax.localization.records import Candidate, QueryRecord
 from dinloc_jax.localization.refinement_step import refine_selected
@@ -33,6 +34,7 @@ from dinloc_jax.localization.verification_cues import candidate_cues
 from dinloc_jax.masks.segmenters import Segmenter, make_segmenter
 from dinloc_jax.plugins import get_variant, make_scorer
 from dinloc_jax.rendering.mesh import ColoredMeshRenderer
+from dinloc_jax.scoring.ranker import load_ranker, rank_candidates
 from dinloc_jax.scoring.scorer import Scorer
 from dinloc_jax.threads import single_threaded_blas
 
@@ -153,6 +155,7 @@ class Localizer:
         if not isinstance(self.scorer, Scorer):
             raise TypeError(f"scorer: expected a dinloc_jax.Scorer, got {type(self.scorer).__name__}")
         self.selection_tolerance = config.tolerance_for(self.scorer)
+        self.ranker = load_ranker(config.ranker)[0] if config.ranker else None
         self.db_names = [str(n) for n in self.map.db_names]
         self._db_features: dict[int, Features] = {}
         self.db_images = stages.DatabaseImages(self.map_ds, self.db_names, self.map.R, self.map.t)
@@ -243,6 +246,9 @@ class Localizer:
                                       num_hypotheses=cfg.pnp_hypotheses, adaptive=cfg.pnp_adaptive,
                                       confidence=cfg.pnp_confidence)
         out.inliers = poses.num_inliers.tolist()
+        if cfg.pool:
+            corr, poses = with_pooled_candidate(key, corr, poses, self.K, threshold_px=cfg.pnp_threshold_px,
+                                                num_hypotheses=cfg.pnp_hypotheses)
         tick("pnp")
         order = stages.shortlist(poses, cfg.candidates)
         renders, gate_renders = stages.render_for_scorer(
@@ -251,21 +257,28 @@ class Localizer:
         tick("render")
         dynamic = front.masks.dynamic if var.masks_in_verification else None
         errors = stages.score_candidates(self.scorer, front.rgb, dynamic, renders, gate_renders)
-        ranking = stages.selection_ranking(errors, poses.num_inliers[order], self.selection_tolerance)
+        render_valid = getattr(renders, "valid", None)
+        cue_args = (corr, poses, order, errors, front.retrieved.similarity, self.K, self.size, cfg.pnp_threshold_px,
+                    dynamic, render_valid)
+        if self.ranker is not None and len(order):
+            ranking = rank_candidates(self.ranker, candidate_cues(*cue_args, []))   # the cues before refinement
+        else:
+            ranking = stages.selection_ranking(errors, poses.num_inliers[order], self.selection_tolerance)
         best = stages.select_ranked(poses, order, ranking)
         tick("verification")
         rank = np.empty(len(order), np.int64)
         rank[ranking] = np.arange(len(order))
+        k = len(front.retrieved.indices)
         out.candidates = [CandidatePose(Pose(poses.R[j], poses.t[j]),
-                                        self.db_names[int(front.retrieved.indices[j])], int(poses.num_inliers[j]),
-                                        float(e), int(r)) for j, e, r in zip(order, errors, rank)]
+                                        self.db_names[int(front.retrieved.indices[j])] if j < k else POOLED,
+                                        int(poses.num_inliers[j]), float(e), int(r))
+                          for j, e, r in zip(order, errors, rank)]
         if cfg.refine:
             best = refine_selected(self, front.rgb, dynamic, corr, poses, order, errors, ranking, out.refinement)
             tick("refinement")
         if cfg.fuse:
             best = self._fused(best, poses, order, errors)
-        cues = candidate_cues(corr, poses, order, errors, front.retrieved.similarity, self.K, self.size,
-                              cfg.pnp_threshold_px, dynamic, getattr(renders, "valid", None), out.refinement)
+        cues = candidate_cues(*cue_args, out.refinement)
         out.candidates = [replace(c, cues=q) for c, q in zip(out.candidates, cues)]
         out.pose, out.num_inliers, out.selected = Pose(best.R, best.t), best.num_inliers, best.index
         out.renders = renders if keep_renders else None
