@@ -165,6 +165,27 @@ def _dinloc(args: list[str], env: dict) -> subprocess.CompletedProcess:
 
 
 @pytest.mark.slow
+def test_candidates_a_scorer_cannot_score_rank_last(setup):
+    """A scorer may give +inf (nothing to compare); those candidates rank after the scored ones,
+    in shortlist order, and the selected one is scored."""
+    map_, ds = setup
+
+    def every_other(query, keep, synths, valid):
+        e = _mean_abs_diff(query, keep, synths, valid)
+        return jnp.where(jnp.arange(e.shape[0]) % 2 == 1, jnp.inf, e)
+
+    res = Localizer(map_, LocalizeConfig(variant="inloc"), scorer=Scorer("every-other", every_other)).localize(
+        ds.read_rgb(SPLIT, ds[SPLIT].names[1]))
+    assert res.localized and len(res.candidates) >= 3
+    ranks = [c.rank for c in res.candidates]
+    assert sorted(ranks) == list(range(len(ranks)))
+    scored = [c for c in res.candidates if np.isfinite(c.error)]
+    assert max(c.rank for c in scored) < min(c.rank for c in res.candidates if not np.isfinite(c.error))
+    assert np.isfinite(res.candidates[res.selected].error) and res.candidates[res.selected].rank == 0
+    unscored = [c.rank for c in res.candidates if not np.isfinite(c.error)]
+    assert unscored == sorted(unscored)
+
+
 def test_entry_point_variant_from_the_cli_with_one_and_two_workers(tiny_map, tiny_dataset, tmp_path):
     env = _install_plugin(tmp_path / "site")
     help_text = _dinloc(["localize", "--help"], env)

@@ -172,6 +172,13 @@ def test_map_head_end_to_end(tiny_map, tiny_dataset, tmp_path):
         Localizer(bare, LocalizeConfig(retrieval="learned"))
     assert main(["train-retrieval", str(bare), "--dim", "32"]) == 0
     assert load_retrieval_head(load_map(bare)).dim == 32
+    from dinloc_jax.localization.retrieval_training import train_retrieval
+
+    with pytest.raises(MapError, match="dim 4000"):
+        train_retrieval(bare, WhiteningConfig(dim=4000), progress=False)
+    with pytest.raises(MapError, match="could be learned from this map .*dim 4000.*--retrieval global"):
+        Localizer(bare, LocalizeConfig(retrieval="learned"))
+    assert main(["train-retrieval", str(bare)]) == 0
     (bare / HEAD_FILE).write_bytes(b"not an npz")
     with pytest.raises(MapError, match="cannot be read"):
         load_retrieval_head(load_map(bare))

@@ -266,8 +266,9 @@ class Localizer:
             ranking = stages.selection_ranking(errors, poses.num_inliers[order], self.selection_tolerance)
         best = stages.select_ranked(poses, order, ranking)
         tick("verification")
+        unscored = np.setdiff1d(np.arange(len(order)), ranking)       # ranked last, in shortlist order
         rank = np.empty(len(order), np.int64)
-        rank[ranking] = np.arange(len(order))
+        rank[np.concatenate([ranking, unscored]).astype(np.int64)] = np.arange(len(order))
         k = len(front.retrieved.indices)
         out.candidates = [CandidatePose(Pose(poses.R[j], poses.t[j]),
                                         self.db_names[int(front.retrieved.indices[j])] if j < k else POOLED,

@@ -57,6 +57,8 @@ def train_retrieval(map_root: str | Path, config: WhiteningConfig = WhiteningCon
     try:
         head, counts = learn_whitening(map_.global_desc, overlaps, config)
     except RetrievalHeadError as e:
+        (root / HEAD_FILE).unlink(missing_ok=True)
+        _write_json(root / HEAD_INFO, {"error": str(e), "config": asdict(config), "images": len(names)})
         raise MapError(f"{root}: {e}") from None
     info = {"method": "learned whitening (Radenovic et al. 2018)", "config": asdict(config), **counts,
             "images": len(names), "overlap_seconds": round(t1 - t0, 2),
@@ -64,16 +66,29 @@ def train_retrieval(map_root: str | Path, config: WhiteningConfig = WhiteningCon
     tmp = root / (HEAD_FILE + ".tmp.npz")
     np.savez(tmp, mean=head.mean, projection=head.projection)
     os.replace(tmp, root / HEAD_FILE)
-    tmp_json = root / (HEAD_INFO + ".tmp")
-    tmp_json.write_text(json.dumps(info, indent=1))
-    os.replace(tmp_json, root / HEAD_INFO)
+    _write_json(root / HEAD_INFO, info)
     return info
+
+
+def _write_json(path: Path, data: dict) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(data, indent=1))
+    os.replace(tmp, path)
 
 
 def load_retrieval_head(map_: Map) -> RetrievalHead:
     """The learned head of `map_` (`MAP/retrieval.npz`); a `MapError` saying how to make it when
     the map has none (built before heads existed) or it does not fit the map's descriptors."""
     path = Path(map_.root) / HEAD_FILE
+    info = Path(map_.root) / HEAD_INFO
+    if not path.exists() and info.exists():
+        try:
+            why = json.loads(info.read_text()).get("error")
+        except (OSError, ValueError, AttributeError):
+            why = None
+        if why:
+            raise MapError(f"{map_.root}: no learned retrieval head could be learned from this map ({why}): "
+                           "pass --retrieval global")
     if not path.exists():
         raise MapError(f"{map_.root}: the map has no learned retrieval head ({HEAD_FILE}; a map built before "
                        f"learned retrieval has none): run `dinloc train-retrieval {map_.root}` (seconds to "
