@@ -1,7 +1,9 @@
 """Time per query by stage of Algorithm 1, and each stage's share, after compilation (the first
 query of the run is a warm-up and is not counted). The PnP stage is compared in the same run
 with OpenCV's P3P-RANSAC on the same 2D-3D correspondences, one call per retrieved image (as a
-NumPy/OpenCV pipeline such as hloc or InLoc would run it).
+NumPy/OpenCV pipeline such as hloc or InLoc would run it), and the whole query with hloc's InLoc
+recipe on the same retrieval and matches (pooled correspondences, pycolmap's LO-RANSAC +
+refinement, no verification: `evaluation.hloc_recipe`).
 
     python benchmarks/bench_pipeline.py [--map out/small_map --data out/small] [--split query_dynamic]
                                         [--variant d-inloc] [--queries 12] [--k 10] [--candidates 10]
@@ -25,6 +27,7 @@ from tqdm import tqdm
 
 from dinloc_jax import LocalizeConfig, Localizer
 from dinloc_jax.data.dataset import load
+from dinloc_jax.evaluation.hloc_recipe import pycolmap_pose
 from dinloc_jax.jax_setup import enable_compilation_cache
 from dinloc_jax.localization.mapping import MapError, build_map, load_map
 from dinloc_jax.localization.pipeline import DatasetQueries
@@ -71,7 +74,7 @@ def main():
     names = ds[args.split].names[: args.queries + 1]
     queries.localize(0, names[0])                                    # warm-up: compilation
     per_stage = {s: [] for s in STAGES}
-    totals, cv_pnp = [], []
+    totals, cv_pnp, hloc = [], [], []
     for k, name in enumerate(tqdm(names[1:], desc="queries", unit="query"), start=1):
         t0 = time.perf_counter()
         rec = queries.localize(k, name)
@@ -81,6 +84,11 @@ def main():
         if "pnp" in rec.timings:
             c = rec.correspondences
             cv_pnp.append((rec.timings["pnp"], opencv_pnp(c.uv, c.X, c.valid, loc.K, cfg.pnp_threshold_px)))
+            t1 = time.perf_counter()
+            pycolmap_pose(c.uv[c.valid].astype(np.float64), c.X[c.valid].astype(np.float64), loc.K, loc.size,
+                          cfg.pnp_threshold_px)
+            front = sum(rec.timings.get(s, 0.0) for s in ("segmentation", "features", "retrieval", "matching"))
+            hloc.append((totals[-1], front + time.perf_counter() - t1))
 
     total_mean = float(np.mean(totals))
     table = Table(title=f"{args.variant} on {data.name}/{args.split}: {len(totals)} queries, "
@@ -102,6 +110,16 @@ def main():
         peer.add_row(f"dinloc_jax ransac_pnp, one vmap call ({cfg.pnp_hypotheses} hypotheses)", f"{ours:.3f}", "1.00")
         peer.add_row("OpenCV solvePnPRansac P3P, 1000 iterations, loop", f"{cv:.3f}", f"{cv / ours:.2f}")
         console.print(peer)
+    if hloc:
+        ours, peer_s = np.median(np.asarray(hloc), axis=0)
+        whole = Table(title="the whole query against hloc's InLoc recipe (its retrieval and matching are ours)")
+        for col in ("method", "median s/query", "ratio vs ours"):
+            whole.add_column(col, justify="right")
+        whole.add_row(f"dinloc_jax {args.variant} (k {cfg.retrieval_k}, l {cfg.candidates}, rendering + verification)",
+                      f"{ours:.3f}", "1.00")
+        whole.add_row("hloc recipe: pooled matches, pycolmap LO-RANSAC + refinement", f"{peer_s:.3f}",
+                      f"{peer_s / ours:.2f}")
+        console.print(whole)
 
 
 if __name__ == "__main__":
