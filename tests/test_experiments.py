@@ -23,7 +23,7 @@ def test_every_script_is_covered():
     assert {p.stem for p in EXPERIMENTS.glob("*.py")} == {"ablation", "benchmark", "curves", "mask_accuracy",
                                                            "occupancy", "refine_basin", "refine_references",
                                                            "tum_fr1_desk", "sevenscenes", "retrieval_recall",
-                                                           "real_protocol"}
+                                                           "real_protocol", "hloc_recipe"}
 
 
 @pytest.fixture(scope="module")
@@ -178,3 +178,20 @@ def test_retrieval_recall_script(tiny_map, tiny_dataset, tmp_path):
     first = np.array(r["unmasked_first_rank"])
     assert np.all(first[np.array(r["any"])] >= 0) and np.all(first[~np.array(r["any"])] == -1)
     assert "recall@5" in (tmp_path / "recall.md").read_text()
+
+
+def test_hloc_recipe_script(tiny_map, tiny_dataset, tmp_path):
+    """The hloc recipe localizes most of tiny's static queries and `dinloc evaluate` reads its results."""
+    from dinloc_jax.evaluation.evaluate import evaluate
+
+    out = tmp_path / "hloc.txt"
+    assert _script("hloc_recipe").main([str(tiny_map), str(tiny_dataset), "--split", "query_static",
+                                        "--out", str(out)]) == 0
+    assert out.exists() and out.with_name("hloc.txt.jsonl").exists()
+    from dinloc_jax.data.dataset import load
+
+    queries = load(tiny_dataset, splits=("query_static",), check_files=False)["query_static"].names
+    localized = [ln for ln in out.read_text().splitlines() if ln.strip() and not ln.startswith("#")]
+    assert len(localized) >= len(queries) // 2 > 0
+    ev = evaluate([out], tiny_dataset, "query_static", tmp_path / "eval", labels=["hloc"])
+    assert (tmp_path / "eval" / "table.md").exists() and ev

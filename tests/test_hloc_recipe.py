@@ -49,15 +49,3 @@ def test_pycolmap_recovers_a_pose_through_outliers(seed):
     assert pycolmap_pose(uv[:3], X[:3], K, (640, 480), 4.0) is None
     noise = rng.uniform([0, 0], [640, 480], (40, 2))
     assert pycolmap_pose(noise, X[:40], K, (640, 480), 1.0) is None             # all outliers
-
-
-def test_recipe_run_is_read_by_evaluate(tiny_map, tiny_dataset, tmp_path):
-    from dinloc_jax.evaluation.evaluate import evaluate
-    from dinloc_jax.evaluation.hloc_recipe import run_hloc_recipe
-
-    out = tmp_path / "hloc.txt"
-    s = run_hloc_recipe(tiny_map, tiny_dataset, "query_static", out, progress=False)
-    assert s["queries"] > 0 and s["localized"] >= s["queries"] // 2
-    assert out.exists() and out.with_name("hloc.txt.jsonl").exists()
-    ev = evaluate([out], tiny_dataset, "query_static", tmp_path / "eval", labels=["hloc"])
-    assert (tmp_path / "eval" / "table.md").exists() and ev
