@@ -53,6 +53,8 @@ LOCALIZE_OPTIONS = (
                                  "true view: measures what better retrieval could reach; needs query depth)"),
     ("--seed", "seed", "seed of the RANSAC keys"),
     ("--pool", "pool", "add a PnP candidate from the matches of all k retrieved images pooled (hloc's problem)"),
+    ("--prune", "prune", "a ranker checkpoint trained without render cues (`dinloc train-ranker --before-render`): "
+                         "choose the --candidates rendered among all PnP candidates by it (default: most inliers)"),
     ("--ranker", "ranker", "a ranker checkpoint (`dinloc train-ranker`): order the verified candidates by their cues "
                            "(default: lowest error, near-ties to most inliers)"),
     ("--refine", "refine", "refine the best candidates featuremetrically against renders of the map"),

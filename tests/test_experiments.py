@@ -23,7 +23,7 @@ def test_every_script_is_covered():
     assert {p.stem for p in EXPERIMENTS.glob("*.py")} == {"ablation", "benchmark", "curves", "mask_accuracy",
                                                            "occupancy", "refine_basin", "refine_references",
                                                            "tum_fr1_desk", "sevenscenes", "retrieval_recall",
-                                                           "real_protocol", "hloc_recipe"}
+                                                           "real_protocol", "hloc_recipe", "shortlist_grid"}
 
 
 @pytest.fixture(scope="module")
@@ -195,3 +195,29 @@ def test_hloc_recipe_script(tiny_map, tiny_dataset, tmp_path):
     assert len(localized) >= len(queries) // 2 > 0
     ev = evaluate([out], tiny_dataset, "query_static", tmp_path / "eval", labels=["hloc"])
     assert (tmp_path / "eval" / "table.md").exists() and ev
+
+
+def test_shortlist_grid_script(tiny_map, tiny_dataset, tmp_path):
+    """Cells by inliers and by a pruner; the ceiling never below the chosen rate, and a pruner that
+    prefers the most inliers gives the inlier cells' poses (a zero paired difference)."""
+    from dinloc_jax.scoring.ranker import RANKER_FEATURES, RENDER_CUES, save_ranker
+
+    w = np.zeros(len(RANKER_FEATURES), np.float32)
+    w[list(RANKER_FEATURES).index("inliers")] = 1.0
+    n = len(RANKER_FEATURES)
+    ckpt = save_ranker(tmp_path / "most_inliers", {"w": w, "b": np.zeros((), np.float32),
+                                                   "mean": np.zeros(n, np.float32), "std": np.ones(n, np.float32)},
+                       {"dropped_cues": list(RENDER_CUES)})
+    args = ["--split", "query_static", "--variant", "inloc", "--ks", "4", "--ls", "2", "4", "--prune", str(ckpt),
+            "--ranker", str(ckpt), "--limit", "3", "--out", str(tmp_path / "grid")]
+    assert _script("shortlist_grid").main([str(tiny_map), str(tiny_dataset), *args]) == 0
+    cells = json.loads((tmp_path / "grid" / "query_static" / "grid.json").read_text())
+    assert set(cells) == {"k4_l2", "k4_l2_pruned", "k4_l4"}
+    for c in cells.values():
+        for key in ("0.05 m, 2 deg", "0.25 m, 10 deg", "1 m, 10 deg"):
+            assert c[key]["ceiling"]["rate"] >= c[key]["chosen"]["rate"]
+    assert cells["k4_l2_pruned"]["0.25 m, 10 deg"]["vs_inliers"]["diff"] == 0.0
+    for c in cells.values():                      # the replayed ranker is a rate among the same candidates
+        assert c["0.25 m, 10 deg"]["ranker"]["rate"] <= c["0.25 m, 10 deg"]["ceiling"]["rate"]
+    assert "| 4 | 2 | ranker |" in (tmp_path / "grid" / "query_static" / "grid.md").read_text()
+

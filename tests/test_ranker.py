@@ -136,3 +136,68 @@ def test_localizer_selects_by_a_ranker_checkpoint(tiny_map, tiny_dataset, tmp_pa
     (tmp_path / "bad.json").write_text("{}")
     with pytest.raises(RankerError, match="bad"):
         Localizer(tiny_map, LocalizeConfig(variant="inloc", ranker=str(tmp_path / "bad")))
+
+
+def _hand_pruner(tmp_path, sign: float, drop=("dense_error", "render_valid_share", "refine_cost_change")):
+    """A linear ranker that scores a candidate by sign x log inliers, saved as trained without `drop`."""
+    col = list(RANKER_FEATURES).index("inliers")
+    w = np.zeros(len(RANKER_FEATURES), np.float32)
+    w[col] = sign
+    params = {"w": w, "b": np.zeros((), np.float32), "mean": np.zeros(len(RANKER_FEATURES), np.float32),
+              "std": np.ones(len(RANKER_FEATURES), np.float32)}
+    return save_ranker(tmp_path / f"prune{sign:+.0f}_{len(drop)}", params, {"dropped_cues": list(drop)})
+
+
+def test_without_cues_hides_them_and_names_an_unknown_one():
+    from dinloc_jax.scoring.ranker import RENDER_CUES, without_cues
+
+    cues = [{n: 1.0 for n in CUE_NAMES} for _ in range(3)]
+    x_all, x_hidden = ranker_features(cues), ranker_features(without_cues(cues, RENDER_CUES))
+    has = [list(RANKER_FEATURES).index(f"has_{c}") for c in RENDER_CUES]
+    assert np.all(x_all[:, has] == 1) and np.all(x_hidden[:, has] == 0)
+    assert cues[0]["dense_error"] == 1.0                                     # the input is not changed
+    with pytest.raises(ValueError, match="nonsense"):
+        without_cues(cues, ("nonsense",))
+
+
+def test_pruner_chooses_which_candidates_are_rendered(tiny_map, tiny_dataset, tmp_path):
+    """A pruner preferring the fewest inliers renders the l successful PnP candidates with the
+    fewest, one preferring the most those with the most (= the pipeline's shortlist); with l at
+    least the successful count pruning changes nothing; a checkpoint that uses a render cue is
+    refused by name."""
+    from dinloc_jax import LocalizeConfig, Localizer, load_dataset
+    from dinloc_jax.localization.shortlist_pruning import PruneError
+
+    ds = load_dataset(tiny_dataset)
+    rgb = ds.read_rgb("query_static", ds["query_static"].names[1])
+    plain = Localizer(tiny_map, LocalizeConfig(variant="inloc", retrieval_k=6, candidates=2)).localize(rgb)
+    succeeded = sorted(i for i in plain.inliers if i > 0)
+    assert len(succeeded) >= 3, plain.inliers
+    assert sorted(c.inliers for c in plain.candidates) == succeeded[-2:]
+    for sign, want in ((-1.0, succeeded[:2]), (1.0, succeeded[-2:])):
+        cfg = LocalizeConfig(variant="inloc", retrieval_k=6, candidates=2, prune=str(_hand_pruner(tmp_path, sign)))
+        res = Localizer(tiny_map, cfg).localize(rgb)
+        assert sorted(c.inliers for c in res.candidates) == want
+    wide = LocalizeConfig(variant="inloc", retrieval_k=6, candidates=6, prune=str(_hand_pruner(tmp_path, -1.0)))
+    res = Localizer(tiny_map, wide).localize(rgb)
+    full = Localizer(tiny_map, LocalizeConfig(variant="inloc", retrieval_k=6, candidates=6)).localize(rgb)
+    assert [c.inliers for c in res.candidates] == [c.inliers for c in full.candidates]
+    with pytest.raises(PruneError, match="before-render"):
+        Localizer(tiny_map, LocalizeConfig(variant="inloc", prune=str(_hand_pruner(tmp_path, 1.0, drop=()))))
+
+
+@pytest.mark.slow
+def test_train_ranker_before_render_records_what_it_left_out(tiny_map, tiny_dataset, tmp_path, capsys):
+    from dinloc_jax import LocalizeConfig, localize
+    from dinloc_jax.cli import main
+    from dinloc_jax.localization.shortlist_pruning import load_pruner
+
+    out = tmp_path / "r.txt"
+    localize(tiny_map, tiny_dataset, "query_static", out, LocalizeConfig(variant="inloc"), progress=False, limit=6)
+    assert main(["train-ranker", str(out), "--out", str(tmp_path / "pr"), "--epochs", "20", "--before-render",
+                 "--drop-cue", "coverage"]) == 0
+    assert "without dense_error" in capsys.readouterr().out
+    assert load_pruner(tmp_path / "pr").drop == ("dense_error", "render_valid_share", "refine_cost_change",
+                                                 "coverage")
+    assert main(["train-ranker", str(out), "--out", str(tmp_path / "x"), "--drop-cue", "nonsense"]) == 2
+    assert "nonsense" in capsys.readouterr().err

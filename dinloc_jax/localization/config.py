@@ -27,6 +27,8 @@ class LocalizeConfig:
     #                                  head (`dinloc train-retrieval`); "oracle": the k that see most of the
     #                                  true view (a measurement: needs the dataset's query depth and poses)
     candidates: int = 10             # poses verified by rendering (l)
+    prune: str | None = None         # a ranker checkpoint without render cues (`dinloc train-ranker --before-render`)
+    #                                  choosing the l rendered among all PnP candidates (None: the most inliers)
     pool: bool = False               # one more PnP candidate from all k images' matches pooled (pooled_candidates)
     gamma: int = 400                 # px, query masks smaller than this become static (paper: 'gamma')
     delta: float = 3e-5              # beta threshold for unknown masks (ratio form, see masks.py)

@@ -30,6 +30,7 @@ from dinloc_jax.localization.pose_fusion import fuse_agreeing
 from dinloc_jax.localization.records import Candidate, QueryRecord
 from dinloc_jax.localization.refinement_step import refine_selected
 from dinloc_jax.localization.retrieval_training import load_retrieval_head
+from dinloc_jax.localization.shortlist_pruning import load_pruner, pruned_shortlist
 from dinloc_jax.localization.verification_cues import candidate_cues
 from dinloc_jax.masks.segmenters import Segmenter, make_segmenter
 from dinloc_jax.plugins import get_variant, make_scorer
@@ -156,6 +157,7 @@ class Localizer:
             raise TypeError(f"scorer: expected a dinloc_jax.Scorer, got {type(self.scorer).__name__}")
         self.selection_tolerance = config.tolerance_for(self.scorer)
         self.ranker = load_ranker(config.ranker)[0] if config.ranker else None
+        self.pruner = load_pruner(config.prune) if config.prune else None
         self.db_names = [str(n) for n in self.map.db_names]
         self._db_features: dict[int, Features] = {}
         self.db_images = stages.DatabaseImages(self.map_ds, self.db_names, self.map.R, self.map.t)
@@ -250,12 +252,16 @@ class Localizer:
             corr, poses = with_pooled_candidate(key, corr, poses, self.K, threshold_px=cfg.pnp_threshold_px,
                                                 num_hypotheses=cfg.pnp_hypotheses)
         tick("pnp")
-        order = stages.shortlist(poses, cfg.candidates)
+        dynamic = front.masks.dynamic if var.masks_in_verification else None
+        if self.pruner is not None:
+            order = pruned_shortlist(self.pruner, corr, poses, front.retrieved.similarity, self.K, self.size,
+                                     cfg.pnp_threshold_px, dynamic, cfg.candidates)
+        else:
+            order = stages.shortlist(poses, cfg.candidates)
         renders, gate_renders = stages.render_for_scorer(
             self.renderer, self.scorer, poses, order, self.K, self.size, cfg.verification_scale, cfg.candidates,
             self.texture_views(cfg.verification_texture))
         tick("render")
-        dynamic = front.masks.dynamic if var.masks_in_verification else None
         errors = stages.score_candidates(self.scorer, front.rgb, dynamic, renders, gate_renders)
         render_valid = getattr(renders, "valid", None)
         cue_args = (corr, poses, order, errors, front.retrieved.similarity, self.K, self.size, cfg.pnp_threshold_px,

@@ -8,6 +8,10 @@ query's candidates against targets from their true pose errors), in JAX.
   scores against softmax(-err / temperature).
 - `train_ranker(x, err, valid, ...)`: full-batch Adam with early stopping on held-out queries.
 - `save_ranker` / `load_ranker`: npz + json (features, model, provenance, sha1).
+- `without_cues(cues, drop)`: the cue dicts with the `drop` cues unknown (None): a ranker trained
+  that way never relies on them; RENDER_CUES are those not known before rendering, so a ranker
+  trained without them can order the PnP candidates before any is rendered (the pruning of
+  `localization.shortlist_pruning`).
 """
 
 from __future__ import annotations
@@ -31,12 +35,21 @@ OPTIONAL = ("dense_error", "residual_median_px", "residual_p90_px", "retrieval_s
             "refine_cost_change")
 RANKER_FEATURES = (tuple(CUE_NAMES) + tuple(f"has_{c}" for c in OPTIONAL)
                    + ("dense_error_gap", "log_inliers_gap", "agreement_share"))
+RENDER_CUES = ("dense_error", "render_valid_share", "refine_cost_change")
 RANKER_VERSION = 1
 MODELS = ("linear", "mlp")
 
 
 class RankerError(ValueError):
     """A ranker checkpoint or its training data cannot be used (the message names the file)."""
+
+
+def without_cues(cues: list[dict], drop: tuple[str, ...] | list[str] = ()) -> list[dict]:
+    """`cues` with every cue named in `drop` set to None (unknown); ValueError naming an unknown cue."""
+    unknown = sorted(set(drop) - set(CUE_NAMES))
+    if unknown:
+        raise ValueError(f"unknown cue(s) {', '.join(unknown)}; choose among {', '.join(CUE_NAMES)}")
+    return [{**q, **{n: None for n in drop}} for q in cues] if drop else list(cues)
 
 
 def ranker_features(cues: list[dict]) -> np.ndarray:
@@ -182,8 +195,14 @@ def load_ranker(path: str | Path) -> tuple[dict, dict]:
     return arrays, meta.get("provenance", {})
 
 
-def rank_candidates(params: dict, cues: list[dict]) -> np.ndarray:
-    """(C,) candidate indices of one query, best first, by a loaded ranker."""
-    x = (ranker_features(cues) - params["mean"]) / params["std"]
+def dropped_cues(provenance: dict) -> tuple[str, ...]:
+    """The cues a checkpoint was trained without (its provenance's "dropped_cues"; () for none)."""
+    return tuple(provenance.get("dropped_cues", ()))
+
+
+def rank_candidates(params: dict, cues: list[dict], drop: tuple[str, ...] = ()) -> np.ndarray:
+    """(C,) candidate indices of one query, best first, by a loaded ranker trained without the
+    cues `drop` (`dropped_cues` of its provenance)."""
+    x = (ranker_features(without_cues(cues, drop)) - params["mean"]) / params["std"]
     model = {k: jnp.asarray(v) for k, v in params.items() if k not in ("mean", "std")}
     return np.argsort(-np.asarray(ranker_scores(model, jnp.asarray(x))), kind="stable")

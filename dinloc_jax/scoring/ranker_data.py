@@ -15,7 +15,7 @@ import numpy as np
 from dinloc_jax.data.dataset import load
 from dinloc_jax.evaluation.evaluate import pose_errors
 from dinloc_jax.localization.records import read_records
-from dinloc_jax.scoring.ranker import RANKER_FEATURES, RankerError, ranker_features
+from dinloc_jax.scoring.ranker import RANKER_FEATURES, RankerError, ranker_features, without_cues
 
 
 def _split_of(jsonl: Path) -> tuple[Path, str]:
@@ -30,10 +30,12 @@ def _split_of(jsonl: Path) -> tuple[Path, str]:
                           f"give the records `dinloc localize` wrote, with their .config.json") from None
 
 
-def ranker_examples(results: list[str | Path], threshold: tuple[float, float] = (0.25, 10.0)):
+def ranker_examples(results: list[str | Path], threshold: tuple[float, float] = (0.25, 10.0),
+                    drop: tuple[str, ...] = ()):
     """Every query with at least one candidate cue record: x (Q, C, F) raw features (zero-padded to
-    the most candidates C), err (Q, C) true errors max(pos / threshold m, rot / threshold deg), valid
-    (Q, C), and the source files. RankerError naming the file when a results file has no cues."""
+    the most candidates C; the cues `drop` unknown, `ranker.without_cues`), err (Q, C) true errors
+    max(pos / threshold m, rot / threshold deg), valid (Q, C), and the source files. RankerError
+    naming the file when a results file has no cues."""
     rows, sources = [], []
     for res in results:
         res = Path(res)
@@ -53,7 +55,8 @@ def ranker_examples(results: list[str | Path], threshold: tuple[float, float] = 
             pos, rot = pose_errors({k: (np.asarray(c.R), np.asarray(c.t)) for k, c in enumerate(cands)},
                                    list(range(len(cands))), np.repeat(sp.R[i:i + 1], len(cands), 0),
                                    np.repeat(sp.t[i:i + 1], len(cands), 0))
-            rows.append((ranker_features([c.cues for c in cands]), np.maximum(pos / threshold[0], rot / threshold[1])))
+            x = ranker_features(without_cues([c.cues for c in cands], drop))
+            rows.append((x, np.maximum(pos / threshold[0], rot / threshold[1])))
         if len(rows) == before:
             raise RankerError(f"{jsonl}: no query with two candidates carrying cues (records written before "
                               f"cues were recorded? localize again)")
