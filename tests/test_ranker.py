@@ -109,6 +109,16 @@ def test_train_ranker_command_on_tiny_records(tiny_map, tiny_dataset, tmp_path, 
     assert prov["queries"] >= 4 and prov["results"][0].endswith("r.txt.jsonl")
     assert main(["train-ranker", str(tmp_path / "missing.txt"), "--out", str(tmp_path / "x")]) == 2
     assert "does not exist" in capsys.readouterr().err
+    # a pruner: trained without the render cues (and one more, a cue ablation), which it records
+    from dinloc_jax.localization.shortlist_pruning import load_pruner
+
+    assert main(["train-ranker", str(out), "--out", str(tmp_path / "pr"), "--epochs", "20", "--before-render",
+                 "--drop-cue", "coverage"]) == 0
+    assert "without dense_error" in capsys.readouterr().out
+    assert load_pruner(tmp_path / "pr").drop == ("dense_error", "render_valid_share", "refine_cost_change",
+                                                 "coverage")
+    assert main(["train-ranker", str(out), "--out", str(tmp_path / "x"), "--drop-cue", "nonsense"]) == 2
+    assert "nonsense" in capsys.readouterr().err
 
 
 def test_localizer_selects_by_a_ranker_checkpoint(tiny_map, tiny_dataset, tmp_path):
@@ -184,20 +194,3 @@ def test_pruner_chooses_which_candidates_are_rendered(tiny_map, tiny_dataset, tm
     assert [c.inliers for c in res.candidates] == [c.inliers for c in full.candidates]
     with pytest.raises(PruneError, match="before-render"):
         Localizer(tiny_map, LocalizeConfig(variant="inloc", prune=str(_hand_pruner(tmp_path, 1.0, drop=()))))
-
-
-@pytest.mark.slow
-def test_train_ranker_before_render_records_what_it_left_out(tiny_map, tiny_dataset, tmp_path, capsys):
-    from dinloc_jax import LocalizeConfig, localize
-    from dinloc_jax.cli import main
-    from dinloc_jax.localization.shortlist_pruning import load_pruner
-
-    out = tmp_path / "r.txt"
-    localize(tiny_map, tiny_dataset, "query_static", out, LocalizeConfig(variant="inloc"), progress=False, limit=6)
-    assert main(["train-ranker", str(out), "--out", str(tmp_path / "pr"), "--epochs", "20", "--before-render",
-                 "--drop-cue", "coverage"]) == 0
-    assert "without dense_error" in capsys.readouterr().out
-    assert load_pruner(tmp_path / "pr").drop == ("dense_error", "render_valid_share", "refine_cost_change",
-                                                 "coverage")
-    assert main(["train-ranker", str(out), "--out", str(tmp_path / "x"), "--drop-cue", "nonsense"]) == 2
-    assert "nonsense" in capsys.readouterr().err
