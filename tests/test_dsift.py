@@ -44,6 +44,7 @@ def _kornia_grid(image: np.ndarray, bin_size: int = 8) -> np.ndarray:
     return d.reshape(8, 4, 4, len(gy), len(gx)).transpose(3, 4, 1, 2, 0).reshape(len(gy), len(gx), 128)
 
 
+@pytest.mark.shared_data
 def test_descriptors_agree_with_kornia_dense_sift(seed):
     rng = np.random.default_rng(seed)
     image = _tum(rng)
@@ -93,6 +94,7 @@ def _numpy_descriptor(image: np.ndarray, cy: int, cx: int, bin_size: int = 8) ->
 
 
 @pytest.mark.slow
+@pytest.mark.shared_data
 def test_descriptors_match_a_float64_per_pixel_reference(seed):
     rng = np.random.default_rng(seed)
     image = _tum(rng, (200, 150))
@@ -141,6 +143,7 @@ def test_error_of_identical_images_is_zero_and_grows_with_shift(tiny_dataset, se
     assert np.all(np.diff(errors) > 0), errors
 
 
+@pytest.mark.shared_data
 def test_unkept_query_pixels_do_not_matter(seed):
     rng = np.random.default_rng(seed)
     query = _tum(rng, (336, 189))
@@ -160,6 +163,7 @@ def test_unkept_query_pixels_do_not_matter(seed):
 
 
 @pytest.mark.slow
+@pytest.mark.shared_data
 def test_no_valid_grid_point_gives_inf_without_nan(seed):
     rng = np.random.default_rng(seed)
     query = _tum(rng, (160, 120))
@@ -176,6 +180,7 @@ def test_no_valid_grid_point_gives_inf_without_nan(seed):
         _error(query, synth, every, every, reduction="mean")
 
 
+@pytest.mark.shared_data
 def test_batched_error_equals_single_calls(seed):
     rng = np.random.default_rng(seed)
     query = _tum(rng, (224, 126))
@@ -189,6 +194,7 @@ def test_batched_error_equals_single_calls(seed):
 
 
 @pytest.mark.slow
+@pytest.mark.shared_data
 def test_gradient_is_finite_and_matches_finite_differences(seed):
     rng = np.random.default_rng(seed)
     query = _tum(rng, (96, 72)).astype(np.float64)
