@@ -17,13 +17,15 @@ pytestmark = pytest.mark.slow        # PnP kernels compiled at several problem s
 K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
 
 
-def _scene(rng, k: int, n: int, good: int):
+def _scene(rng, k: int, n: int, good: int, outliers: tuple[int, int] | None = None):
     """k rows of n padded correspondences: each row `good` exact projections of one pose, the
-    rest of its valid ones random pixels; returns Correspondences and the true R, t."""
+    rest of its valid ones random pixels (between `outliers` (lo, hi) of them; default: up to n in
+    all); returns Correspondences and the true R, t."""
     q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
     R, t = q * np.sign(np.linalg.det(q)), rng.normal(size=3)
     uv, X, valid = np.zeros((k, n, 2), np.float32), np.zeros((k, n, 3), np.float32), np.zeros((k, n), bool)
-    counts = rng.integers(good + 20, n, size=k)
+    lo, hi = outliers if outliers is not None else (20, n - good)
+    counts = rng.integers(good + lo, good + hi, size=k)
     for r in range(k):
         m = counts[r]
         cam = np.column_stack([rng.uniform(-2, 2, m), rng.uniform(-1.5, 1.5, m), rng.uniform(2, 8, m)])
@@ -47,13 +49,15 @@ def test_pooled_problem_is_the_valid_rows_in_order(seed):
 
 def test_the_pool_finds_what_no_single_image_does(seed):
     rng = np.random.default_rng(seed)
-    corr, R, t = _scene(rng, 8, 256, 12)          # 12 right of ~100-250 a row; ~96 right pooled
+    # 6 right a row (PnP's minimum support), 5-20 wrong; pooled 48 right of ~150 (an all-inlier
+    # sample has P ~ 0.03: ~30 expected in 1024 hypotheses, so the test does not hang on luck)
+    corr, R, t = _scene(rng, 8, 256, 6, outliers=(5, 20))
     key = jax.random.PRNGKey(seed % (2 ** 31))
     poses = stages.estimate_poses(key, corr, K, threshold_px=2.0, num_hypotheses=256)
     ext, both = with_pooled_candidate(key, corr, poses, K, threshold_px=2.0, num_hypotheses=1024)
     assert ext.uv.shape[0] == 9 and both.R.shape == (9, 3, 3) and ext.num_matches[8] == corr.valid.sum()
     np.testing.assert_array_equal(ext.uv[:8, :256], corr.uv)
-    assert both.success[8] and both.num_inliers[8] >= 80
+    assert both.success[8] and both.num_inliers[8] >= 44
     np.testing.assert_allclose(both.R[8], R, atol=1e-3)
     np.testing.assert_allclose(both.t[8], t, atol=1e-2)
     assert both.num_inliers[8] > both.num_inliers[:8].max()
