@@ -30,14 +30,14 @@ from dinloc_jax import LocalizeConfig, load_dataset, localize
 from dinloc_jax.evaluation.evaluate import hits_at, pose_errors, read_results
 from dinloc_jax.evaluation.statistics import bootstrap_ci, paired_comparison
 from dinloc_jax.localization.records import read_records
-from dinloc_jax.scoring.ranker import dropped_cues, load_ranker, rank_candidates
+from dinloc_jax.scoring.ranker import TrainedRanker
 
 THRESHOLDS = ((0.05, 2.0), (0.25, 10.0), (1.0, 10.0))
 
 
-def cell_metrics(results: Path, split, ranker: tuple[dict, tuple[str, ...]] | None = None) -> dict:
+def cell_metrics(results: Path, split, ranker: TrainedRanker | None = None) -> dict:
     """Chosen and ceiling hits (Q,) per threshold, picked-best share and median seconds of one run;
-    with `ranker` (params, dropped cues) also the hits of its choice among the recorded candidates."""
+    with `ranker` also the hits of its choice among the recorded candidates."""
     pos, rot = pose_errors(read_results(results), split.names, split.R, split.t)
     records = read_records(results.with_name(results.name + ".jsonl"), strict=True)
     out: dict = {"hits": {}, "ceiling": {}, "ranker": {}}
@@ -49,7 +49,7 @@ def cell_metrics(results: Path, split, ranker: tuple[dict, tuple[str, ...]] | No
                                     np.repeat(split.t[i][None], len(cands), 0)))
         usable = ranker is not None and n in records and records[n].localized and cands and all(
             c.cues is not None for c in cands)
-        ranked.append(int(rank_candidates(ranker[0], [c.cues for c in cands], ranker[1])[0]) if usable else -1)
+        ranked.append(int(ranker.rank([c.cues for c in cands])[0]) if usable else -1)
     for d, a in THRESHOLDS:
         key = f"{d:g} m, {a:g} deg"
         out["hits"][key] = hits_at(pos, rot, d, a)
@@ -87,11 +87,8 @@ def main(argv: list[str] | None = None) -> int:
     if a.limit:
         split = replace(split, names=split.names[:a.limit], R=split.R[:a.limit], t=split.t[:a.limit])
     out = a.out / a.split
-    ranker = None
-    if a.ranker:
-        params, provenance = load_ranker(a.ranker)
-        ranker = (params, dropped_cues(provenance))
-    cells, rows = {}, []
+    ranker = TrainedRanker.load(a.ranker) if a.ranker else None
+    cells, rows, metrics = {}, [], {}
     for k in a.ks:
         for l in a.ls:
             if l > k:
@@ -103,7 +100,7 @@ def main(argv: list[str] | None = None) -> int:
                 res = out / f"{name}.txt"
                 print(f"== {a.split} {name}", flush=True)
                 localize(a.map, a.dataset, a.split, res, cfg, limit=a.limit)
-                m = cell_metrics(res, split, ranker)
+                m = metrics[name] = cell_metrics(res, split, ranker)
                 cells[name] = {"k": k, "l": l, "pruned": pruned, "picked_best": m["picked_best"],
                                "seconds": m["seconds"],
                                **{key: {"chosen": _rate(h, a.seed), "ceiling": _rate(m["ceiling"][key], a.seed)}
@@ -113,7 +110,7 @@ def main(argv: list[str] | None = None) -> int:
                     cells[name][key]["ranker"] = {**_rate(h, a.seed), "diff": c.difference, "ci95_diff": list(c.ci95),
                                                   "won": c.won, "lost": c.lost}
                 if pruned:
-                    base = cell_metrics(out / f"k{k}_l{l}.txt", split)
+                    base = metrics[f"k{k}_l{l}"]          # the same cell by inliers, run just before
                     for key, h in m["hits"].items():
                         c = paired_comparison(base["hits"][key], h, seed=a.seed)
                         cells[name][key]["vs_inliers"] = {"diff": c.difference, "ci95": list(c.ci95), "won": c.won,

@@ -194,3 +194,19 @@ def test_pruner_chooses_which_candidates_are_rendered(tiny_map, tiny_dataset, tm
     assert [c.inliers for c in res.candidates] == [c.inliers for c in full.candidates]
     with pytest.raises(PruneError, match="before-render"):
         Localizer(tiny_map, LocalizeConfig(variant="inloc", prune=str(_hand_pruner(tmp_path, 1.0, drop=()))))
+
+
+def test_a_trained_ranker_hides_the_cues_it_was_trained_without(tmp_path):
+    """A checkpoint trained without the dense error ranks as if it were absent, wherever it is
+    loaded (`--ranker`, `--prune`, the grid all load `TrainedRanker`)."""
+    from dinloc_jax.scoring.ranker import TrainedRanker
+
+    n = len(RANKER_FEATURES)
+    w = np.zeros(n, np.float32)
+    w[list(RANKER_FEATURES).index("dense_error")] = -1.0            # would prefer the lowest error
+    w[list(RANKER_FEATURES).index("inliers")] = 1e-3                # ... and otherwise the most inliers
+    params = {"w": w, "b": np.zeros((), np.float32), "mean": np.zeros(n, np.float32), "std": np.ones(n, np.float32)}
+    cues = [{**{c: None for c in CUE_NAMES}, "dense_error": e, "inliers": i} for e, i in ((0.1, 10), (0.5, 90))]
+    assert TrainedRanker.load(save_ranker(tmp_path / "all", params, {})).rank(cues)[0] == 0
+    hidden = TrainedRanker.load(save_ranker(tmp_path / "no_dense", params, {"dropped_cues": ["dense_error"]}))
+    assert hidden.drop == ("dense_error",) and hidden.rank(cues)[0] == 1

@@ -35,7 +35,7 @@ from dinloc_jax.localization.verification_cues import candidate_cues
 from dinloc_jax.masks.segmenters import Segmenter, make_segmenter
 from dinloc_jax.plugins import get_variant, make_scorer
 from dinloc_jax.rendering.mesh import ColoredMeshRenderer
-from dinloc_jax.scoring.ranker import load_ranker, rank_candidates
+from dinloc_jax.scoring.ranker import TrainedRanker
 from dinloc_jax.scoring.scorer import Scorer
 from dinloc_jax.threads import single_threaded_blas
 
@@ -156,7 +156,7 @@ class Localizer:
         if not isinstance(self.scorer, Scorer):
             raise TypeError(f"scorer: expected a dinloc_jax.Scorer, got {type(self.scorer).__name__}")
         self.selection_tolerance = config.tolerance_for(self.scorer)
-        self.ranker = load_ranker(config.ranker)[0] if config.ranker else None
+        self.ranker = TrainedRanker.load(config.ranker) if config.ranker else None
         self.pruner = load_pruner(config.prune) if config.prune else None
         self.db_names = [str(n) for n in self.map.db_names]
         self._db_features: dict[int, Features] = {}
@@ -267,7 +267,7 @@ class Localizer:
         cue_args = (corr, poses, order, errors, front.retrieved.similarity, self.K, self.size, cfg.pnp_threshold_px,
                     dynamic, render_valid)
         if self.ranker is not None and len(order):
-            ranking = rank_candidates(self.ranker, candidate_cues(*cue_args, []))   # the cues before refinement
+            ranking = self.ranker.rank(candidate_cues(*cue_args, []))   # the cues before refinement
         else:
             ranking = stages.selection_ranking(errors, poses.num_inliers[order], self.selection_tolerance)
         best = stages.select_ranked(poses, order, ranking)

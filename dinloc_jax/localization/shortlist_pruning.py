@@ -15,40 +15,31 @@ and picks the l to render.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from dinloc_jax.localization import stages
 from dinloc_jax.localization.verification_cues import candidate_cues
-from dinloc_jax.scoring.ranker import RENDER_CUES, dropped_cues, load_ranker, rank_candidates
+from dinloc_jax.scoring.ranker import RENDER_CUES, TrainedRanker
 
 
 class PruneError(ValueError):
     """A ranker checkpoint that cannot order candidates before rendering (names the file)."""
 
 
-@dataclass(frozen=True)
-class Pruner:
-    """A loaded ranker (`params`) and the cues it was trained without (`drop`, all of RENDER_CUES)."""
-    params: dict
-    drop: tuple[str, ...]
-
-
-def load_pruner(path: str | Path) -> Pruner:
+def load_pruner(path: str | Path) -> TrainedRanker:
     """The ranker checkpoint at `path` for pruning; PruneError when it was trained with a cue that
     is only known after rendering."""
-    params, provenance = load_ranker(path)
-    drop = dropped_cues(provenance)
-    missing = [c for c in RENDER_CUES if c not in drop]
+    pruner = TrainedRanker.load(path)
+    missing = [c for c in RENDER_CUES if c not in pruner.drop]
     if missing:
         raise PruneError(f"ranker checkpoint {path} uses {', '.join(missing)}, known only after rendering: train "
                          f"one for pruning with `dinloc train-ranker ... --before-render`")
-    return Pruner(params, drop)
+    return pruner
 
 
-def pruned_shortlist(pruner: Pruner, corr, poses, similarity: np.ndarray | None, K: np.ndarray,
+def pruned_shortlist(pruner: TrainedRanker, corr, poses, similarity: np.ndarray | None, K: np.ndarray,
                      size: tuple[int, int], threshold_px: float, dynamic: np.ndarray | None, l: int) -> np.ndarray:
     """Indices (<= l,) of the successful poses (`stages.PoseCandidates`, one per `corr` row), the
     ranker's best first; when no more than l succeeded, all of them by inliers (`stages.shortlist`:
@@ -58,4 +49,4 @@ def pruned_shortlist(pruner: Pruner, corr, poses, similarity: np.ndarray | None,
         return every
     cues = candidate_cues(corr, poses, every, np.full(len(every), np.nan), similarity, K, size, threshold_px,
                           dynamic, None, [])
-    return every[rank_candidates(pruner.params, cues, pruner.drop)[:l]]
+    return every[pruner.rank(cues)[:l]]

@@ -83,6 +83,7 @@ _EXPORTS = {
     "save_ranker": "dinloc_jax.scoring.ranker",
     "load_ranker": "dinloc_jax.scoring.ranker",
     "rank_candidates": "dinloc_jax.scoring.ranker",
+    "TrainedRanker": "dinloc_jax.scoring.ranker",
     "ranker_examples": "dinloc_jax.scoring.ranker_data",
 }
 __all__ = [
@@ -106,6 +107,7 @@ __all__ = [
     "SCHEDULE",
     "Scorer",
     "ScorerConfig",
+    "TrainedRanker",
     "adam_init",
     "adam_update",
     "apply_head",

@@ -7,7 +7,8 @@ query's candidates against targets from their true pose errors), in JAX.
 - `listwise_loss(scores, target_err, valid, temperature)`: cross-entropy of the softmax of the
   scores against softmax(-err / temperature).
 - `train_ranker(x, err, valid, ...)`: full-batch Adam with early stopping on held-out queries.
-- `save_ranker` / `load_ranker`: npz + json (features, model, provenance, sha1).
+- `save_ranker` / `load_ranker`: npz + json (features, model, provenance, sha1);
+  `TrainedRanker.load(path)`: the params with the cues they were trained without, ready to rank.
 - `without_cues(cues, drop)`: the cue dicts with the `drop` cues unknown (None): a ranker trained
   that way never relies on them; RENDER_CUES are those not known before rendering, so a ranker
   trained without them can order the PnP candidates before any is rendered (the pruning of
@@ -19,6 +20,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+from dataclasses import dataclass
 from pathlib import Path
 
 import jax
@@ -206,3 +208,21 @@ def rank_candidates(params: dict, cues: list[dict], drop: tuple[str, ...] = ()) 
     x = (ranker_features(without_cues(cues, drop)) - params["mean"]) / params["std"]
     model = {k: jnp.asarray(v) for k, v in params.items() if k not in ("mean", "std")}
     return np.argsort(-np.asarray(ranker_scores(model, jnp.asarray(x))), kind="stable")
+
+
+@dataclass(frozen=True)
+class TrainedRanker:
+    """A checkpoint's `params` and the cues it was trained without (`drop`), which `rank` hides
+    from it as in training."""
+    params: dict
+    drop: tuple[str, ...] = ()
+
+    @classmethod
+    def load(cls, path: str | Path) -> TrainedRanker:
+        """The checkpoint at `path` (`load_ranker`; RankerError naming the file)."""
+        params, provenance = load_ranker(path)
+        return cls(params, dropped_cues(provenance))
+
+    def rank(self, cues: list[dict]) -> np.ndarray:
+        """(C,) indices of one query's candidates (their cue dicts), best first."""
+        return rank_candidates(self.params, cues, self.drop)
