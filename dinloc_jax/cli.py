@@ -53,6 +53,12 @@ LOCALIZE_OPTIONS = (
                                  "true view: measures what better retrieval could reach; needs query depth)"),
     ("--seed", "seed", "seed of the RANSAC keys"),
     ("--pool", "pool", "add a PnP candidate from the matches of all k retrieved images pooled (hloc's problem)"),
+    ("--correct", "correct", "correct the N candidates with most inliers by guided matching (the map points near "
+                             "each pose projected into the query, matched within a radius, PnP again); each corrected "
+                             "pose joins the candidates"),
+    ("--correct-radius-px", "correct_radius_px", "with --correct: search radius (px) around each projected point"),
+    ("--correct-views", "correct_views", "with --correct: database images nearest the pose whose points are "
+                                         "projected"),
     ("--prune", "prune", "a ranker checkpoint trained without render cues (`dinloc train-ranker --before-render`): "
                          "choose the --candidates rendered among all PnP candidates by it (default: most inliers)"),
     ("--ranker", "ranker", "a ranker checkpoint (`dinloc train-ranker`): order the verified candidates by their cues "

@@ -30,6 +30,12 @@ class LocalizeConfig:
     prune: str | None = None         # a ranker checkpoint without render cues (`dinloc train-ranker --before-render`)
     #                                  choosing the l rendered among all PnP candidates (None: the most inliers)
     pool: bool = False               # one more PnP candidate from all k images' matches pooled (pooled_candidates)
+    correct: int = 0                 # candidates (most inliers first) corrected by guided matching (pose_correction);
+    #                                  each adds its corrected pose as one more candidate (0: none)
+    correct_rounds: int = 2          # guided matching + PnP rounds a corrected candidate
+    correct_views: int = 3           # database images nearest the candidate whose points are projected
+    correct_radius_px: float = 16.0  # search radius around each projected point
+    correct_min_similarity: float = 0.7  # descriptor dot product a guided match needs
     gamma: int = 400                 # px, query masks smaller than this become static (paper: 'gamma')
     delta: float = 3e-5              # beta threshold for unknown masks (ratio form, see masks.py)
     min_track_length: int = 3
@@ -61,6 +67,10 @@ class LocalizeConfig:
         get_variant(self.variant)
         if self.retrieval not in RETRIEVALS:
             raise ValueError(f"retrieval {self.retrieval!r}: choose one of {', '.join(RETRIEVALS)}")
+        if self.correct < 0 or self.correct_rounds < 1 or self.correct_views < 1 or not self.correct_radius_px > 0:
+            raise ValueError(f"correct {self.correct}, correct_rounds {self.correct_rounds}, correct_views "
+                             f"{self.correct_views}, correct_radius_px {self.correct_radius_px}: need correct >= 0, "
+                             f"rounds >= 1, views >= 1, radius > 0")
         if self.scorer is not None:
 
             if self.scorer not in scorer_names():

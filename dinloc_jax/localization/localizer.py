@@ -26,6 +26,7 @@ from dinloc_jax.localization import stages
 from dinloc_jax.localization.config import LocalizeConfig
 from dinloc_jax.localization.mapping import Map, cache_dir, load_map
 from dinloc_jax.localization.pooled_candidates import POOLED, with_pooled_candidate
+from dinloc_jax.localization.pose_correction import CorrectionSettings, with_corrected_candidates
 from dinloc_jax.localization.pose_fusion import fuse_agreeing
 from dinloc_jax.localization.records import Candidate, QueryRecord
 from dinloc_jax.localization.refinement_step import refine_selected
@@ -248,10 +249,18 @@ class Localizer:
                                       num_hypotheses=cfg.pnp_hypotheses, adaptive=cfg.pnp_adaptive,
                                       confidence=cfg.pnp_confidence)
         out.inliers = poses.num_inliers.tolist()
+        names = [self.db_names[int(i)] for i in front.retrieved.indices]
         if cfg.pool:
             corr, poses = with_pooled_candidate(key, corr, poses, self.K, threshold_px=cfg.pnp_threshold_px,
                                                 num_hypotheses=cfg.pnp_hypotheses)
+            names.append(POOLED)
         tick("pnp")
+        if cfg.correct:
+            corr, poses, names = with_corrected_candidates(
+                jax.random.fold_in(key, 1 << 21), self, front.features, corr, poses, names,
+                CorrectionSettings(cfg.correct, cfg.correct_rounds, cfg.correct_views, cfg.correct_radius_px,
+                                   cfg.correct_min_similarity), drop_dynamic=var.masks_in_matching)
+            tick("correction")
         dynamic = front.masks.dynamic if var.masks_in_verification else None
         if self.pruner is not None:
             order = pruned_shortlist(self.pruner, corr, poses, front.retrieved.similarity, self.K, self.size,
@@ -275,9 +284,7 @@ class Localizer:
         unscored = np.setdiff1d(np.arange(len(order)), ranking)       # ranked last, in shortlist order
         rank = np.empty(len(order), np.int64)
         rank[np.concatenate([ranking, unscored]).astype(np.int64)] = np.arange(len(order))
-        k = len(front.retrieved.indices)
-        out.candidates = [CandidatePose(Pose(poses.R[j], poses.t[j]),
-                                        self.db_names[int(front.retrieved.indices[j])] if j < k else POOLED,
+        out.candidates = [CandidatePose(Pose(poses.R[j], poses.t[j]), names[int(j)],
                                         int(poses.num_inliers[j]), float(e), int(r))
                           for j, e, r in zip(order, errors, rank)]
         if cfg.refine:

@@ -32,7 +32,7 @@ def pooled_problem(corr: Correspondences, cap: int = POOLED_CAP) -> tuple[np.nda
     return out_uv, out_X, valid
 
 
-def _pad_columns(a: np.ndarray, n: int) -> np.ndarray:
+def pad_columns(a: np.ndarray, n: int) -> np.ndarray:
     """a (k, m, ...) zero-padded to (k, n, ...) along its second axis."""
     if a.shape[1] >= n:
         return a
@@ -53,9 +53,9 @@ def with_pooled_candidate(key: jax.Array, corr: Correspondences, poses: PoseCand
     except stages.StageFailure:
         pooled = PoseCandidates(np.eye(3)[None], np.zeros((1, 3)), np.zeros(1, np.int64), np.zeros(1, bool))
     n = max(corr.uv.shape[1], len(uv))
-    ext = Correspondences(np.concatenate([_pad_columns(corr.uv, n), _pad_columns(uv[None], n)]),
-                          np.concatenate([_pad_columns(corr.X, n), _pad_columns(X[None], n)]),
-                          np.concatenate([_pad_columns(corr.valid, n), _pad_columns(valid[None], n)]),
+    ext = Correspondences(np.concatenate([pad_columns(corr.uv, n), pad_columns(uv[None], n)]),
+                          np.concatenate([pad_columns(corr.X, n), pad_columns(X[None], n)]),
+                          np.concatenate([pad_columns(corr.valid, n), pad_columns(valid[None], n)]),
                           np.concatenate([corr.num_matches, one.num_matches]))
     both = PoseCandidates(*(np.concatenate([a, b]) for a, b in zip(poses, pooled)))
     return ext, both
