@@ -16,6 +16,7 @@ from dinloc_jax.localization.pose_correction import (
     CorrectionSettings,
     correct_poses,
     guided_matches,
+    in_view,
     padded_points,
 )
 
@@ -98,7 +99,8 @@ def test_guided_matching_edge_cases(seed):
     R, t, X, desc, q_uv, q_desc = _scene(rng, 100, 0)
     every, some = np.ones(len(X), bool), np.ones(len(q_uv), bool)
     _, m = _kernel(R, t, X, desc, every, q_uv, q_desc, some, 8.0, 0.7)
-    assert m.sum() >= 95                                     # the exact pose: nearly all
+    seen = in_view(X, K, SIZE, R, t)
+    assert not m[~seen].any() and m[seen].mean() >= 0.95      # the exact pose: nearly all in view
     _, m = _kernel(R, t, X, desc, ~every, q_uv, q_desc, some, 8.0, 0.7)
     assert not m.any()                                       # no valid map point
     _, m = _kernel(R, t, X, desc, every, q_uv, q_desc, ~some, 8.0, 0.7)
@@ -109,9 +111,10 @@ def test_guided_matching_edge_cases(seed):
     _, m = _kernel(R, t, X, -desc, every, q_uv, q_desc, some, 8.0, 0.7)
     assert not m.any()                                       # no descriptor similar enough
     # a full cell keeps only `per_cell` keypoints, never a wrong match
-    crowd = np.repeat(q_uv[:1], 40, 0)
-    uv, m = _kernel(R, t, X[:1], desc[:1], every[:1], crowd, np.repeat(q_desc[:1], 40, 0), np.ones(40, bool),
-                    8.0, 0.7, per_cell=4)
+    i = int(np.flatnonzero(seen)[0])
+    crowd = np.repeat(q_uv[i:i + 1], 40, 0)
+    uv, m = _kernel(R, t, X[i:i + 1], desc[i:i + 1], every[:1], crowd, np.repeat(q_desc[i:i + 1], 40, 0),
+                    np.ones(40, bool), 8.0, 0.7, per_cell=4)
     assert m[0] and np.allclose(uv[0], crowd[0])
 
 
@@ -126,7 +129,8 @@ def test_a_coarse_pose_is_corrected_to_the_true_one(seed):
     err_r = np.degrees(np.arccos(np.clip((np.trace(poses.R[0].T @ R) - 1) / 2, -1, 1)))
     err_t = np.linalg.norm(poses.t[0] - t)
     print(f"seed {seed}: corrected to {err_t * 100:.2f} cm, {err_r:.3f} deg with {poses.num_inliers[0]} inliers")
-    assert poses.success[0] and poses.num_inliers[0] >= 700 and err_t < 0.01 and err_r < 0.1
+    seen = int(in_view(X, K, SIZE, R, t).sum())
+    assert poses.success[0] and poses.num_inliers[0] >= 0.9 * seen and err_t < 0.01 and err_r < 0.1
     assert corr.valid[0].sum() >= poses.num_inliers[0]
     assert not poses.success[1] and poses.num_inliers[1] == 0      # a pose seeing nothing: no correction
 

@@ -68,7 +68,7 @@ def _cell_table(q_uv: jax.Array, q_valid: jax.Array, cell_px: float, grid: tuple
 
 def guided_matches(R: jax.Array, t: jax.Array, K: jax.Array, q_uv: jax.Array, q_desc: jax.Array,
                    q_valid: jax.Array, X: jax.Array, desc: jax.Array, X_valid: jax.Array, min_similarity: float, *,
-                   size: tuple[int, int], radius_px: float, per_cell: int = 16) -> tuple[jax.Array, jax.Array]:
+                   size: tuple[int, int], radius_px: float, per_cell: int = 8) -> tuple[jax.Array, jax.Array]:
     """Matches of map points X (m, 3) world, desc (m, D) unit, X_valid (m,) to query keypoints
     q_uv (n, 2) px, q_desc (n, D) unit, q_valid (n,), under the world-to-camera pose R (3, 3),
     t (3,) and intrinsics K (3, 3) of an image of size (W, H): a pair matches when the point
@@ -124,10 +124,11 @@ def _guided_kernel(size: tuple[int, int], radius_px: float):
 
 def map_points(loc, R: np.ndarray, t: np.ndarray, views: int, drop_dynamic: bool
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """X (MAP_POINTS, 3) float32, desc (MAP_POINTS, D) float32, valid (MAP_POINTS,) bool: the
-    keypoints with a 3D point (their own depth, else their track's) of the `views` database
-    images of `loc.map` (a `Localizer`'s) nearest the pose (R, t), nearest first; without those on
-    dynamic database masks when `drop_dynamic`."""
+    """X (m, 3) float32, desc (m, D) float32, valid (m,) bool: the keypoints with a 3D point (their
+    own depth, else their track's) of the `views` database images of `loc.map` (a `Localizer`'s)
+    nearest the pose (R, t), nearest first, that project into the query image under it (the
+    others cannot match); without those on dynamic database masks when `drop_dynamic`. Padded to
+    a power of two >= 512 (few shapes to compile), at most MAP_POINTS."""
     m = loc.map
     Xs, Ds = [], []
     for i in nearest_views(m.R, m.t, R, t, views):
@@ -138,9 +139,20 @@ def map_points(loc, R: np.ndarray, t: np.ndarray, views: int, drop_dynamic: bool
         keep = np.all(np.isfinite(xyz), 1)
         if drop_dynamic:
             keep &= m.mask_category[int(i)][m.kp_instance[sl].astype(np.int64)] != DYNAMIC
+        keep &= in_view(np.nan_to_num(xyz), loc.K, loc.size, R, t)
         Xs.append(xyz[keep])
         Ds.append(loc.db_features(int(i)).descriptors[keep])
-    return padded_points(np.concatenate(Xs), np.concatenate(Ds))
+    X, D = np.concatenate(Xs), np.concatenate(Ds)
+    return padded_points(X, D, min(MAP_POINTS, max(512, 1 << max(len(X) - 1, 1).bit_length())))
+
+
+def in_view(X: np.ndarray, K: np.ndarray, size: tuple[int, int], R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """(p,) bool: the points X (p, 3) in front of the camera (R, t; depth > 5 cm) that project into
+    the image of size (W, H), as `guided_matches` tests it."""
+    Xc = X @ np.asarray(R).T + t
+    z = Xc[:, 2]
+    uv = (Xc @ np.asarray(K).T)[:, :2] / np.where(z > 1e-6, z, 1.0)[:, None]
+    return (z > 0.05) & (uv[:, 0] >= 0) & (uv[:, 0] < size[0]) & (uv[:, 1] >= 0) & (uv[:, 1] < size[1])
 
 
 def padded_points(X: np.ndarray, desc: np.ndarray, size: int = MAP_POINTS) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -160,6 +172,21 @@ def padded_keypoints(features, pad_to: int) -> tuple[np.ndarray, np.ndarray, np.
     desc = np.zeros((size, features.descriptors.shape[1]), np.float32)
     uv[:n], desc[:n] = features.keypoints, features.descriptors
     return uv, desc, np.arange(size) < n
+
+
+def _stacked(point_sets: list[tuple[np.ndarray, np.ndarray, np.ndarray]]):
+    """(X, desc, valid) sets of different lengths stacked, each zero-padded to the longest."""
+    m = max(len(p[0]) for p in point_sets)
+    return tuple(np.stack([np.pad(a, [(0, m - len(a))] + [(0, 0)] * (a.ndim - 1)) for a in arrays])
+                 for arrays in zip(*point_sets))
+
+
+def _rows_where(take: np.ndarray, a: Correspondences, b: Correspondences) -> Correspondences:
+    """Row i of `a` where take[i], else of `b` (both zero-padded to the wider)."""
+    n = max(a.uv.shape[1], b.uv.shape[1])
+    return Correspondences(*(np.where(take.reshape((-1,) + (1,) * (x.ndim - 1)), *(pad_columns(v, n) if v.ndim > 1
+                                                                                    else v for v in (x, y)))
+                             for x, y in zip(a, b)))
 
 
 PointsNear = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray]]
@@ -183,7 +210,7 @@ def correct_poses(key: jax.Array, points_near: PointsNear, keypoints: tuple[np.n
     R, t = np.array(R, np.float64), np.array(t, np.float64)
     corr = None
     for r in range(settings.rounds):
-        X, D, Xv = (np.stack(a) for a in zip(*(points_near(R[i], t[i]) for i in range(c))))
+        X, D, Xv = _stacked([points_near(R[i], t[i]) for i in range(c)])
         uv, matched = kernel(jnp.asarray(R, jnp.float32), jnp.asarray(t, jnp.float32), Kj, q_uv, q_desc, q_valid,
                              jnp.asarray(X), jnp.asarray(D), jnp.asarray(Xv), jnp.float32(settings.min_similarity))
         matched = np.asarray(matched)
@@ -196,8 +223,7 @@ def correct_poses(key: jax.Array, points_near: PointsNear, keypoints: tuple[np.n
         take = found.success & (found.num_inliers >= inliers)
         R[take], t[take], inliers[take] = found.R[take], found.t[take], found.num_inliers[take]
         success |= take
-        corr = found_corr if corr is None else Correspondences(
-            *(np.where(take.reshape((-1,) + (1,) * (a.ndim - 1)), a, b) for a, b in zip(found_corr, corr)))
+        corr = found_corr if corr is None else _rows_where(take, found_corr, corr)
     if corr is None:
         m = MAP_POINTS
         corr = Correspondences(np.zeros((c, m, 2), np.float32), np.zeros((c, m, 3), np.float32),
