@@ -52,6 +52,9 @@ LOCALIZE = {
     "inloc --refine, dsift features": ({"refine_features": "dsift"}, True),
     "inloc --refine, dsift features, tolerance 0.01": ({"refine_features": "dsift", "selection_tolerance": 0.01},
                                                        True),
+    "inloc --correct 3": ({"correct": 3}, False),
+    "inloc --correct 3 --refine, dsift features, tolerance 0.01": ({"correct": 3, "refine_features": "dsift",
+                                                                    "selection_tolerance": 0.01}, True),
     "inloc --fuse": ({"fuse": True}, False),
     "inloc --fuse --refine": ({"fuse": True}, True),
 }

@@ -23,7 +23,8 @@ def test_every_script_is_covered():
     assert {p.stem for p in EXPERIMENTS.glob("*.py")} == {"ablation", "benchmark", "curves", "mask_accuracy",
                                                            "occupancy", "refine_basin", "refine_references",
                                                            "tum_fr1_desk", "sevenscenes", "retrieval_recall",
-                                                           "real_protocol", "hloc_recipe", "shortlist_grid"}
+                                                           "real_protocol", "hloc_recipe", "shortlist_grid",
+                                                           "candidate_steps"}
 
 
 @pytest.fixture(scope="module")
@@ -221,3 +222,18 @@ def test_shortlist_grid_script(tiny_map, tiny_dataset, tmp_path):
         assert c["0.25 m, 10 deg"]["ranker"]["rate"] <= c["0.25 m, 10 deg"]["ceiling"]["rate"]
     assert "| 4 | 2 | ranker |" in (tmp_path / "grid" / "query_static" / "grid.md").read_text()
 
+
+
+def test_candidate_steps_script(tiny_map, tiny_dataset, tmp_path):
+    """Base and pose correction on 3 static queries of tiny: a loss table whose causes add up to the
+    misses, and the paired column against base."""
+    out = tmp_path / "steps"
+    assert _script("candidate_steps").main([str(tiny_map), str(tiny_dataset), "--out", str(out), "--steps",
+                                            "correct3", "--splits", "query_static", "--limit", "3"]) == 0
+    m = json.loads((out / "metrics.json").read_text())["query_static"]
+    assert set(m) == {"base", "correct3"}
+    for row in m.values():
+        lost = sum(row["misses"].values())
+        assert abs(lost - round(3 * (100 - row["coarse"]) / 100)) == 0 and row["ceiling"] >= row["coarse"] - 1e-9
+    table = (out / "table.md").read_text()
+    assert "| query_static | correct3 |" in table and "| query_static | base |" in table
