@@ -7,6 +7,7 @@ refinement, no verification: `evaluation.hloc_recipe`).
 
     python benchmarks/bench_pipeline.py [--map out/small_map --data out/small] [--split query_dynamic]
                                         [--variant d-inloc] [--queries 12] [--k 10] [--candidates 10]
+                                        [--correct 0]
 
 Without a map at --map (run `make demo` first for the `small` numbers), it generates `tiny`
 and builds its map in a temporary folder (~2 minutes).
@@ -33,7 +34,7 @@ from dinloc_jax.localization.mapping import MapError, build_map, load_map
 from dinloc_jax.localization.pipeline import DatasetQueries
 
 enable_compilation_cache()
-STAGES = ("segmentation", "features", "retrieval", "matching", "pnp", "render", "verification")
+STAGES = ("segmentation", "features", "retrieval", "matching", "pnp", "correction", "render", "verification")
 
 
 def opencv_pnp(uv_all, X_all, valid_all, K, threshold_px: float) -> float:
@@ -55,6 +56,7 @@ def main():
     ap.add_argument("--queries", type=int, default=12)
     ap.add_argument("--k", type=int, default=10, help="retrieved database images")
     ap.add_argument("--candidates", type=int, default=10, help="poses verified by rendering (l)")
+    ap.add_argument("--correct", type=int, default=0, help="candidates corrected by guided matching (--correct)")
     args = ap.parse_args()
     try:
         map_ = load_map(args.map)
@@ -68,7 +70,7 @@ def main():
         generate("tiny", 0, data, progress=True)
         map_ = build_map(data, tmp / "tiny_map")
     ds = load(data, splits=(args.split,), check_files=False)
-    cfg = LocalizeConfig(variant=args.variant, retrieval_k=args.k, candidates=args.candidates)
+    cfg = LocalizeConfig(variant=args.variant, retrieval_k=args.k, candidates=args.candidates, correct=args.correct)
     queries = DatasetQueries(Localizer(map_, cfg), ds, args.split)
     loc = queries.loc
     names = ds[args.split].names[: args.queries + 1]
@@ -92,7 +94,7 @@ def main():
 
     total_mean = float(np.mean(totals))
     table = Table(title=f"{args.variant} on {data.name}/{args.split}: {len(totals)} queries, "
-                        f"k={cfg.retrieval_k} retrieved, l={cfg.candidates} candidates")
+                        f"k={cfg.retrieval_k} retrieved, l={cfg.candidates} candidates, {cfg.correct} corrected")
     for col in ("stage", "median s/query", "mean s/query", "share of mean"):
         table.add_column(col, justify="right")
     for s in STAGES:

@@ -49,7 +49,8 @@ LOCALIZE_OPTIONS = (
     ("--k", "retrieval_k", "retrieved database images per query"),
     ("--candidates", "candidates", "poses verified by rendering (l)"),
     ("--retrieval", "retrieval", "global (the global descriptor), learned (through the map's learned head, "
-                                 "`dinloc train-retrieval`) or oracle (the k database images that see most of the "
+                                 "`dinloc train-retrieval`), auto (learned when the map has a head, else global) or "
+                                 "oracle (the k database images that see most of the "
                                  "true view: measures what better retrieval could reach; needs query depth)"),
     ("--seed", "seed", "seed of the RANSAC keys"),
     ("--pool", "pool", "add a PnP candidate from the matches of all k retrieved images pooled (hloc's problem)"),

@@ -170,6 +170,11 @@ def test_map_head_end_to_end(tiny_map, tiny_dataset, tmp_path):
     (bare / HEAD_FILE).unlink()
     with pytest.raises(MapError, match=f"dinloc train-retrieval {bare}"):
         Localizer(bare, LocalizeConfig(retrieval="learned"))
+    with pytest.warns(UserWarning, match="auto: retrieving by the global descriptor"):
+        auto = Localizer(bare, LocalizeConfig(retrieval="auto"))       # no head: global, said once
+    assert auto.retrieval_head is None and np.array_equal(auto.database_desc, auto.map.global_desc)
+    auto = Localizer(tiny_map, LocalizeConfig(retrieval="auto"))       # a head: used
+    assert np.allclose(auto.database_desc, loc.database_desc)
     assert main(["train-retrieval", str(bare), "--dim", "32"]) == 0
     assert load_retrieval_head(load_map(bare)).dim == 32
     from dinloc_jax.localization.retrieval_training import train_retrieval

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 
 from dinloc_jax.plugins import get_variant, scorer_names
 
-RETRIEVALS = ("global", "learned", "oracle")
+RETRIEVALS = ("auto", "global", "learned", "oracle")
 
 # Named groups of settings (`dinloc localize --preset NAME`, `LocalizeConfig.from_preset`).
 # "real": photographs of real RGB-D recordings judged at (5 cm, 2 deg); chosen on the real-data
@@ -24,8 +24,9 @@ class LocalizeConfig:
     scorer: str | None = None        # a registered scorer overriding the variant's (None: the variant's)
     retrieval_k: int = 10            # database images per query (k)
     retrieval: str = "global"        # "global": by the global descriptor; "learned": through the map's learned
-    #                                  head (`dinloc train-retrieval`); "oracle": the k that see most of the
-    #                                  true view (a measurement: needs the dataset's query depth and poses)
+    #                                  head (`dinloc train-retrieval`; an error when it has none); "auto": learned
+    #                                  when the map has a head, else global (a warning); "oracle": the k that see
+    #                                  most of the true view (a measurement: needs the dataset's query depth, poses)
     candidates: int = 10             # poses verified by rendering (l)
     prune: str | None = None         # a ranker checkpoint without render cues (`dinloc train-ranker --before-render`)
     #                                  choosing the l rendered among all PnP candidates (None: the most inliers)

@@ -30,7 +30,7 @@ from dinloc_jax.localization.pose_correction import CorrectionSettings, with_cor
 from dinloc_jax.localization.pose_fusion import fuse_agreeing
 from dinloc_jax.localization.records import Candidate, QueryRecord
 from dinloc_jax.localization.refinement_step import refine_selected
-from dinloc_jax.localization.retrieval_training import load_retrieval_head
+from dinloc_jax.localization.retrieval_training import head_if_any, load_retrieval_head
 from dinloc_jax.localization.shortlist_pruning import load_pruner, pruned_shortlist
 from dinloc_jax.localization.verification_cues import candidate_cues
 from dinloc_jax.masks.segmenters import Segmenter, make_segmenter
@@ -148,7 +148,8 @@ class Localizer:
         self.db_cache = FeatureCache(cache_dir(self.map.root, Path(self.map.info["dataset"])), mcfg.features,
                                      writable=write_caches)
         self.describer = GlobalDescriptor(mcfg.retrieval_width)
-        self.retrieval_head = load_retrieval_head(self.map) if config.retrieval == "learned" else None
+        self.retrieval_head = (load_retrieval_head(self.map) if config.retrieval == "learned"
+                               else head_if_any(self.map) if config.retrieval == "auto" else None)
         self.database_desc = (self.map.global_desc if self.retrieval_head is None
                               else self.retrieval_head.apply(self.map.global_desc))
         self.segmenter = segmenter if segmenter is not None else make_segmenter(config.segmenter)

@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import os
 import time
+import warnings
 from dataclasses import asdict
 from pathlib import Path
 
@@ -102,3 +103,13 @@ def load_retrieval_head(map_: Map) -> RetrievalHead:
         raise MapError(f"{path}: a head for {head.mean.shape[0]}-D descriptors, the map's are "
                        f"{map_.global_desc.shape[1]}-D; run `dinloc train-retrieval {map_.root}` again")
     return head
+
+
+def head_if_any(map_: Map) -> RetrievalHead | None:
+    """`--retrieval auto`: the map's learned head when it has one that loads, else None (retrieval by
+    the global descriptor) with a warning saying why and how to learn one."""
+    try:
+        return load_retrieval_head(map_)
+    except MapError as e:
+        warnings.warn(f"{e} (--retrieval auto: retrieving by the global descriptor)", stacklevel=2)
+        return None
