@@ -210,3 +210,22 @@ def test_a_trained_ranker_hides_the_cues_it_was_trained_without(tmp_path):
     assert TrainedRanker.load(save_ranker(tmp_path / "all", params, {})).rank(cues)[0] == 0
     hidden = TrainedRanker.load(save_ranker(tmp_path / "no_dense", params, {"dropped_cues": ["dense_error"]}))
     assert hidden.drop == ("dense_error",) and hidden.rank(cues)[0] == 1
+
+
+def test_the_plus_plus_variants_select_with_the_shipped_ranker(tiny_map, tiny_dataset):
+    """`inloc++` loads the shipped checkpoint (small, its provenance names its training data) and
+    selects the candidate it ranks first from the candidates' own cues; `--ranker` overrides it."""
+    from dinloc_jax import LocalizeConfig, Localizer, load_dataset
+    from dinloc_jax.scoring.ranker import SHIPPED_RANKER, TrainedRanker, load_ranker
+
+    assert SHIPPED_RANKER.with_suffix(".npz").stat().st_size < 5 * 2 ** 20
+    _, provenance = load_ranker(SHIPPED_RANKER)
+    assert "medium" in provenance["trained_on"] and provenance["dropped_cues"] == []
+    ds = load_dataset(tiny_dataset)
+    rgb = ds.read_rgb("query_static", ds["query_static"].names[1])
+    loc = Localizer(tiny_map, LocalizeConfig(variant="inloc++"))
+    assert loc.ranker is not None and np.array_equal(loc.ranker.params["w"], TrainedRanker.load("shipped").params["w"])
+    res = loc.localize(rgb)
+    first = int(TrainedRanker.load(SHIPPED_RANKER).rank([c.cues for c in res.candidates])[0])
+    assert res.selected == first and res.candidates[first].rank == 0
+    assert Localizer(tiny_map, LocalizeConfig(variant="inloc")).ranker is None

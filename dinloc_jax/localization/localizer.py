@@ -158,7 +158,8 @@ class Localizer:
         if not isinstance(self.scorer, Scorer):
             raise TypeError(f"scorer: expected a dinloc_jax.Scorer, got {type(self.scorer).__name__}")
         self.selection_tolerance = config.tolerance_for(self.scorer)
-        self.ranker = TrainedRanker.load(config.ranker) if config.ranker else None
+        ranker = config.ranker or self.variant.ranker
+        self.ranker = TrainedRanker.load(ranker) if ranker else None
         self.pruner = load_pruner(config.prune) if config.prune else None
         self.db_names = [str(n) for n in self.map.db_names]
         self._db_features: dict[int, Features] = {}

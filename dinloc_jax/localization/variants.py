@@ -18,12 +18,16 @@ class Variant:
     masks_in_matching: query keypoints on dynamic masks dropped, beta criterion + match filtering;
     masks_in_verification: dynamic query pixels left out of the candidate score;
     masks_in_retrieval: dynamic query pixels left out of the global descriptor (not in the paper);
-    scorer: the candidate scoring stage (a registered scorer's name, `register_scorer`)."""
+    scorer: the candidate scoring stage (a registered scorer's name, `register_scorer`);
+    ranker: a ranker checkpoint selecting among the verified candidates by their cues (`dinloc
+    train-ranker`; "shipped": the library's, `scoring.ranker.SHIPPED_RANKER`; None: lowest error,
+    near-ties to most inliers). `LocalizeConfig.ranker` overrides it."""
     name: str
     masks_in_matching: bool
     masks_in_verification: bool
     masks_in_retrieval: bool = False
     scorer: str = "dsift"
+    ranker: str | None = None
 
     @property
     def uses_masks(self) -> bool:
@@ -38,10 +42,12 @@ VARIANTS = {
     "d-inloc": Variant("d-inloc", masks_in_matching=True, masks_in_verification=True, masks_in_retrieval=True),
     # Exactly the paper's Algorithm 1 (retrieval without masks), for the ablation.
     "d-inloc-alg1": Variant("d-inloc-alg1", masks_in_matching=True, masks_in_verification=True),
-    # The learned scorer's gate in front of dense RootSIFT (paper section 4; `scoring`, `learned`).
-    "inloc++": Variant("inloc++", masks_in_matching=False, masks_in_verification=False, scorer="learned+dsift"),
+    # The learned layer: the CNN scorer's gate in front of dense RootSIFT (paper section 4; `scoring`,
+    # `learned`), and the shipped ranker choosing among the verified candidates by every cue.
+    "inloc++": Variant("inloc++", masks_in_matching=False, masks_in_verification=False, scorer="learned+dsift",
+                       ranker="shipped"),
     "d-inloc++": Variant("d-inloc++", masks_in_matching=True, masks_in_verification=True, masks_in_retrieval=True,
-                         scorer="learned+dsift"),
+                         scorer="learned+dsift", ranker="shipped"),
 }
 
 

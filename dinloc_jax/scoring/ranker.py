@@ -38,6 +38,9 @@ OPTIONAL = ("dense_error", "residual_median_px", "residual_p90_px", "retrieval_s
 RANKER_FEATURES = (tuple(CUE_NAMES) + tuple(f"has_{c}" for c in OPTIONAL)
                    + ("dense_error_gap", "log_inliers_gap", "agreement_share"))
 RENDER_CUES = ("dense_error", "render_valid_share", "refine_cost_change")
+# The ranker the `inloc++` / `d-inloc++` variants select with (`ranker="shipped"`): linear, trained on
+# `small` seeds 0-2 (its json says how), evaluated on `medium` (docs/results/learned-scorer.md).
+SHIPPED_RANKER = Path(__file__).resolve().parents[1] / "weights" / "ranker_linear"
 RANKER_VERSION = 1
 MODELS = ("linear", "mlp")
 
@@ -219,8 +222,9 @@ class TrainedRanker:
 
     @classmethod
     def load(cls, path: str | Path) -> TrainedRanker:
-        """The checkpoint at `path` (`load_ranker`; RankerError naming the file)."""
-        params, provenance = load_ranker(path)
+        """The checkpoint at `path` ("shipped": SHIPPED_RANKER) (`load_ranker`; RankerError naming
+        the file)."""
+        params, provenance = load_ranker(SHIPPED_RANKER if str(path) == "shipped" else path)
         return cls(params, dropped_cues(provenance))
 
     def rank(self, cues: list[dict]) -> np.ndarray:
