@@ -55,6 +55,7 @@ LOCALIZE = {
     "inloc --correct 3": ({"correct": 3}, False),
     "inloc --correct 3 --refine, dsift features, tolerance 0.01": ({"correct": 3, "refine_features": "dsift",
                                                                     "selection_tolerance": 0.01}, True),
+    "inloc, the shipped ranker (as inloc++)": ({"ranker": "shipped"}, False),
     "inloc --fuse": ({"fuse": True}, False),
     "inloc --fuse --refine": ({"fuse": True}, True),
 }
