@@ -5,10 +5,12 @@ difference against the default, and the median seconds a query.
 
     python experiments/candidate_steps.py MAP DATASET --out OUT [--steps base correct3 ...] [--limit N]
 
-Steps (`query_static` with inloc, `query_dynamic` with d-inloc; k 10 / l 10 unless named):
-base (the defaults), learned (`--retrieval learned`), pool (`--pool`), correct3 (`--correct 3`),
-learned+correct3, k25 (k 25 / l 25), oracle (`--retrieval oracle`: the ceiling better retrieval
-can reach; needs the queries' depth and poses), hloc (hloc's InLoc recipe, `evaluation.hloc_recipe`).
+Steps (`query_static` with inloc, `query_dynamic` with d-inloc; k 10 / l 10 unless named), each
+on top of `base`: base (the defaults before session 6: `--retrieval global`), learned
+(`--retrieval learned`, what the default `auto` does on a map with a head), pool (`--pool`),
+correct3 (`--correct 3`), learned+correct3, k25 (k 25 / l 25), oracle (`--retrieval oracle`: the
+ceiling better retrieval can reach; needs the queries' depth and poses), hloc (hloc's InLoc recipe,
+`evaluation.hloc_recipe`).
 Runs resume (`dinloc localize`'s records); OUT/<step>-<static|dynamic>.txt, OUT/table.md, OUT/metrics.json.
 """
 
@@ -29,6 +31,7 @@ from dinloc_jax.localization.config import LocalizeConfig
 from dinloc_jax.localization.pipeline import localize
 from dinloc_jax.localization.records import read_records
 
+BASE = {"retrieval": "global"}      # the defaults before session 6 (retrieval by the global descriptor)
 STEPS = {
     "base": {},
     "learned": {"retrieval": "learned"},
@@ -50,7 +53,8 @@ def run_step(step: str, map_root: Path, dataset: Path, split: str, out: Path, li
         if not res.exists():
             run_hloc_recipe(map_root, dataset, split, res)
     else:
-        localize(map_root, dataset, split, res, LocalizeConfig(variant=SPLITS[split], **STEPS[step]), limit=limit)
+        settings = {**BASE, **STEPS[step]}
+        localize(map_root, dataset, split, res, LocalizeConfig(variant=SPLITS[split], **settings), limit=limit)
     return res
 
 

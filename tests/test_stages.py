@@ -418,3 +418,24 @@ def test_count_inliers_agrees_with_opencv(seed):
     empty = stages.Correspondences(uv.astype(np.float32), X.astype(np.float32), np.zeros((2, 300), bool),
                                    np.zeros(2, int))
     assert stages.count_inliers(empty, 0, R, t, K, 8.0) == 0
+
+
+def test_a_run_resumes_across_a_new_setting_at_its_default():
+    """Settings an earlier version did not write count as equal at their defaults (the run behaved
+    as that default); any other difference starts over."""
+    from dataclasses import asdict
+
+    from dinloc_jax.localization.pipeline import _same_settings
+    from dinloc_jax.plugins import get_variant
+
+    new = {"config": asdict(LocalizeConfig(variant="d-inloc")), "variant": asdict(get_variant("d-inloc")),
+           "map": "/m", "dataset": "/d", "split": "query_dynamic"}
+    old = json.loads(json.dumps(new))
+    del old["config"]["correct"], old["variant"]["ranker"]
+    assert _same_settings(old, new)
+    changed = {**new, "config": asdict(LocalizeConfig(variant="d-inloc", correct=3))}
+    assert not _same_settings(old, changed)                       # the new setting, not at its default
+    assert not _same_settings({**old, "split": "query_static"}, new)
+    assert not _same_settings({**old, "config": {**old["config"], "retrieval_k": 25}}, new)
+    assert not _same_settings({k: v for k, v in old.items() if k != "map"}, new)
+    assert not _same_settings(["not", "a", "dict"], new)

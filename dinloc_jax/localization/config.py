@@ -12,9 +12,11 @@ RETRIEVALS = ("auto", "global", "learned", "oracle")
 
 # Named groups of settings (`dinloc localize --preset NAME`, `LocalizeConfig.from_preset`).
 # "real": photographs of real RGB-D recordings judged at (5 cm, 2 deg); chosen on the real-data
-# tuning splits and reported on test splits (experiments/real_protocol.py, docs/results/real-data.md).
+# tuning splits and reported on test splits (experiments/real_protocol.py, docs/results/real-data.md),
+# with the global descriptor (the setting it was chosen with; the shared recordings' maps are too
+# small to learn a retrieval head from).
 PRESETS = {
-    "real": {"refine": True, "refine_features": "dsift", "selection_tolerance": 0.01},
+    "real": {"refine": True, "refine_features": "dsift", "selection_tolerance": 0.01, "retrieval": "global"},
 }
 
 
@@ -23,10 +25,11 @@ class LocalizeConfig:
     variant: str = "inloc"           # a registered variant (`register_variant`): which masks go where
     scorer: str | None = None        # a registered scorer overriding the variant's (None: the variant's)
     retrieval_k: int = 10            # database images per query (k)
-    retrieval: str = "global"        # "global": by the global descriptor; "learned": through the map's learned
-    #                                  head (`dinloc train-retrieval`; an error when it has none); "auto": learned
-    #                                  when the map has a head, else global (a warning); "oracle": the k that see
-    #                                  most of the true view (a measurement: needs the dataset's query depth, poses)
+    retrieval: str = "auto"          # "auto": through the map's learned head (`dinloc train-retrieval`) when it
+    #                                  has one, else by the global descriptor (a warning); "global": by the global
+    #                                  descriptor; "learned": through the head (an error when there is none);
+    #                                  "oracle": the k that see most of the true view (a measurement: needs the
+    #                                  dataset's query depth and poses)
     candidates: int = 10             # poses verified by rendering (l)
     prune: str | None = None         # a ranker checkpoint without render cues (`dinloc train-ranker --before-render`)
     #                                  choosing the l rendered among all PnP candidates (None: the most inliers)

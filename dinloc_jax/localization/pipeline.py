@@ -136,6 +136,28 @@ def _records(map_, ds, split: str, config: LocalizeConfig, todo: list[tuple[int,
             yield rec
 
 
+def _same_settings(old: dict, new: dict) -> bool:
+    """Whether an earlier run's settings file `old` is `new`'s: a setting the earlier version did not
+    have counts as equal when `new` has it at its default (the earlier run behaved as that default)."""
+    from dataclasses import fields
+
+    from dinloc_jax.localization.variants import Variant
+
+    defaults = {"config": {f.name: f.default for f in fields(LocalizeConfig)},
+                "variant": {f.name: f.default for f in fields(Variant)}}
+    if not isinstance(old, dict) or set(old) != set(new):
+        return False
+    for key, value in new.items():
+        if key in defaults and isinstance(old[key], dict) and isinstance(value, dict):
+            missing = set(value) - set(old[key])
+            if any(value[k] != defaults[key].get(k, object()) for k in missing) or \
+                    {**old[key], **{k: value[k] for k in missing}} != value:
+                return False
+        elif old[key] != value:
+            return False
+    return True
+
+
 def _resume(log: Path, cfg_path: Path, meta: dict) -> dict[str, QueryRecord]:
     """The records of an earlier run with the same settings (else none, and its jsonl removed,
     with a warning saying why); the jsonl is rewritten with only its valid records (a line cut by
@@ -144,7 +166,7 @@ def _resume(log: Path, cfg_path: Path, meta: dict) -> dict[str, QueryRecord]:
     same = False
     if log.exists():
         try:
-            same = json.loads(cfg_path.read_text()) == meta
+            same = _same_settings(json.loads(cfg_path.read_text()), meta)
             why = f"were made with other settings (by {cfg_path})"
         except (OSError, ValueError) as e:
             why = f"have no readable settings file {cfg_path} ({type(e).__name__})"
