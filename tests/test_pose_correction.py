@@ -157,3 +157,19 @@ def test_the_localizer_adds_corrected_candidates(tiny):
     assert len(rec.candidates) == len(corrected.candidates)
     with pytest.raises(ValueError, match="correct"):
         LocalizeConfig(correct=-1)
+
+
+def test_real_data_runs_find_a_corrected_or_pooled_candidates_image():
+    """`evaluation.realdata` compares PoseLib on the chosen candidate's image's matches: a corrected
+    candidate's is its source, the pooled one's the image with most inliers (a crash before)."""
+    from dinloc_jax.evaluation.realdata import _source_row
+    from dinloc_jax.localization.pooled_candidates import POOLED
+    from dinloc_jax.localization.records import Candidate, QueryRecord
+
+    def rec(db):
+        return QueryRecord("q", retrieved=["a", "b", "c"], inliers=[5, 40, 9],
+                           candidates=[Candidate(db, 1, 0.1, np.eye(3).tolist(), [0, 0, 0])], selected=0)
+
+    assert _source_row(rec("c")) == 2
+    assert _source_row(rec(CORRECTED + "a")) == 0
+    assert _source_row(rec(POOLED)) == 1

@@ -115,6 +115,16 @@ def angular_speed(ds, split: str) -> np.ndarray:
     return np.asarray(out)
 
 
+def _source_row(rec) -> int:
+    """The retrieved image (row of the per-image correspondences) of the chosen candidate: its own,
+    a corrected candidate's source (`pose_correction.CORRECTED`), or for the pooled candidate the
+    image with most PnP inliers."""
+    from dinloc_jax.localization.pose_correction import CORRECTED
+
+    chosen = rec.candidates[rec.selected].db.removeprefix(CORRECTED)
+    return rec.retrieved.index(chosen) if chosen in rec.retrieved else int(np.argmax(rec.inliers))
+
+
 def run_real(map_root: Path, data: Path, out: Path, variants: list[str], *, segmenter: str = "none",
              refine: bool = False, seed: int = 0, split: str = "query", progress: bool = True,
              settings: dict | None = None) -> dict:
@@ -142,8 +152,7 @@ def run_real(map_root: Path, data: Path, out: Path, variants: list[str], *, segm
             recs.append(rec)
             if rec.localized:
                 found[name] = (np.asarray(rec.R), np.asarray(rec.t))
-                chosen = rec.candidates[rec.selected].db
-                row, corr = rec.retrieved.index(chosen), res.correspondences
+                row, corr = _source_row(rec), res.correspondences
                 v = corr.valid[row]
                 consistency[name] = ground_truth_consistency(
                     corr.uv[row][v], corr.X[row][v], ds.intrinsics.K, found[name], (sp.R[k], sp.t[k]),
