@@ -56,10 +56,13 @@ def test_presets_fill_defaults_and_flags_win():
     from dinloc_jax.localization.config import PRESETS, LocalizeConfig, apply_preset
 
     cfg = LocalizeConfig.from_preset("real")
-    assert (cfg.refine, cfg.refine_features, cfg.selection_tolerance) == (True, "dsift", 0.01)
+    assert (cfg.refine, cfg.refine_features, cfg.selection_tolerance, cfg.retrieval) == (True, "dsift", 0.01,
+                                                                                        "global")
     given = {"refine": False, "refine_features": "intensity", "selection_tolerance": 0.002, "candidates": 5}
     merged = apply_preset(given, "real")
-    assert merged == {"refine": True, "refine_features": "dsift", "selection_tolerance": 0.002, "candidates": 5}
+    assert merged == {"refine": True, "refine_features": "dsift", "selection_tolerance": 0.002, "candidates": 5,
+                      "retrieval": "global"}
+    assert apply_preset({"retrieval": "learned"}, "real")["retrieval"] == "learned"      # a flag wins
     assert set(PRESETS) == {"real"}
     with pytest.raises(ValueError, match="preset 'nope'"):
         apply_preset({}, "nope")
