@@ -21,6 +21,7 @@ from dinloc_jax.localization.config import LocalizeConfig
 from dinloc_jax.localization.localizer import Localizer
 from dinloc_jax.localization.mapping import MapConfig, MapError, build_map, load_map
 from dinloc_jax.localization.pipeline import DatasetQueries
+from dinloc_jax.localization.pose_correction import CORRECTED
 from dinloc_jax.localization.stages import reprojection_errors
 
 REAL_THRESHOLDS = ((0.05, 2.0), (0.1, 5.0), (0.25, 10.0))
@@ -119,8 +120,6 @@ def _source_row(rec) -> int:
     """The retrieved image (row of the per-image correspondences) of the chosen candidate: its own,
     a corrected candidate's source (`pose_correction.CORRECTED`), or for the pooled candidate the
     image with most PnP inliers."""
-    from dinloc_jax.localization.pose_correction import CORRECTED
-
     chosen = rec.candidates[rec.selected].db.removeprefix(CORRECTED)
     return rec.retrieved.index(chosen) if chosen in rec.retrieved else int(np.argmax(rec.inliers))
 

@@ -62,6 +62,14 @@ class Map:
     def image_slice(self, i: int) -> slice:
         return slice(int(self.kp_offsets[i]), int(self.kp_offsets[i + 1]))
 
+    def keypoint_points(self, i: int) -> np.ndarray:
+        """(P_i, 3) world points (m) of database image i's keypoints: their own depth's, else
+        their track's, NaN where neither is known."""
+        sl = self.image_slice(i)
+        xyz, track = self.kp_xyz[sl], self.kp_track[sl]
+        fallback = np.where(track[:, None] >= 0, self.track_xyz[np.maximum(track, 0)], np.nan)
+        return np.where(np.isfinite(xyz), xyz, fallback)
+
 
 def cache_dir(map_root: Path, dataset_root: Path) -> Path:
     """Feature caches of one dataset, inside the map folder."""

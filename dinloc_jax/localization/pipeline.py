@@ -13,7 +13,7 @@ import json
 import os
 import time
 import warnings
-from dataclasses import asdict
+from dataclasses import asdict, fields
 from pathlib import Path
 
 import jax
@@ -29,6 +29,7 @@ from dinloc_jax.localization.localizer import Localization, Localizer
 from dinloc_jax.localization.mapping import cache_dir, load_map
 from dinloc_jax.localization.records import QueryRecord, scan_records
 from dinloc_jax.localization.retrieval_oracle import RetrievalOracle
+from dinloc_jax.localization.variants import Variant
 from dinloc_jax.locks import run_lock
 from dinloc_jax.plugins import get_variant
 from dinloc_jax.scoring.scorer import Scorer
@@ -139,10 +140,6 @@ def _records(map_, ds, split: str, config: LocalizeConfig, todo: list[tuple[int,
 def _same_settings(old: dict, new: dict) -> bool:
     """Whether an earlier run's settings file `old` is `new`'s: a setting the earlier version did not
     have counts as equal when `new` has it at its default (the earlier run behaved as that default)."""
-    from dataclasses import fields
-
-    from dinloc_jax.localization.variants import Variant
-
     defaults = {"config": {f.name: f.default for f in fields(LocalizeConfig)},
                 "variant": {f.name: f.default for f in fields(Variant)}}
     if not isinstance(old, dict) or set(old) != set(new):

@@ -133,9 +133,7 @@ def map_points(loc, R: np.ndarray, t: np.ndarray, views: int, drop_dynamic: bool
     Xs, Ds = [], []
     for i in nearest_views(m.R, m.t, R, t, views):
         sl = m.image_slice(int(i))
-        xyz = m.kp_xyz[sl]
-        track = m.kp_track[sl]
-        xyz = np.where(np.isfinite(xyz), xyz, np.where(track[:, None] >= 0, m.track_xyz[np.maximum(track, 0)], np.nan))
+        xyz = m.keypoint_points(int(i))
         keep = np.all(np.isfinite(xyz), 1)
         if drop_dynamic:
             keep &= m.mask_category[int(i)][m.kp_instance[sl].astype(np.int64)] != DYNAMIC

@@ -201,10 +201,7 @@ def match_2d3d(extractor, query: Features, retrieved: Retrieved, db_features: li
         m = m[:N]
         n = len(m)
         sl = map_.image_slice(int(i))
-        xyz = map_.kp_xyz[sl][m[:, 1]]
-        track = map_.kp_track[sl][m[:, 1]]
-        fallback = np.where(track[:, None] >= 0, map_.track_xyz[np.maximum(track, 0)], np.nan)
-        xyz = np.where(np.isfinite(xyz), xyz, fallback)
+        xyz = map_.keypoint_points(int(i))[m[:, 1]]
         ok = np.all(np.isfinite(xyz), 1)
         uv[r, :n] = query.keypoints[m[:, 0]]
         X[r, :n] = np.where(ok[:, None], xyz, 0.0)
