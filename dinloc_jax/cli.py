@@ -52,6 +52,8 @@ LOCALIZE_OPTIONS = (
                                  "`dinloc train-retrieval`), auto (learned when the map has a head, else global) or "
                                  "oracle (the k database images that see most of the "
                                  "true view: measures what better retrieval could reach; needs query depth)"),
+    ("--retrieval-vlad-weight", "retrieval_vlad_weight", "learned retrieval: weight of the VLAD similarity of the "
+                                                         "local features added to the head's (0: the head alone)"),
     ("--seed", "seed", "seed of the RANSAC keys"),
     ("--pool", "pool", "add a PnP candidate from the matches of all k retrieved images pooled (hloc's problem)"),
     ("--correct", "correct", "correct the N candidates with most inliers by guided matching (the map points near "

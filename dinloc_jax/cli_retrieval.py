@@ -6,20 +6,27 @@ from __future__ import annotations
 
 
 def cmd_train_retrieval(args) -> int:
+    from dinloc_jax.features.local_vlad import VladConfig
     from dinloc_jax.features.retrieval_head import WhiteningConfig
-    from dinloc_jax.localization.retrieval_training import HEAD_FILE, train_retrieval
+    from dinloc_jax.localization.retrieval_training import HEAD_FILE, VLAD_FILE, train_retrieval
 
     config = WhiteningConfig(positive_overlap=args.positive_overlap, negative_overlap=args.negative_overlap,
                              shrinkage=args.shrinkage, dim=args.dim)
-    info = train_retrieval(args.map, config)
+    vlad = VladConfig(words=args.vlad_words) if args.vlad_words > 0 else None
+    info = train_retrieval(args.map, config, vlad=vlad)
     print(f"{args.map}/{HEAD_FILE}: {info['dim']}-D head from {info['images']} images, {info['positive_pairs']} "
           f"matching and {info['negative_pairs']} non-matching pairs; view overlaps {info['overlap_seconds']:.1f} s, "
           f"training {info['train_seconds']:.1f} s")
+    if "vlad" in info:
+        v = info["vlad"]
+        print(f"{args.map}/{VLAD_FILE}: {v['words']}-word VLAD codebook ({v['dim']}-D) from {v['descriptors']} "
+              f"database descriptors, {v['seconds']:.1f} s")
     return 0
 
 
 def train_retrieval_parser(sub) -> None:
     """`dinloc train-retrieval MAP [--dim D] [--shrinkage S] [--positive-overlap P] [--negative-overlap N]`."""
+    from dinloc_jax.features.local_vlad import VladConfig
     from dinloc_jax.features.retrieval_head import WhiteningConfig
 
     d = WhiteningConfig()
@@ -33,4 +40,6 @@ def train_retrieval_parser(sub) -> None:
                     help="two database images match when they see this share of each other's view")
     tr.add_argument("--negative-overlap", type=float, default=d.negative_overlap,
                     help="... and do not match below this share")
+    tr.add_argument("--vlad-words", type=int, default=VladConfig().words,
+                    help="codewords of the local features' VLAD learned beside the head (0: none)")
     tr.set_defaults(func=cmd_train_retrieval)

@@ -6,8 +6,9 @@ difference against the default, and the median seconds a query.
     python experiments/candidate_steps.py MAP DATASET --out OUT [--steps base correct3 ...] [--limit N]
 
 Steps (`query_static` with inloc, `query_dynamic` with d-inloc; k 10 / l 10 unless named), each
-on top of `base`: base (the defaults before session 6: `--retrieval global`), learned
-(`--retrieval learned`, what the default `auto` does on a map with a head), pool (`--pool`),
+on top of `base`: base (the defaults before session 6: `--retrieval global`), head (the learned
+head alone, session 6's default: `--retrieval learned --retrieval-vlad-weight 0`), learned
+(`--retrieval learned`: head + VLAD, what the default `auto` does on a map with a head), pool (`--pool`),
 correct3 (`--correct 3`), learned+correct3, k25 (k 25 / l 25), oracle (`--retrieval oracle`: the
 ceiling better retrieval can reach; needs the queries' depth and poses), hloc (hloc's InLoc recipe,
 `evaluation.hloc_recipe`).
@@ -34,6 +35,7 @@ from dinloc_jax.localization.records import read_records
 BASE = {"retrieval": "global"}      # the defaults before session 6 (retrieval by the global descriptor)
 STEPS = {
     "base": {},
+    "head": {"retrieval": "learned", "retrieval_vlad_weight": 0.0},
     "learned": {"retrieval": "learned"},
     "pool": {"pool": True},
     "correct3": {"correct": 3},

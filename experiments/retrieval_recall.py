@@ -25,6 +25,7 @@ from dinloc_jax.localization import stages
 from dinloc_jax.localization.config import LocalizeConfig
 from dinloc_jax.localization.localizer import Localizer
 from dinloc_jax.localization.mapping import load_map
+from dinloc_jax.localization.pipeline import DatasetQueries
 from dinloc_jax.localization.retrieval_oracle import RetrievalOracle
 from dinloc_jax.localization.retrieval_training import load_retrieval_head
 
@@ -33,16 +34,22 @@ def split_recall(loc: Localizer, dataset_root: Path, split: str, ks: list[int], 
                  limit: int | None = None, head=None) -> dict:
     """{"queries", "any": hits (Q,), HOW: {k: hits (Q,)}, HOW_first_rank: (Q,) rank of the first
     image over min_overlap (-1 none)} for one split; HOW is "unmasked" and "masked" (the global
-    descriptor), and "learned unmasked" / "learned masked" through `head` (a RetrievalHead) when given."""
+    descriptor), "learned unmasked" / "learned masked" through `head` (a RetrievalHead) when given, and
+    "learned+vlad ..." with the VLAD similarity of the local features added when the map has one."""
     ds = load(dataset_root, splits=(split, "db"), check_files=False)
     names = ds[split].names[:limit] if limit else ds[split].names
     oracle = RetrievalOracle(ds, split, loc.db_names)
+    queries = DatasetQueries(loc, ds, split)
     hows = ["unmasked", "masked"] + (["learned unmasked", "learned masked"] if head is not None else [])
+    vlad = loc.vlad if head is not None else None
+    if vlad is not None:
+        hows += ["learned+vlad unmasked", "learned+vlad masked"]
     ranks = {h: [] for h in hows}
     db_learned = head.apply(loc.map.global_desc) if head is not None else None
     any_hit = []
     for name in tqdm(names, desc=f"recall {split}", unit="query"):
         rgb = stages.read_query(ds, split, name, loc.size)
+        features = queries.features(name, rgb) if vlad is not None else None
         overlaps = oracle.overlaps(name)
         good = overlaps >= min_overlap
         any_hit.append(bool(good.any()))
@@ -53,8 +60,12 @@ def split_recall(loc: Localizer, dataset_root: Path, split: str, ks: list[int], 
             pairs = [(how, g, loc.map.global_desc)]
             if head is not None:
                 pairs.append((f"learned {how}", head.apply(g), db_learned))
+            if vlad is not None:
+                pairs.append((f"learned+vlad {how}", head.apply(g), db_learned))
             for label, q, db in pairs:
                 sim = cosine_similarity(q[None], db)[0]
+                if label.startswith("learned+vlad"):
+                    sim = sim + loc.local_similarity(features, keep)
                 order = np.lexsort((np.arange(len(sim)), -sim))
                 hit_at = np.flatnonzero(good[order])
                 ranks[label].append(int(hit_at[0]) if len(hit_at) else -1)
@@ -93,7 +104,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, required=True)
     a = p.parse_args(argv)
     map_ = load_map(a.map)
-    loc = Localizer(map_, LocalizeConfig(variant="d-inloc"))
+    loc = Localizer(map_, LocalizeConfig(variant="d-inloc", retrieval="global" if a.no_learned else "learned"))
     head = None if a.no_learned else load_retrieval_head(map_)
     results = {s: split_recall(loc, a.dataset, s, a.ks, a.min_overlap, a.limit, head) for s in a.splits}
     text = format_table(results, a.ks)

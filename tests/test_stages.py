@@ -439,3 +439,9 @@ def test_a_run_resumes_across_a_new_setting_at_its_default():
     assert not _same_settings({**old, "config": {**old["config"], "retrieval_k": 25}}, new)
     assert not _same_settings({k: v for k, v in old.items() if k != "map"}, new)
     assert not _same_settings(["not", "a", "dict"], new)
+    del old["config"]["retrieval_vlad_weight"]                    # a learned run from before the VLAD cue
+    assert not _same_settings(old, new)                           # ... ran without it: not resumed with it
+    head_only = {**new, "config": asdict(LocalizeConfig(variant="d-inloc", retrieval_vlad_weight=0.0))}
+    assert _same_settings(old, head_only)
+    global_old = {**old, "config": {**old["config"], "retrieval": "global"}}
+    assert _same_settings(global_old, {**new, "config": asdict(LocalizeConfig(variant="d-inloc", retrieval="global"))})

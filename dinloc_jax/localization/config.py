@@ -30,6 +30,8 @@ class LocalizeConfig:
     #                                  descriptor; "learned": through the head (an error when there is none);
     #                                  "oracle": the k that see most of the true view (a measurement: needs the
     #                                  dataset's query depth and poses)
+    retrieval_vlad_weight: float = 1.0  # learned retrieval ranks by head similarity + this x the VLAD similarity
+    #                                  of the local features (`features.local_vlad`; 0: the head alone)
     candidates: int = 10             # poses verified by rendering (l)
     prune: str | None = None         # a ranker checkpoint without render cues (`dinloc train-ranker --before-render`)
     #                                  choosing the l rendered among all PnP candidates (None: the most inliers)
@@ -71,6 +73,8 @@ class LocalizeConfig:
         get_variant(self.variant)
         if self.retrieval not in RETRIEVALS:
             raise ValueError(f"retrieval {self.retrieval!r}: choose one of {', '.join(RETRIEVALS)}")
+        if not self.retrieval_vlad_weight >= 0:
+            raise ValueError(f"retrieval_vlad_weight {self.retrieval_vlad_weight}: must be >= 0")
         if self.correct < 0 or self.correct_rounds < 1 or self.correct_views < 1 or not self.correct_radius_px > 0:
             raise ValueError(f"correct {self.correct}, correct_rounds {self.correct_rounds}, correct_views "
                              f"{self.correct_views}, correct_radius_px {self.correct_radius_px}: need correct >= 0, "

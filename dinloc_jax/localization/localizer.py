@@ -20,7 +20,7 @@ import numpy as np
 
 from dinloc_jax.data.dataset import load
 from dinloc_jax.features.local import Extractor, FeatureCache, Features
-from dinloc_jax.features.retrieval import GlobalDescriptor
+from dinloc_jax.features.retrieval import GlobalDescriptor, cosine_similarity
 from dinloc_jax.geometry.pose import Pose
 from dinloc_jax.localization import stages
 from dinloc_jax.localization.config import LocalizeConfig
@@ -30,7 +30,7 @@ from dinloc_jax.localization.pose_correction import CorrectionSettings, with_cor
 from dinloc_jax.localization.pose_fusion import fuse_agreeing
 from dinloc_jax.localization.records import Candidate, QueryRecord
 from dinloc_jax.localization.refinement_step import refine_selected
-from dinloc_jax.localization.retrieval_training import head_if_any, load_retrieval_head
+from dinloc_jax.localization.retrieval_training import head_if_any, load_retrieval_head, load_vlad
 from dinloc_jax.localization.shortlist_pruning import load_pruner, pruned_shortlist
 from dinloc_jax.localization.verification_cues import candidate_cues
 from dinloc_jax.masks.segmenters import Segmenter, make_segmenter
@@ -152,6 +152,8 @@ class Localizer:
                                else head_if_any(self.map) if config.retrieval == "auto" else None)
         self.database_desc = (self.map.global_desc if self.retrieval_head is None
                               else self.retrieval_head.apply(self.map.global_desc))
+        self.vlad = (load_vlad(self.map) if self.retrieval_head is not None and config.retrieval_vlad_weight > 0
+                     else None)       # (codebook, database VLADs (N, k D)) or None
         self.segmenter = segmenter if segmenter is not None else make_segmenter(config.segmenter)
         self.renderer = ColoredMeshRenderer(self.map.mesh_vertices, self.map.mesh_faces, self.map.mesh_colors)
         self.scorer = scorer if scorer is not None else make_scorer(config.scorer_name, config.scorer_checkpoint)
@@ -182,6 +184,20 @@ class Localizer:
         the map's learned head with `retrieval="learned"`; `keep` (H, W) bool: pixels to describe."""
         g = self.describer(rgb, keep)
         return g if self.retrieval_head is None else self.retrieval_head.apply(g)
+
+    def local_similarity(self, features: Features, keep: np.ndarray | None) -> np.ndarray | None:
+        """(N,) float64: `config.retrieval_vlad_weight` x the cosine similarity of the query's VLAD
+        (its keypoints on `keep` (H, W) bool pixels, all when None) with each database image's; None
+        when retrieval uses no VLAD (global retrieval, a map without one, weight 0)."""
+        if self.vlad is None:
+            return None
+        book, database = self.vlad
+        desc = features.descriptors
+        if keep is not None and len(features):
+            h, w = keep.shape
+            uv = np.round(features.keypoints).astype(np.int64)
+            desc = desc[keep[uv[:, 1].clip(0, h - 1), uv[:, 0].clip(0, w - 1)]]
+        return self.config.retrieval_vlad_weight * cosine_similarity(book.describe(desc)[None], database)[0]
 
     def store(self, cache: FeatureCache, key: str, feat: Features) -> None:
         """Writes `feat` to `cache`, or keeps it in `fresh` when this Localizer may not write."""
@@ -230,8 +246,9 @@ class Localizer:
             raise stages.StageFailure("no_ground_truth", "retrieval 'oracle' needs the query's true pose and depth: "
                                                          "run it through the dataset loop (`localize`)")
         if retrieved is None:
-            retrieved = stages.retrieve(self.describe, rgb, ~qm.dynamic if var.masks_in_retrieval else None,
-                                        self.database_desc, cfg.retrieval_k)
+            keep = ~qm.dynamic if var.masks_in_retrieval else None
+            retrieved = stages.retrieve(self.describe, rgb, keep, self.database_desc, cfg.retrieval_k,
+                                        self.local_similarity(feat, keep))
         tick("retrieval")
         raw = stages.match_2d3d(self.extractor, feat, retrieved, [self.db_features(int(i)) for i in retrieved.indices],
                                 self.map, image_size=self.size, max_correspondences=cfg.max_correspondences)

@@ -4,7 +4,9 @@
 The supervision is the ground truth the map already has: each database image's depth, lifted at
 its pose, says which other database images see the same surface (`database_overlaps`). The head
 is written to `MAP/retrieval.npz` (mean, projection) with `MAP/retrieval.json` (its settings,
-pair counts, seconds); `load_retrieval_head` reads it back.
+pair counts, seconds); `load_retrieval_head` reads it back. Beside it, the VLAD codebook of the
+map's local features (`features.local_vlad`) and the database images' VLADs go to
+`MAP/retrieval_vlad.npz` (`load_vlad`): learned retrieval ranks by the sum of both similarities.
 """
 
 from __future__ import annotations
@@ -19,11 +21,14 @@ from pathlib import Path
 import numpy as np
 
 from dinloc_jax.data.dataset import load
+from dinloc_jax.features.local import FeatureCache
+from dinloc_jax.features.local_vlad import VladCodebook, VladConfig, VladError, learn_codebook
 from dinloc_jax.features.retrieval_head import RetrievalHead, RetrievalHeadError, WhiteningConfig, learn_whitening
 from dinloc_jax.geometry.overlap import sample_points, view_overlap
-from dinloc_jax.localization.map_store import Map, MapError, load_map
+from dinloc_jax.localization.map_store import Map, MapError, cache_dir, load_map
+from dinloc_jax.masks.criteria import DYNAMIC
 
-HEAD_FILE, HEAD_INFO = "retrieval.npz", "retrieval.json"
+HEAD_FILE, HEAD_INFO, VLAD_FILE = "retrieval.npz", "retrieval.json", "retrieval_vlad.npz"
 OVERLAP_STRIDE_PX = 32        # each image's depth sampled every 32 px to lift its view (20 x 15 at 640 x 480)
 DEPTH_STRIDE_PX = 4           # the other images' depth kept every 4 px for the visibility test
 
@@ -45,9 +50,11 @@ def database_overlaps(dataset, names: list[str], R: np.ndarray, t: np.ndarray, p
     return out
 
 
-def train_retrieval(map_root: str | Path, config: WhiteningConfig = WhiteningConfig(), progress: bool = True) -> dict:
-    """Learns the retrieval head of the map at `map_root` from its database images and writes it
-    (atomically) beside the map; returns the info written to retrieval.json."""
+def train_retrieval(map_root: str | Path, config: WhiteningConfig = WhiteningConfig(), progress: bool = True,
+                    vlad: VladConfig | None = VladConfig()) -> dict:
+    """Learns the retrieval head of the map at `map_root` from its database images and, unless
+    `vlad` is None, the VLAD codebook of its local features (`train_vlad`); writes both (atomically)
+    beside the map and returns the info written to retrieval.json."""
     root = Path(map_root)
     map_ = load_map(root)
     ds = load(map_.info["dataset"], splits=("db",), check_files=False)
@@ -64,11 +71,81 @@ def train_retrieval(map_root: str | Path, config: WhiteningConfig = WhiteningCon
     info = {"method": "learned whitening (Radenovic et al. 2018)", "config": asdict(config), **counts,
             "images": len(names), "overlap_seconds": round(t1 - t0, 2),
             "train_seconds": round(time.perf_counter() - t1, 2)}
+    (root / VLAD_FILE).unlink(missing_ok=True)        # a codebook of an older head must not outlive it
+    if vlad is not None:
+        info["vlad"] = train_vlad(map_, vlad, progress)
     tmp = root / (HEAD_FILE + ".tmp.npz")
     np.savez(tmp, mean=head.mean, projection=head.projection)
     os.replace(tmp, root / HEAD_FILE)
     _write_json(root / HEAD_INFO, info)
     return info
+
+
+def database_descriptors(map_: Map, progress: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """desc (n, D) float32 and image (n,) int64: the local descriptors of the map's database
+    images off dynamic masks, from the map's feature cache (extracted and cached again where an
+    entry is missing, e.g. a map copied without its cache). A `MapError` when they do not fit the
+    map's keypoints."""
+    from tqdm import tqdm
+
+    from dinloc_jax.features.local import Extractor
+
+    cache = FeatureCache(cache_dir(map_.root, Path(map_.info["dataset"])), map_.config.features)
+    ds, extractor = None, None
+    descs, images = [], []
+    for i, name in enumerate(tqdm(map_.db_names, desc="VLAD descriptors", unit="img", disable=not progress)):
+        feat = cache.get(f"db/{name}")
+        if feat is None:
+            ds = ds or load(map_.info["dataset"], splits=("db",), check_files=False)
+            extractor = extractor or Extractor(map_.config.features, map_.config.max_keypoints)
+            feat = extractor.extract(ds.read_rgb("db", str(name)))
+            cache.put_many({f"db/{name}": feat})
+        sl = map_.image_slice(i)
+        if len(feat) != sl.stop - sl.start:
+            raise MapError(f"{cache.path}: the features of database image {name} ({len(feat)}) do not fit the "
+                           f"map's {sl.stop - sl.start} keypoints; rebuild it with `dinloc build-map --force`")
+        keep = map_.mask_category[i][map_.kp_instance[sl].astype(np.int64)] != DYNAMIC
+        descs.append(feat.descriptors[keep])
+        images.append(np.full(int(keep.sum()), i, np.int64))
+    return np.concatenate(descs).astype(np.float32), np.concatenate(images)
+
+
+def train_vlad(map_: Map, config: VladConfig = VladConfig(), progress: bool = False) -> dict:
+    """Learns the VLAD codebook on the database descriptors (`database_descriptors`), describes
+    every database image with it and writes `MAP/retrieval_vlad.npz` (centres, power, database
+    VLADs as float16); returns {"words", "dim", "descriptors", "seconds"}. A `MapError` when the
+    map has too few descriptors."""
+    t0 = time.perf_counter()
+    desc, image = database_descriptors(map_, progress)
+    try:
+        book = learn_codebook(desc, config)
+    except VladError as e:
+        raise MapError(f"{map_.root}: {e}") from None
+    database = book.describe_many(desc, image, len(map_.db_names))
+    tmp = Path(map_.root) / (VLAD_FILE + ".tmp.npz")
+    np.savez(tmp, centres=book.centres, power=np.float64(book.power), database=database.astype(np.float16))
+    os.replace(tmp, Path(map_.root) / VLAD_FILE)
+    return {"words": config.words, "dim": book.dim, "descriptors": int(len(desc)), "config": asdict(config),
+            "seconds": round(time.perf_counter() - t0, 2)}
+
+
+def load_vlad(map_: Map) -> tuple[VladCodebook, np.ndarray] | None:
+    """The map's VLAD codebook and database VLADs (N, k D) float32 (`train_vlad`), or None when the
+    map has none (built before VLAD retrieval: `dinloc train-retrieval MAP` adds it). A `MapError`
+    when the file cannot be read or does not fit the map."""
+    path = Path(map_.root) / VLAD_FILE
+    if not path.exists():
+        return None
+    try:
+        with np.load(path) as f:
+            book = VladCodebook(np.asarray(f["centres"], np.float32), float(f["power"]))
+            database = np.asarray(f["database"], np.float32)
+    except (OSError, ValueError, KeyError, EOFError, VladError) as e:
+        raise MapError(f"{path}: cannot be read ({e}); run `dinloc train-retrieval {map_.root}` again") from None
+    if database.shape != (len(map_.db_names), book.dim):
+        raise MapError(f"{path}: VLADs {database.shape} do not fit the map's {len(map_.db_names)} images of "
+                       f"{book.dim}-D; run `dinloc train-retrieval {map_.root}` again")
+    return book, database
 
 
 def _write_json(path: Path, data: dict) -> None:

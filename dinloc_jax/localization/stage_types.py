@@ -29,7 +29,8 @@ class QueryMasks(NamedTuple):
 
 
 class Retrieved(NamedTuple):
-    """indices (k,) int64 of the database images, best first; similarity (k,) float32 (cosine)."""
+    """indices (k,) int64 of the database images, best first; similarity (k,) float32 (cosine; with
+    the VLAD cue of learned retrieval, the sum of both)."""
     indices: np.ndarray
     similarity: np.ndarray
 

@@ -173,13 +173,19 @@ def query_keypoints(features: Features, query_masks: QueryMasks | None, pad_to: 
     return features
 
 
-def retrieve(describer, rgb: np.ndarray, keep: np.ndarray | None, database_desc: np.ndarray, k: int) -> Retrieved:
+def retrieve(describer, rgb: np.ndarray, keep: np.ndarray | None, database_desc: np.ndarray, k: int,
+             local_similarity: np.ndarray | None = None) -> Retrieved:
     """Top-k database images by the global descriptor (line 16); `keep` (H, W) bool leaves the
-    other pixels out of the query's descriptor (None: the whole image)."""
-
+    other pixels out of the query's descriptor (None: the whole image). local_similarity (N,),
+    optional: added to the descriptor's cosine similarity before ranking (the VLAD cue of
+    learned retrieval); the similarities returned are the sums. Ties by index."""
     g = describer(rgb, keep)[None]
-    idx = top_k(g, database_desc, k)[0]
-    return Retrieved(idx, cosine_similarity(g, database_desc[idx])[0].astype(np.float32))
+    if local_similarity is None:
+        idx = top_k(g, database_desc, k)[0]
+        return Retrieved(idx, cosine_similarity(g, database_desc[idx])[0].astype(np.float32))
+    sim = cosine_similarity(g, database_desc)[0] + np.asarray(local_similarity, np.float64)
+    idx = np.argsort(-sim, kind="stable")[:k]
+    return Retrieved(idx, sim[idx].astype(np.float32))
 
 
 def match_2d3d(extractor, query: Features, retrieved: Retrieved, db_features: list[Features], map_, *,
