@@ -179,6 +179,7 @@ def test_retrieval_recall_script(tiny_map, tiny_dataset, tmp_path):
     first = np.array(r["unmasked_first_rank"])
     assert np.all(first[np.array(r["any"])] >= 0) and np.all(first[~np.array(r["any"])] == -1)
     assert "recall@5" in (tmp_path / "recall.md").read_text()
+    assert len(r["learned+vlad masked_first_rank"]) == 3              # the map's VLAD cue, beside the head alone
 
 
 def test_hloc_recipe_script(tiny_map, tiny_dataset, tmp_path):
