@@ -7,7 +7,7 @@ refinement, no verification: `evaluation.hloc_recipe`).
 
     python benchmarks/bench_pipeline.py [--map out/small_map --data out/small] [--split query_dynamic]
                                         [--variant d-inloc] [--queries 12] [--k 10] [--candidates 10]
-                                        [--correct 0]
+                                        [--correct 0] [--retrieval-vlad-weight 1]
 
 Without a map at --map (run `make demo` first for the `small` numbers), it generates `tiny`
 and builds its map in a temporary folder (~2 minutes).
@@ -57,6 +57,8 @@ def main():
     ap.add_argument("--k", type=int, default=10, help="retrieved database images")
     ap.add_argument("--candidates", type=int, default=10, help="poses verified by rendering (l)")
     ap.add_argument("--correct", type=int, default=0, help="candidates corrected by guided matching (--correct)")
+    ap.add_argument("--retrieval-vlad-weight", type=float, default=LocalizeConfig().retrieval_vlad_weight,
+                    help="weight of the local features' VLAD in learned retrieval (0: the head alone)")
     args = ap.parse_args()
     try:
         map_ = load_map(args.map)
@@ -70,7 +72,8 @@ def main():
         generate("tiny", 0, data, progress=True)
         map_ = build_map(data, tmp / "tiny_map")
     ds = load(data, splits=(args.split,), check_files=False)
-    cfg = LocalizeConfig(variant=args.variant, retrieval_k=args.k, candidates=args.candidates, correct=args.correct)
+    cfg = LocalizeConfig(variant=args.variant, retrieval_k=args.k, candidates=args.candidates, correct=args.correct,
+                         retrieval_vlad_weight=args.retrieval_vlad_weight)
     queries = DatasetQueries(Localizer(map_, cfg), ds, args.split)
     loc = queries.loc
     names = ds[args.split].names[: args.queries + 1]
@@ -94,7 +97,8 @@ def main():
 
     total_mean = float(np.mean(totals))
     table = Table(title=f"{args.variant} on {data.name}/{args.split}: {len(totals)} queries, "
-                        f"k={cfg.retrieval_k} retrieved, l={cfg.candidates} candidates, {cfg.correct} corrected")
+                        f"k={cfg.retrieval_k} retrieved, l={cfg.candidates} candidates, {cfg.correct} corrected, "
+                        f"VLAD weight {cfg.retrieval_vlad_weight}")
     for col in ("stage", "median s/query", "mean s/query", "share of mean"):
         table.add_column(col, justify="right")
     for s in STAGES:
