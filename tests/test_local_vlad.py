@@ -50,10 +50,20 @@ def test_vlad_against_loop_reference(seed):
 
 
 def test_assign_is_the_float64_argmax_ties_to_the_lower_word(seed):
+    from dinloc_jax.features.local_vlad import AMBIGUOUS_GAP
+
     rng = np.random.default_rng(seed)
-    c = _unit(rng.normal(size=(9, 16)))
-    x = _unit(rng.normal(size=(300, 16)))
-    np.testing.assert_array_equal(assign(x, c), np.argmax(x @ c.T, axis=1))
+    c = _unit(rng.normal(size=(9, 16))).astype(np.float32)
+    x = _unit(rng.normal(size=(300, 16))).astype(np.float32)
+    exact = np.array([max(range(9), key=lambda j: (sum(float(a) * float(b) for a, b in zip(row, c[j])), -j))
+                      for row in x])                              # float64 loop, first index on ties
+    np.testing.assert_array_equal(assign(x, c), exact)
+    near = _unit(c[3] + 0.3 * AMBIGUOUS_GAP * rng.normal(size=16)).astype(np.float32)
+    close = np.stack([c[3], near, c[5]])                        # words 0 and 1 within the gap: decided exactly
+    pts = _unit(c[3][None] + 1e-4 * rng.normal(size=(50, 16))).astype(np.float32)
+    ref = np.argmax((pts.astype(np.float64)[:, None, :] * close.astype(np.float64)[None]).sum(-1), axis=1)
+    np.testing.assert_array_equal(assign(pts, close), ref)
+    assert assign(np.zeros((0, 16), np.float32), c).shape == (0,)
     twin = np.stack([c[0], c[0], c[1]])                    # words 0 and 1 equal: their points go to 0
     assert set(assign(c[[0, 0, 1]], twin).tolist()) == {0, 2}
 

@@ -220,7 +220,7 @@ def test_the_plus_plus_variants_select_with_the_shipped_ranker(tiny_map, tiny_da
 
     assert SHIPPED_RANKER.with_suffix(".npz").stat().st_size < 5 * 2 ** 20
     _, provenance = load_ranker(SHIPPED_RANKER)
-    assert "medium" in provenance["trained_on"] and provenance["dropped_cues"] == []
+    assert "medium" in provenance["trained_on"] and provenance["dropped_cues"] == ["retrieval_similarity"]
     ds = load_dataset(tiny_dataset)
     rgb = ds.read_rgb("query_static", ds["query_static"].names[1])
     loc = Localizer(tiny_map, LocalizeConfig(variant="inloc++"))
@@ -228,4 +228,8 @@ def test_the_plus_plus_variants_select_with_the_shipped_ranker(tiny_map, tiny_da
     res = loc.localize(rgb)
     first = int(TrainedRanker.load(SHIPPED_RANKER).rank([c.cues for c in res.candidates])[0])
     assert res.selected == first and res.candidates[first].rank == 0
+    rescaled = [{**c.cues, "retrieval_similarity": 2.0 * (c.cues["retrieval_similarity"] or 0.0) + 0.5}
+                for c in res.candidates]                  # another retrieval method's scale: the same order
+    np.testing.assert_array_equal(TrainedRanker.load(SHIPPED_RANKER).rank(rescaled),
+                                  TrainedRanker.load(SHIPPED_RANKER).rank([c.cues for c in res.candidates]))
     assert Localizer(tiny_map, LocalizeConfig(variant="inloc")).ranker is None

@@ -10,9 +10,10 @@ VLAD is made from the keypoints it already extracted for matching: with its dyna
 left out, a person in front of the camera does not enter it. Retrieval ranks by the sum of the
 two cosine similarities (`localization.retrieval_training`).
 
-Assignment and products run BLAS-free (fixed-order float64 sums, like
-`retrieval.cosine_similarity`), so a VLAD, and a ranking made from it, does not depend on the
-CPU's BLAS kernels or thread count. Training uses BLAS products (it runs once; its result is stored).
+Assignment is decided exactly where BLAS rounding could matter (`assign`) and similarities are
+BLAS-free (`retrieval.cosine_similarity`), so a VLAD, and a ranking made from it, does not depend
+on the CPU's BLAS kernels or thread count. Training uses BLAS products (it runs once; its result
+is stored).
 """
 
 from __future__ import annotations
@@ -60,11 +61,15 @@ class VladCodebook:
         c = np.asarray(self.centres, np.float32)
         if d.ndim != 2 or (len(d) and d.shape[1] != c.shape[1]):
             raise VladError(f"VLAD: descriptors {d.shape} do not fit a codebook of {c.shape[1]}-D words")
-        sums = np.zeros((count, len(c), c.shape[1]), np.float64)
-        for s in range(0, len(d), 8192):
-            part = d[s:s + 8192]
-            a = assign(part, c)
-            np.add.at(sums, (np.asarray(image[s:s + 8192], np.int64), a), part.astype(np.float64) - c[a])
+        k, dim = c.shape
+        sums = np.zeros((count * k, dim), np.float64)
+        if len(d):
+            key = np.asarray(image, np.int64) * k + assign(d, c)            # (image, word) of each descriptor
+            order = np.argsort(key, kind="stable")
+            cells, starts, counts = np.unique(key[order], return_index=True, return_counts=True)
+            totals = np.add.reduceat(d[order].astype(np.float64), starts, axis=0)
+            sums[cells] = totals - counts[:, None] * c[cells % k].astype(np.float64)   # sums of residuals
+        sums = sums.reshape(count, k, dim)
         sums /= np.maximum(np.linalg.norm(sums, axis=2, keepdims=True), 1e-12)     # intra-normalisation
         flat = sums.reshape(count, -1)
         flat = np.sign(flat) * np.abs(flat) ** self.power
@@ -72,9 +77,29 @@ class VladCodebook:
         return flat.astype(np.float32)
 
 
+AMBIGUOUS_GAP = 1e-3   # a BLAS float32 best-vs-second gap below this is decided again exactly
+
+
 def assign(desc: np.ndarray, centres: np.ndarray) -> np.ndarray:
-    """(n,) int64: the codeword of largest dot product with each descriptor (n, D), ties to the
-    lower index; fixed-order float64 sums (no BLAS)."""
+    """(n,) int64: the codeword of largest dot product with each unit descriptor (n, D) (unit
+    centres (k, D)), ties to the lower index, the same on any CPU: a float32 BLAS product decides
+    where the best word leads the second by >= AMBIGUOUS_GAP (BLAS rounding, ~1e-6 for unit
+    vectors, cannot flip such a lead); the other rows are decided by fixed-order float64 sums."""
+    d, c = np.asarray(desc, np.float32), np.asarray(centres, np.float32)
+    if len(d) == 0:
+        return np.zeros(0, np.int64)
+    sim = d @ c.T
+    out = np.argmax(sim, axis=1).astype(np.int64)
+    if c.shape[0] > 1:
+        top2 = -np.partition(-sim, 1, axis=1)[:, :2]
+        rows = np.flatnonzero(top2[:, 0] - top2[:, 1] < AMBIGUOUS_GAP)
+        if len(rows):
+            out[rows] = _exact_assign(d[rows], c)
+    return out
+
+
+def _exact_assign(desc: np.ndarray, centres: np.ndarray) -> np.ndarray:
+    """`assign` by fixed-order float64 sums (no BLAS), first index on ties."""
     d, c = np.asarray(desc, np.float64), np.asarray(centres, np.float64)
     out = np.empty(len(d), np.int64)
     chunk = max(1, (1 << 22) // max(1, c.size))

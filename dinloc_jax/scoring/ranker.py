@@ -39,7 +39,8 @@ RANKER_FEATURES = (tuple(CUE_NAMES) + tuple(f"has_{c}" for c in OPTIONAL)
                    + ("dense_error_gap", "log_inliers_gap", "agreement_share"))
 RENDER_CUES = ("dense_error", "render_valid_share", "refine_cost_change")
 # The ranker the `inloc++` / `d-inloc++` variants select with (`ranker="shipped"`): linear, trained on
-# `small` seeds 0-2 (its json says how), evaluated on `medium` (docs/results/learned-scorer.md).
+# `small` seeds 0-2 without the retrieval similarity (its json says how), evaluated on `medium`
+# (docs/results/learned-scorer.md).
 SHIPPED_RANKER = Path(__file__).resolve().parents[1] / "weights" / "ranker_linear"
 RANKER_VERSION = 1
 MODELS = ("linear", "mlp")
