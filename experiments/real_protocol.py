@@ -56,6 +56,11 @@ LOCALIZE = {
     "inloc --correct 3 --refine, dsift features, tolerance 0.01": ({"correct": 3, "refine_features": "dsift",
                                                                     "selection_tolerance": 0.01}, True),
     "inloc, the shipped ranker (as inloc++)": ({"ranker": "shipped"}, False),
+    "inloc, global retrieval (the default before session 6)": ({"retrieval": "global"}, False),
+    "inloc --refine, dsift features, tolerance 0.01, global retrieval (--preset real)": (
+        {"refine_features": "dsift", "selection_tolerance": 0.01, "retrieval": "global"}, True),
+    "inloc --correct 3, global retrieval": ({"correct": 3, "retrieval": "global"}, False),
+    "inloc, the shipped ranker (as inloc++), global retrieval": ({"ranker": "shipped", "retrieval": "global"}, False),
     "inloc --fuse": ({"fuse": True}, False),
     "inloc --fuse --refine": ({"fuse": True}, True),
 }
