@@ -282,6 +282,8 @@ def main(argv: list[str] | None = None) -> int:
         reported = [s for s in splits[data] if s != "tune"]
         if chosen is not None and reported:
             setting = (converter[data], chosen)
+            for s in splits[data]:                           # the "before" rows need its runs (cached)
+                run_one(data, s, *BEFORE[data], args.out)
             report.append(miss_report(data, reported, setting, args.out))
             report.append(paired_report(data, splits[data], setting, args.localize, args.out))
     report.insert(0, f"Chosen on the tuning splits: {chosen}; 7-Scenes converter: {converter.get('7scenes')}.\n")
