@@ -153,7 +153,10 @@ def test_map_vlad_end_to_end(tiny_map, tiny_dataset, tmp_path):
     bare = tmp_path / "bare_map"
     shutil.copytree(tiny_map, bare, ignore=shutil.ignore_patterns("cache"))
     (bare / VLAD_FILE).unlink()
-    assert load_vlad(load_map(bare)) is None                # an older map: the head alone
+    assert load_vlad(load_map(bare)) is None                # an older map: the head alone, said once
+    with pytest.warns(UserWarning, match="retrieving by the head alone.*dinloc train-retrieval"):
+        older = Localizer(bare, LocalizeConfig(retrieval="learned"))
+    assert older.vlad is None and older.retrieval_head is not None
     assert main(["train-retrieval", str(bare), "--vlad-words", "16"]) == 0   # features re-extracted
     assert load_vlad(load_map(bare))[0].centres.shape[0] == 16
     assert main(["train-retrieval", str(bare), "--vlad-words", "0"]) == 0

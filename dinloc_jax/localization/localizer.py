@@ -30,7 +30,7 @@ from dinloc_jax.localization.pose_correction import CorrectionSettings, with_cor
 from dinloc_jax.localization.pose_fusion import fuse_agreeing
 from dinloc_jax.localization.records import Candidate, QueryRecord
 from dinloc_jax.localization.refinement_step import refine_selected
-from dinloc_jax.localization.retrieval_training import head_if_any, load_retrieval_head, load_vlad
+from dinloc_jax.localization.retrieval_training import head_if_any, load_retrieval_head, vlad_if_any
 from dinloc_jax.localization.shortlist_pruning import load_pruner, pruned_shortlist
 from dinloc_jax.localization.verification_cues import candidate_cues
 from dinloc_jax.masks.segmenters import Segmenter, make_segmenter
@@ -152,7 +152,7 @@ class Localizer:
                                else head_if_any(self.map) if config.retrieval == "auto" else None)
         self.database_desc = (self.map.global_desc if self.retrieval_head is None
                               else self.retrieval_head.apply(self.map.global_desc))
-        self.vlad = (load_vlad(self.map) if self.retrieval_head is not None and config.retrieval_vlad_weight > 0
+        self.vlad = (vlad_if_any(self.map) if self.retrieval_head is not None and config.retrieval_vlad_weight > 0
                      else None)       # (codebook, database VLADs (N, k D)) or None
         self.segmenter = segmenter if segmenter is not None else make_segmenter(config.segmenter)
         self.renderer = ColoredMeshRenderer(self.map.mesh_vertices, self.map.mesh_faces, self.map.mesh_colors)

@@ -190,3 +190,14 @@ def head_if_any(map_: Map) -> RetrievalHead | None:
     except MapError as e:
         warnings.warn(f"{e} (--retrieval auto: retrieving by the global descriptor)", stacklevel=2)
         return None
+
+
+def vlad_if_any(map_: Map) -> tuple[VladCodebook, np.ndarray] | None:
+    """`load_vlad` for learned retrieval, with a warning when the map has a head but no VLAD (trained
+    before the VLAD cue): retrieval then uses the head alone, as it did then."""
+    found = load_vlad(map_)
+    if found is None:
+        warnings.warn(f"{map_.root}: the map's retrieval head has no VLAD of the local features beside it "
+                      f"(trained before the VLAD cue): retrieving by the head alone; `dinloc train-retrieval "
+                      f"{map_.root}` adds it", stacklevel=2)
+    return found
