@@ -233,3 +233,22 @@ def test_the_plus_plus_variants_select_with_the_shipped_ranker(tiny_map, tiny_da
     np.testing.assert_array_equal(TrainedRanker.load(SHIPPED_RANKER).rank(rescaled),
                                   TrainedRanker.load(SHIPPED_RANKER).rank([c.cues for c in res.candidates]))
     assert Localizer(tiny_map, LocalizeConfig(variant="inloc")).ranker is None
+
+
+def test_a_run_records_its_ranker_checkpoint_and_restarts_when_it_changed(tiny_map, tiny_dataset, tmp_path):
+    """The settings beside a run hold the ranker's checksum, not only its name ("shipped" can change
+    between versions): a resumed run made with other ranker weights starts over."""
+    from dinloc_jax import LocalizeConfig
+    from dinloc_jax.localization.pipeline import localize
+    from dinloc_jax.scoring.ranker import ranker_checksum
+
+    out = tmp_path / "r.txt"
+    localize(tiny_map, tiny_dataset, "query_static", out, LocalizeConfig(variant="inloc++"), limit=1, progress=False)
+    cfg_path = out.with_name("r.txt.config.json")
+    cfg = json.loads(cfg_path.read_text())
+    assert cfg["ranker_sha1"] == ranker_checksum("shipped") and "prune_sha1" not in cfg
+    localize(tiny_map, tiny_dataset, "query_static", out, LocalizeConfig(variant="inloc++"), limit=1, progress=False)
+    cfg_path.write_text(json.dumps({**cfg, "ranker_sha1": "0" * 40}))     # as if made with other weights
+    with pytest.warns(UserWarning, match="other settings.*starting over"):
+        localize(tiny_map, tiny_dataset, "query_static", out, LocalizeConfig(variant="inloc++"), limit=1,
+                 progress=False)

@@ -32,6 +32,7 @@ from dinloc_jax.localization.retrieval_oracle import RetrievalOracle
 from dinloc_jax.localization.variants import Variant
 from dinloc_jax.locks import run_lock
 from dinloc_jax.plugins import get_variant
+from dinloc_jax.scoring.ranker import ranker_checksum
 from dinloc_jax.scoring.scorer import Scorer
 
 
@@ -209,6 +210,10 @@ def localize(map_root: str | Path, dataset_root: str | Path, split: str, out: st
             "map": str(Path(map_root).resolve()), "dataset": str(ds.root.resolve()), "split": split}
     if scorer is not None:
         meta["scorer_object"] = scorer.name
+    ranker = config.ranker or get_variant(config.variant).ranker
+    for key, ckpt in (("ranker_sha1", ranker), ("prune_sha1", config.prune)):
+        if ckpt:                        # the checkpoint's content, not only its name (a shipped one can change)
+            meta[key] = ranker_checksum(ckpt)
     with run_lock(out, "dinloc localize"):
         done = _resume(log, cfg_path, meta)
         todo = [(k, n) for k, n in enumerate(names) if n not in done]

@@ -201,6 +201,14 @@ def load_ranker(path: str | Path) -> tuple[dict, dict]:
     return arrays, meta.get("provenance", {})
 
 
+def ranker_checksum(path: str | Path) -> str:
+    """The sha1 of a ranker checkpoint's arrays ("shipped": SHIPPED_RANKER), as `load_ranker` checks
+    it: what a results file records so that a resumed run notices a changed checkpoint."""
+    load_ranker(SHIPPED_RANKER if str(path) == "shipped" else path)          # a RankerError if unusable
+    js = (SHIPPED_RANKER if str(path) == "shipped" else Path(path).with_suffix("")).with_suffix(".json")
+    return str(json.loads(js.read_text())["sha1"])
+
+
 def dropped_cues(provenance: dict) -> tuple[str, ...]:
     """The cues a checkpoint was trained without (its provenance's "dropped_cues"; () for none)."""
     return tuple(provenance.get("dropped_cues", ()))
