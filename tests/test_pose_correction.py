@@ -80,8 +80,10 @@ def test_guided_matches_equal_a_brute_force_reference(seed):
     jax.config.update("jax_default_matmul_precision", "highest")
     rng = np.random.default_rng(seed)
     R, t, X, desc, q_uv, q_desc = _scene(rng, 300, 300)
-    # the start pose off by ~1 deg and 3 cm, some points and keypoints invalid, some map points unrelated
-    R0, t0 = _rotation(rng, 1.0) @ R, t + rng.normal(0, 0.03, 3)
+    # the start pose turned 1 deg about its camera centre and moved ~3 cm (projections move <~ 15 px
+    # whatever the draw), some points and keypoints invalid, some map points unrelated
+    turn = _rotation(rng, 1.0)
+    R0, t0 = turn @ R, turn @ t + rng.normal(0, 0.03, 3)
     X = np.concatenate([X, rng.normal(0, 3, (100, 3)).astype(np.float32)])
     desc = np.concatenate([desc, _unit(rng, 100, desc.shape[1])])
     X_valid, q_valid = rng.random(len(X)) > 0.1, rng.random(len(q_uv)) > 0.1
