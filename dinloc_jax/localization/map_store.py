@@ -70,6 +70,12 @@ class Map:
         fallback = np.where(track[:, None] >= 0, self.track_xyz[np.maximum(track, 0)], np.nan)
         return np.where(np.isfinite(xyz), xyz, fallback)
 
+    def keypoint_dynamic(self, i: int) -> np.ndarray:
+        """(P_i,) bool: database image i's keypoints on a mask of the dynamic category."""
+        from dinloc_jax.masks.criteria import DYNAMIC
+
+        return self.mask_category[i][self.kp_instance[self.image_slice(i)].astype(np.int64)] == DYNAMIC
+
 
 def cache_dir(map_root: Path, dataset_root: Path) -> Path:
     """Feature caches of one dataset, inside the map folder."""

@@ -31,7 +31,6 @@ from dinloc_jax.localization import stages
 from dinloc_jax.localization.pooled_candidates import pad_columns
 from dinloc_jax.localization.stage_types import Correspondences, PoseCandidates
 from dinloc_jax.localization.texture_views import nearest_views
-from dinloc_jax.masks.criteria import DYNAMIC
 
 CORRECTED = "(corrected) "     # prefix of a corrected candidate's `db` name in records
 MAP_POINTS = 4096              # map points a candidate (the first, nearest view first)
@@ -132,11 +131,10 @@ def map_points(loc, R: np.ndarray, t: np.ndarray, views: int, drop_dynamic: bool
     m = loc.map
     Xs, Ds = [], []
     for i in nearest_views(m.R, m.t, R, t, views):
-        sl = m.image_slice(int(i))
         xyz = m.keypoint_points(int(i))
         keep = np.all(np.isfinite(xyz), 1)
         if drop_dynamic:
-            keep &= m.mask_category[int(i)][m.kp_instance[sl].astype(np.int64)] != DYNAMIC
+            keep &= ~m.keypoint_dynamic(int(i))
         keep &= in_view(np.nan_to_num(xyz), loc.K, loc.size, R, t)
         Xs.append(xyz[keep])
         Ds.append(loc.db_features(int(i)).descriptors[keep])

@@ -26,7 +26,6 @@ from dinloc_jax.features.local_vlad import VladCodebook, VladConfig, VladError, 
 from dinloc_jax.features.retrieval_head import RetrievalHead, RetrievalHeadError, WhiteningConfig, learn_whitening
 from dinloc_jax.geometry.overlap import sample_points, view_overlap
 from dinloc_jax.localization.map_store import Map, MapError, cache_dir, load_map
-from dinloc_jax.masks.criteria import DYNAMIC
 
 HEAD_FILE, HEAD_INFO, VLAD_FILE = "retrieval.npz", "retrieval.json", "retrieval_vlad.npz"
 OVERLAP_STRIDE_PX = 32        # each image's depth sampled every 32 px to lift its view (20 x 15 at 640 x 480)
@@ -104,7 +103,7 @@ def database_descriptors(map_: Map, progress: bool = False) -> tuple[np.ndarray,
         if len(feat) != sl.stop - sl.start:
             raise MapError(f"{cache.path}: the features of database image {name} ({len(feat)}) do not fit the "
                            f"map's {sl.stop - sl.start} keypoints; rebuild it with `dinloc build-map --force`")
-        keep = map_.mask_category[i][map_.kp_instance[sl].astype(np.int64)] != DYNAMIC
+        keep = ~map_.keypoint_dynamic(i)
         descs.append(feat.descriptors[keep])
         images.append(np.full(int(keep.sum()), i, np.int64))
     return np.concatenate(descs).astype(np.float32), np.concatenate(images)
