@@ -56,6 +56,8 @@ LOCALIZE_OPTIONS = (
                                                          "local features added to the head's (0: the head alone)"),
     ("--seed", "seed", "seed of the RANSAC keys"),
     ("--pool", "pool", "add a PnP candidate from the matches of all k retrieved images pooled (hloc's problem)"),
+    ("--covisible", "covisible", "add a PnP candidate for each cluster of retrieved images that share at least N "
+                                 "map tracks (covisibility), their matches pooled (0: none)"),
     ("--correct", "correct", "correct the N candidates with most inliers by guided matching (the map points near "
                              "each pose projected into the query, matched within a radius, PnP again); each corrected "
                              "pose joins the candidates"),

@@ -9,10 +9,13 @@ Steps (`query_static` with inloc, `query_dynamic` with d-inloc; k 10 / l 10 unle
 on top of `base`: base (the defaults before session 6: `--retrieval global`), head (the learned
 head alone, session 6's default: `--retrieval learned --retrieval-vlad-weight 0`), learned
 (`--retrieval learned`: head + VLAD, what the default `auto` does on a map with a head), pool (`--pool`),
-correct3 (`--correct 3`), learned+correct3, k25 (k 25 / l 25), oracle (`--retrieval oracle`: the
+correct3 (`--correct 3`), learned+correct3, learned+pool, learned+covisibleN (`--covisible N`: one pooled
+candidate per cluster of retrieved images sharing >= N map tracks), k25 (k 25 / l 25), oracle (`--retrieval oracle`: the
 ceiling better retrieval can reach; needs the queries' depth and poses), hloc (hloc's InLoc recipe,
 `evaluation.hloc_recipe`).
-Runs resume (`dinloc localize`'s records); OUT/<step>-<static|dynamic>.txt, OUT/table.md, OUT/metrics.json.
+`--against STEP` names the row the paired differences are taken against (default base; `learned` for
+the steps on top of today's retrieval). Runs resume (`dinloc localize`'s records);
+OUT/<step>-<static|dynamic>.txt, OUT/table.md, OUT/metrics.json.
 """
 
 from __future__ import annotations
@@ -40,6 +43,9 @@ STEPS = {
     "pool": {"pool": True},
     "correct3": {"correct": 3},
     "learned+correct3": {"retrieval": "learned", "correct": 3},
+    "learned+pool": {"retrieval": "learned", "pool": True},
+    "learned+covisible1": {"retrieval": "learned", "covisible": 1},
+    "learned+covisible10": {"retrieval": "learned", "covisible": 10},
     "k25": {"retrieval_k": 25, "candidates": 25},
     "oracle": {"retrieval": "oracle"},
     "hloc": None,
@@ -84,16 +90,17 @@ def _diff(a: np.ndarray, b: np.ndarray) -> str:
     return f"{c.difference:+.1f} [{c.ci95[0]:+.1f}, {c.ci95[1]:+.1f}] ({c.won}/{c.lost}, {sig})"
 
 
-def format_table(metrics: dict[str, dict[str, dict]]) -> str:
-    lines = ["| split | step | (0.25 m, 10 deg) | vs base (won/lost) | (5 cm, 2 deg) | vs base (won/lost) | ceiling "
+def format_table(metrics: dict[str, dict[str, dict]], against: str = "base") -> str:
+    lines = [f"| split | step | (0.25 m, 10 deg) | vs {against} (won/lost) | (5 cm, 2 deg) | vs {against} (won/lost) | "
+             "ceiling "
              "(0.25 m, 10 deg) | lost: failed / retrieval / pose / selection | s / query |",
              "|---|---|---|---|---|---|---|---|---|"]
     for split, per in metrics.items():
-        base = per.get("base")
+        base = per.get(against)
         for step, m in per.items():
             a = m["analysis"]
-            vs_c = _diff(base["coarse"], m["coarse"]) if base is not None and step != "base" else ""
-            vs_f = _diff(base["fine"], m["fine"]) if base is not None and step != "base" else ""
+            vs_c = _diff(base["coarse"], m["coarse"]) if base is not None and step != against else ""
+            vs_f = _diff(base["fine"], m["fine"]) if base is not None and step != against else ""
             lost = " / ".join(str(a["misses"][c]) for c in ("failed", "retrieval", "pose", "selection"))
             sec = f"{m['seconds']:.3f}" if m["seconds"] is not None else "-"
             lines.append(f"| {split} | {step} | {_rate(m['coarse'])} | {vs_c} | {_rate(m['fine'])} | {vs_f} | "
@@ -109,9 +116,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--steps", nargs="+", default=list(STEPS), choices=list(STEPS))
     p.add_argument("--splits", nargs="+", default=list(SPLITS), choices=list(SPLITS))
     p.add_argument("--limit", type=int, help="the first N queries of each split (a quick check)")
+    p.add_argument("--against", default="base", choices=list(STEPS), help="the row the differences are taken against")
     a = p.parse_args(argv)
-    if "base" not in a.steps:
-        a.steps = ["base"] + a.steps
+    if a.against not in a.steps:
+        a.steps = [a.against] + a.steps
     enable_compilation_cache()
     a.out.mkdir(parents=True, exist_ok=True)
     ds = load(a.dataset, check_files=False)
@@ -123,8 +131,9 @@ def main(argv: list[str] | None = None) -> int:
                 continue                                     # the recipe runs whole splits only
             res = run_step(step, a.map, a.dataset, split, a.out, a.limit)
             metrics.setdefault(split, {})[step] = step_metrics(res, ds, split, names)
-    text = format_table(metrics)
-    (a.out / "table.md").write_text(f"`python experiments/candidate_steps.py {a.map} {a.dataset} --out {a.out}`\n\n"
+    text = format_table(metrics, a.against)
+    (a.out / "table.md").write_text(f"`python experiments/candidate_steps.py {a.map} {a.dataset} --out {a.out} "
+                                    f"--against {a.against}`\n\n"
                                     + text + "\n")
     (a.out / "metrics.json").write_text(json.dumps(
         {s: {k: {"coarse": float(100 * m["coarse"].mean()), "fine": float(100 * m["fine"].mean()),

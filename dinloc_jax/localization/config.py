@@ -36,6 +36,8 @@ class LocalizeConfig:
     prune: str | None = None         # a ranker checkpoint without render cues (`dinloc train-ranker --before-render`)
     #                                  choosing the l rendered among all PnP candidates (None: the most inliers)
     pool: bool = False               # one more PnP candidate from all k images' matches pooled (pooled_candidates)
+    covisible: int = 0               # one more PnP candidate per cluster of retrieved images that share at least this
+    #                                  many map tracks, their matches pooled (covisible_candidates; 0: none)
     correct: int = 0                 # candidates (most inliers first) corrected by guided matching (pose_correction);
     #                                  each adds its corrected pose as one more candidate (0: none)
     correct_rounds: int = 2          # guided matching + PnP rounds a corrected candidate
@@ -75,6 +77,8 @@ class LocalizeConfig:
             raise ValueError(f"retrieval {self.retrieval!r}: choose one of {', '.join(RETRIEVALS)}")
         if not self.retrieval_vlad_weight >= 0:
             raise ValueError(f"retrieval_vlad_weight {self.retrieval_vlad_weight}: must be >= 0")
+        if self.covisible < 0:
+            raise ValueError(f"covisible {self.covisible}: must be >= 0 (shared tracks joining two images; 0: off)")
         if self.correct < 0 or self.correct_rounds < 1 or self.correct_views < 1 or not self.correct_radius_px > 0:
             raise ValueError(f"correct {self.correct}, correct_rounds {self.correct_rounds}, correct_views "
                              f"{self.correct_views}, correct_radius_px {self.correct_radius_px}: need correct >= 0, "

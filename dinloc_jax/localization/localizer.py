@@ -24,6 +24,12 @@ from dinloc_jax.features.retrieval import GlobalDescriptor, cosine_similarity
 from dinloc_jax.geometry.pose import Pose
 from dinloc_jax.localization import stages
 from dinloc_jax.localization.config import LocalizeConfig
+from dinloc_jax.localization.covisible_candidates import (
+    COVISIBLE,
+    covisibility_clusters,
+    image_tracks,
+    with_covisible_candidates,
+)
 from dinloc_jax.localization.mapping import Map, cache_dir, load_map
 from dinloc_jax.localization.pooled_candidates import POOLED, with_pooled_candidate
 from dinloc_jax.localization.pose_correction import CorrectionSettings, with_corrected_candidates
@@ -273,6 +279,8 @@ class Localizer:
             corr, poses = with_pooled_candidate(key, corr, poses, self.K, threshold_px=cfg.pnp_threshold_px,
                                                 num_hypotheses=cfg.pnp_hypotheses)
             names.append(POOLED)
+        if cfg.covisible:
+            corr, poses, names = self._with_covisible(key, front.retrieved, corr, poses, names)
         tick("pnp")
         if cfg.correct:
             corr, poses, names = with_corrected_candidates(
@@ -315,6 +323,16 @@ class Localizer:
         out.candidates = [replace(c, cues=q) for c, q in zip(out.candidates, cues)]
         out.pose, out.num_inliers, out.selected = Pose(best.R, best.t), best.num_inliers, best.index
         out.renders = renders if keep_renders else None
+
+    def _with_covisible(self, key, retrieved: stages.Retrieved, corr, poses, names: list[str]):
+        """One pooled PnP candidate per covisible cluster of the retrieved images (`covisible_candidates`)."""
+        k = len(retrieved.indices)
+        tracks = image_tracks(self.map.kp_track, [self.map.image_slice(int(i)) for i in retrieved.indices])
+        clusters = covisibility_clusters(tracks, self.config.covisible)
+        corr, poses, rows = with_covisible_candidates(key, corr, poses, self.K, clusters,
+                                                      threshold_px=self.config.pnp_threshold_px,
+                                                      num_hypotheses=self.config.pnp_hypotheses)
+        return corr, poses, names + [COVISIBLE + "+".join(names[r] for r in c if r < k) for c in rows]
 
     def _fused(self, best: stages.Selection, poses, order: np.ndarray, errors: np.ndarray) -> stages.Selection:
         """`best` averaged with the scored shortlisted candidates that agree with it (`fuse_agreeing`)."""
