@@ -52,9 +52,10 @@ def convert_parser(sub) -> None:
     cv.add_argument("--max-time-diff", type=float, default=0.02, help="TUM: largest rgb-to-ground-truth gap (s)")
     cv.add_argument("--frames", type=int, default=None, help="convert N frames only (from --start)")
     cv.add_argument("--start", type=int, default=0, help="skip the first N frames (a later part of the recording)")
-    cv.add_argument("--registration", default="focal", choices=("focal", "kinect", "none"),
+    cv.add_argument("--registration", default="focal", choices=("focal", "kinect", "kinect-poses", "none"),
                     help="7scenes: depth re-projected into the colour camera by the two focal lengths (focal), also "
-                         "with the Kinect's depth-to-colour extrinsics (kinect), or used as recorded (none: f 585)")
+                         "with the Kinect's depth-to-colour extrinsics (kinect), and with the poses moved to the "
+                         "colour camera (kinect-poses), or used as recorded (none: f 585)")
     cv.add_argument("--colour-focal", type=_focal, default=525.0,
                     help="7scenes: the colour camera's focal length (px), or 'auto': estimated from the database "
                          "frames' matches and poses")

@@ -71,6 +71,9 @@ CONVERTERS = {
         "depth re-projected by the focal lengths 585 -> 525 (default)": {"registration": "focal"},
         "depth registered with the Kinect extrinsics": {"registration": "kinect"},
         "depth re-projected, colour focal auto": {"registration": "focal", "colour_focal": "auto"},
+        "depth and poses moved to the colour camera (Kinect extrinsics)": {"registration": "kinect-poses"},
+        "depth and poses moved to the colour camera, colour focal auto": {"registration": "kinect-poses",
+                                                                          "colour_focal": "auto"},
         "depth as recorded, f 585 (before 0.6)": {"registration": "none"},
     },
 }

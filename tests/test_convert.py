@@ -102,7 +102,7 @@ def test_sevenscenes(tmp_path):
     assert (intr.fx, intr.cx, intr.cy) == (585.0, 320.0, 240.0)
 
 
-@pytest.mark.parametrize("registration", ["focal", "kinect"])
+@pytest.mark.parametrize("registration", ["focal", "kinect", "kinect-poses"])
 def test_sevenscenes_depth_registered_to_the_colour_camera(tmp_path, seed, registration):
     """The colour camera has f 525, and each measured depth pixel lands where the two focal lengths
     (and for "kinect" the Kinect's depth-to-colour transform) put it (float64 check on random
@@ -114,7 +114,7 @@ def test_sevenscenes_depth_registered_to_the_colour_camera(tmp_path, seed, regis
     assert (ds.intrinsics.fx, ds.intrinsics.fy, ds.intrinsics.cx) == (525.0, 525.0, 320.0)
     raw = cv2.imread(str(SEVEN / "frame-000160.depth.png"), cv2.IMREAD_UNCHANGED).astype(np.float64)
     reg = cv2.imread(str(tmp_path / "7s" / "query" / "depth" / "frame-000160.png"), cv2.IMREAD_UNCHANGED)
-    R, t = KINECT_DEPTH_TO_COLOUR if registration == "kinect" else (np.eye(3), np.zeros(3))
+    R, t = KINECT_DEPTH_TO_COLOUR if registration.startswith("kinect") else (np.eye(3), np.zeros(3))
     rng = np.random.default_rng(seed)
     v, u = np.nonzero((raw > 0) & (raw < 65535))
     pick = rng.choice(len(u), 200, replace=False)
@@ -131,6 +131,29 @@ def test_sevenscenes_depth_registered_to_the_colour_camera(tmp_path, seed, regis
         # and the nearest of them wins, a few mm nearer on a slanted surface
         found += np.any(np.abs(window - zz * 1000) <= max(1.0, 0.02 * zz * 1000))
     assert found >= 0.9 * inside.sum(), (found, inside.sum())
+
+
+def test_sevenscenes_poses_moved_to_the_colour_camera(tmp_path, seed):
+    """With "kinect-poses" every pose is the colour camera's: a random point given in the depth
+    camera's frame lands, through the dataset's world-to-camera pose, where the extrinsics put it in
+    the colour camera (float64 reference from the pose files); without it the poses are the files'."""
+    from dinloc_jax.data.depth_registration import KINECT_DEPTH_TO_COLOUR
+
+    R, t = KINECT_DEPTH_TO_COLOUR
+    convert_7scenes(SEVEN, tmp_path / "kp", query_blocks=10, frames=20, registration="kinect-poses", progress=False)
+    convert_7scenes(SEVEN, tmp_path / "k", query_blocks=10, frames=20, registration="kinect", progress=False)
+    moved, kept = load(tmp_path / "kp"), load(tmp_path / "k")
+    rng = np.random.default_rng(seed)
+    print("seed", seed)
+    for split in ("db", "query"):
+        for i, name in enumerate(moved[split].names):
+            M = np.loadtxt(SEVEN / f"{name}.pose.txt")               # depth camera -> world
+            U, _, Vt = np.linalg.svd(M[:3, :3])                      # as read: re-orthonormalised
+            x_d = rng.uniform([-1, -1, 0.5], [1, 1, 4])
+            x_w = U @ Vt @ x_d + M[:3, 3]
+            x_c = moved[split].R[i] @ x_w + moved[split].t[i]       # the dataset's world -> camera
+            np.testing.assert_allclose(x_c, R @ x_d + t, atol=1e-5)
+            np.testing.assert_allclose(kept[split].R[i] @ x_w + kept[split].t[i], x_d, atol=1e-5)
 
 
 def _copy(src, dst, n=None):

@@ -7,9 +7,15 @@
   value hloc, DSAC* and the pseudo-ground-truth study use), both centred at (320, 240), and they
   sit 2.6 cm apart. `registration="focal"` (default) re-projects each depth image into the colour
   camera with the two focal lengths, `"kinect"` also with the Kinect's depth-to-colour extrinsics,
+  `"kinect-poses"` as "kinect" and with every pose moved to the colour camera (`colour_camera_pose`),
   `"none"` keeps the depth as recorded with f = 585 for both (this library's behaviour before 0.6).
-  The default was chosen on a tuning split (docs/results/real-data.md). The pose files stay the
-  benchmark's poses, as it is evaluated.
+  The default was chosen on a tuning split (docs/results/real-data.md). Except with "kinect-poses"
+  the pose files stay the benchmark's poses, as it is evaluated. The benchmark's poses are the depth
+  camera's (KinectFusion tracks it): with the colour image's depth registered by the extrinsics but
+  the depth camera's pose, each map image's points are off by the extrinsics turned by that image's
+  pose, an error that grows with the query's motion from the map image (about 1 cm and 0.3 deg at
+  30 deg); "kinect-poses" removes it and measures the colour camera's pose (its rotation error is
+  the depth camera's, its centre error within 0.1 cm of it for rotation errors under 2 deg).
 
 Splits, the writer and errors as `dinloc_jax.data.convert` (`ConvertError` naming the file).
 """
@@ -17,6 +23,7 @@ Splits, the writer and errors as `dinloc_jax.data.convert` (`ConvertError` namin
 from __future__ import annotations
 
 import re
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -26,7 +33,7 @@ from dinloc_jax.data.depth_registration import KINECT_DEPTH_TO_COLOUR, reproject
 
 SEVENSCENES_K = (585.0, 585.0, 320.0, 240.0)      # the depth camera
 SEVENSCENES_COLOUR_F = 525.0                      # the colour camera's focal length (px)
-SEVENSCENES_REGISTRATIONS = ("focal", "kinect", "none")
+SEVENSCENES_REGISTRATIONS = ("focal", "kinect", "kinect-poses", "none")
 SEVENSCENES_DEFAULT_BLOCK = 10     # frames
 
 
@@ -66,6 +73,13 @@ def sevenscenes_frames(src: Path) -> list[Frame]:
                       src / f"{name}.color.png")
         frames.append(Frame(name, colour, src / f"{name}.depth.png", R, M[:3, 3], float(number)))
     return frames
+
+
+def colour_camera_pose(R_cw: np.ndarray, C: np.ndarray, R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The colour camera's camera-to-world (R_cw (3, 3), C (3,) m) from the depth camera's, where
+    x_colour = R x_depth + t: x_world = R_cw R^T x_colour + C - R_cw R^T t."""
+    Rc = R_cw @ R.T
+    return Rc, C - Rc @ t
 
 
 def sevenscenes_camera(src: Path) -> Camera:
@@ -120,10 +134,13 @@ def convert_7scenes(src: str | Path, out: str | Path, *, split_every: int | None
     depth_cam = sevenscenes_camera(src)
     cam, register = depth_cam, None
     if registration != "none":
+        R, t = KINECT_DEPTH_TO_COLOUR if registration.startswith("kinect") else (np.eye(3), np.zeros(3))
+        if registration == "kinect-poses":
+            frames = [replace(f, **dict(zip(("R_cw", "C"), colour_camera_pose(f.R_cw, f.C, R, t))))
+                      for f in frames]
         if colour_focal == "auto":
             colour_focal = _estimate_colour_focal([f for f, s in zip(frames, splits) if s == "db"], depth_cam)
         cam = Camera(depth_cam.width, depth_cam.height, colour_focal, colour_focal, depth_cam.cx, depth_cam.cy)
-        R, t = KINECT_DEPTH_TO_COLOUR if registration == "kinect" else (np.eye(3), np.zeros(3))
 
         def register(depth, f):
             return reproject_depth(depth, depth_cam.K, cam.K, R, t)
