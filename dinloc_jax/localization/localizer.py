@@ -20,7 +20,8 @@ import numpy as np
 
 from dinloc_jax.data.dataset import load
 from dinloc_jax.features.local import Extractor, FeatureCache, Features
-from dinloc_jax.features.retrieval import GlobalDescriptor, cosine_similarity
+from dinloc_jax.features.retrieval import GlobalDescriptor
+from dinloc_jax.features.similarity_ranking import SimilarityPart, exact_weighted_similarity, max_row_norm
 from dinloc_jax.geometry.pose import Pose
 from dinloc_jax.localization import stages
 from dinloc_jax.localization.config import LocalizeConfig
@@ -160,6 +161,8 @@ class Localizer:
                               else self.retrieval_head.apply(self.map.global_desc))
         self.vlad = (vlad_if_any(self.map) if self.retrieval_head is not None and config.retrieval_vlad_weight > 0
                      else None)       # (codebook, database VLADs (N, k D)) or None
+        self.database_norm = max_row_norm(self.database_desc)
+        self.vlad_norm = max_row_norm(self.vlad[1]) if self.vlad is not None else None
         self.segmenter = segmenter if segmenter is not None else make_segmenter(config.segmenter)
         self.renderer = ColoredMeshRenderer(self.map.mesh_vertices, self.map.mesh_faces, self.map.mesh_colors)
         self.scorer = scorer if scorer is not None else make_scorer(config.scorer_name, config.scorer_checkpoint)
@@ -191,10 +194,10 @@ class Localizer:
         g = self.describer(rgb, keep)
         return g if self.retrieval_head is None else self.retrieval_head.apply(g)
 
-    def local_similarity(self, features: Features, keep: np.ndarray | None) -> np.ndarray | None:
-        """(N,) float64: `config.retrieval_vlad_weight` x the cosine similarity of the query's VLAD
-        (its keypoints on `keep` (H, W) bool pixels, all when None) with each database image's; None
-        when retrieval uses no VLAD (global retrieval, a map without one, weight 0)."""
+    def local_part(self, features: Features, keep: np.ndarray | None) -> SimilarityPart | None:
+        """The VLAD term of learned retrieval: the query's VLAD (its keypoints on `keep` (H, W) bool
+        pixels, all when None), the database VLADs and `config.retrieval_vlad_weight`; None when
+        retrieval uses no VLAD (global retrieval, a map without one, weight 0)."""
         if self.vlad is None:
             return None
         book, database = self.vlad
@@ -203,7 +206,13 @@ class Localizer:
             h, w = keep.shape
             uv = np.round(features.keypoints).astype(np.int64)
             desc = desc[keep[uv[:, 1].clip(0, h - 1), uv[:, 0].clip(0, w - 1)]]
-        return self.config.retrieval_vlad_weight * cosine_similarity(book.describe(desc)[None], database)[0]
+        return SimilarityPart(book.describe(desc), database, self.config.retrieval_vlad_weight, self.vlad_norm)
+
+    def local_similarity(self, features: Features, keep: np.ndarray | None) -> np.ndarray | None:
+        """(N,) float64: `config.retrieval_vlad_weight` x the cosine similarity of the query's VLAD
+        (`local_part`) with each database image's; None when retrieval uses no VLAD."""
+        part = self.local_part(features, keep)
+        return None if part is None else exact_weighted_similarity([part])
 
     def store(self, cache: FeatureCache, key: str, feat: Features) -> None:
         """Writes `feat` to `cache`, or keeps it in `fresh` when this Localizer may not write."""
@@ -254,7 +263,7 @@ class Localizer:
         if retrieved is None:
             keep = ~qm.dynamic if var.masks_in_retrieval else None
             retrieved = stages.retrieve(self.describe, rgb, keep, self.database_desc, cfg.retrieval_k,
-                                        self.local_similarity(feat, keep))
+                                        local=self.local_part(feat, keep), database_norm=self.database_norm)
         tick("retrieval")
         raw = stages.match_2d3d(self.extractor, feat, retrieved, [self.db_features(int(i)) for i in retrieved.indices],
                                 self.map, image_size=self.size, max_correspondences=cfg.max_correspondences)

@@ -22,7 +22,8 @@ import numpy as np
 
 from dinloc_jax.data.dataset import DatasetError
 from dinloc_jax.features.local import Features, match_many
-from dinloc_jax.features.retrieval import cosine_similarity, top_k
+from dinloc_jax.features.retrieval import cosine_similarity
+from dinloc_jax.features.similarity_ranking import SimilarityPart, top_k_weighted
 from dinloc_jax.geometry import ransac as pnp
 
 # The stages' typed values and the later steps live in their own modules; `stages` is the one
@@ -174,16 +175,20 @@ def query_keypoints(features: Features, query_masks: QueryMasks | None, pad_to: 
 
 
 def retrieve(describer, rgb: np.ndarray, keep: np.ndarray | None, database_desc: np.ndarray, k: int,
-             local_similarity: np.ndarray | None = None) -> Retrieved:
+             local_similarity: np.ndarray | None = None, *, local: SimilarityPart | None = None,
+             database_norm: float | None = None) -> Retrieved:
     """Top-k database images by the global descriptor (line 16); `keep` (H, W) bool leaves the
-    other pixels out of the query's descriptor (None: the whole image). local_similarity (N,),
-    optional: added to the descriptor's cosine similarity before ranking (the VLAD cue of
-    learned retrieval); the similarities returned are the sums. Ties by index."""
-    g = describer(rgb, keep)[None]
+    other pixels out of the query's descriptor (None: the whole image). The VLAD cue of learned
+    retrieval, optional, is added to the descriptor's cosine similarity before ranking: `local`, a
+    `SimilarityPart` (query VLAD, database VLADs, weight), or `local_similarity` (N,) precomputed;
+    the similarities returned are the sums. `database_norm`: the largest row norm of
+    `database_desc` (None: computed). Ties by index; the same on any CPU (`top_k_weighted`)."""
+    g = describer(rgb, keep)
+    parts = [SimilarityPart(g, database_desc, 1.0, database_norm)]
     if local_similarity is None:
-        idx = top_k(g, database_desc, k)[0]
-        return Retrieved(idx, cosine_similarity(g, database_desc[idx])[0].astype(np.float32))
-    sim = cosine_similarity(g, database_desc)[0] + np.asarray(local_similarity, np.float64)
+        idx, sim = top_k_weighted(parts + ([local] if local is not None else []), k)
+        return Retrieved(idx, sim.astype(np.float32))
+    sim = cosine_similarity(g[None], database_desc)[0] + np.asarray(local_similarity, np.float64)
     idx = np.argsort(-sim, kind="stable")[:k]
     return Retrieved(idx, sim[idx].astype(np.float32))
 
