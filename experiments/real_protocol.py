@@ -71,6 +71,8 @@ CONVERTERS = {
         "depth re-projected by the focal lengths 585 -> 525 (default)": {"registration": "focal"},
         "depth registered with the Kinect extrinsics": {"registration": "kinect"},
         "depth re-projected, colour focal auto": {"registration": "focal", "colour_focal": "auto"},
+        "depth re-projected, colour focal 500": {"registration": "focal", "colour_focal": 500.0},
+        "depth re-projected, colour focal 475": {"registration": "focal", "colour_focal": 475.0},
         "depth and poses moved to the colour camera (Kinect extrinsics)": {"registration": "kinect-poses"},
         "depth and poses moved to the colour camera, colour focal auto": {"registration": "kinect-poses",
                                                                           "colour_focal": "auto"},
