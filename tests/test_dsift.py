@@ -210,12 +210,17 @@ def test_gradient_is_finite_and_matches_finite_differences(seed):
             assert g.dtype == np.float64 and np.all(np.isfinite(g)) and np.abs(g).max() > 0
         f = jax.jit(lambda s: dsift.verification_error(q, s, v, k, scale=1.0, reduction="trimmed_mean"))
         g = np.asarray(jax.grad(f)(jnp.asarray(synth)))
+        f0 = float(f(jnp.asarray(synth)))
         for _ in range(3):
             direction = rng.normal(size=synth.shape)
             direction /= np.linalg.norm(direction)
-            h = 1e-5
-            fd = (float(f(jnp.asarray(synth + h * direction))) - float(f(jnp.asarray(synth - h * direction)))) / (2 * h)
-            assert np.sum(g * direction) == pytest.approx(fd, rel=1e-3, abs=1e-7)
+            h = 1e-6
+            fp, fm = float(f(jnp.asarray(synth + h * direction))), float(f(jnp.asarray(synth - h * direction)))
+            # the trimmed mean is piecewise smooth: a step can cross a kink (the trimmed set changes) on one
+            # side (seed 1686256301 did at h = 1e-5); the difference on the side without it must agree
+            differences = ((fp - fm) / (2 * h), (fp - f0) / h, (f0 - fm) / h)
+            assert any(np.sum(g * direction) == pytest.approx(d, rel=1e-3, abs=1e-7) for d in differences), \
+                (np.sum(g * direction), differences)
 
 
 def test_median_without_sort_matches_numpy_and_has_a_subgradient(seed):
