@@ -13,8 +13,6 @@ a_k the k-th largest screened score, k rows have exact scores >= a_k - M, so eve
 top k (ties included) has a screened score >= a_k - 2 M: those rows are recomputed and ranked.
 """
 
-from __future__ import annotations
-
 from collections.abc import Sequence
 from typing import NamedTuple
 
