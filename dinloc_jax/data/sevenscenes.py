@@ -136,8 +136,8 @@ def convert_7scenes(src: str | Path, out: str | Path, *, split_every: int | None
     if registration != "none":
         R, t = KINECT_DEPTH_TO_COLOUR if registration.startswith("kinect") else (np.eye(3), np.zeros(3))
         if registration == "kinect-poses":
-            frames = [replace(f, **dict(zip(("R_cw", "C"), colour_camera_pose(f.R_cw, f.C, R, t))))
-                      for f in frames]
+            moved = [colour_camera_pose(f.R_cw, f.C, R, t) for f in frames]
+            frames = [replace(f, R_cw=Rc, C=Cc) for f, (Rc, Cc) in zip(frames, moved)]
         if colour_focal == "auto":
             colour_focal = _estimate_colour_focal([f for f, s in zip(frames, splits) if s == "db"], depth_cam)
         cam = Camera(depth_cam.width, depth_cam.height, colour_focal, colour_focal, depth_cam.cx, depth_cam.cy)

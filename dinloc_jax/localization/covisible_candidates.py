@@ -16,8 +16,7 @@ from __future__ import annotations
 import jax
 import numpy as np
 
-from dinloc_jax.localization import stages
-from dinloc_jax.localization.pooled_candidates import POOLED_CAP, pad_columns, pooled_problem
+from dinloc_jax.localization.pooled_candidates import POOLED_CAP, append_pooled_rows
 from dinloc_jax.localization.stage_types import Correspondences, PoseCandidates
 
 COVISIBLE = "(covisible) "     # prefix of a covisible candidate's `db` name in records
@@ -58,40 +57,16 @@ def covisibility_clusters(tracks: list[np.ndarray], min_shared: int) -> list[lis
     return sorted(groups.values(), key=lambda g: g[0])
 
 
-def rows_of(corr: Correspondences, rows: list[int]) -> Correspondences:
-    """The correspondences of the given rows only."""
-    r = np.asarray(rows, np.int64)
-    return Correspondences(corr.uv[r], corr.X[r], corr.valid[r], corr.num_matches[r])
-
-
 def with_covisible_candidates(key: jax.Array, corr: Correspondences, poses: PoseCandidates, K: np.ndarray,
                               clusters: list[list[int]], *, threshold_px: float, num_hypotheses: int,
                               cap: int = POOLED_CAP) -> tuple[Correspondences, PoseCandidates, list[list[int]]]:
     """`corr` and `poses` with one more row a cluster of >= 2 rows (in `clusters` order): that cluster's
-    pooled problem (`pooled_problem`, at most `cap` correspondences) and its PnP pose (failed, 0
-    inliers, where RANSAC finds none), solved in one batched call. Returns them and the clusters
-    that became rows (k + c rows in all; nothing added without such a cluster)."""
+    pooled problem and its PnP pose (`append_pooled_rows`, at most `cap` correspondences, solved in
+    one batched call). Returns them and the clusters that became rows (k + c rows in all; nothing
+    added without such a cluster)."""
     multi = [c for c in clusters if len(c) >= 2]
     if not multi:
         return corr, poses, []
-    problems = [pooled_problem(rows_of(corr, c), cap) for c in multi]
-    n = max(max(len(p[0]) for p in problems), corr.uv.shape[1])
-    c = len(multi)
-    uv = np.stack([pad_columns(p[0][None], n)[0] for p in problems])
-    X = np.stack([pad_columns(p[1][None], n)[0] for p in problems])
-    valid = np.stack([pad_columns(p[2][None], n)[0] for p in problems])
-    pooled = Correspondences(uv, X, valid, valid.sum(1).astype(np.int64))
-    batch = 1 << (c - 1).bit_length()           # empty problems up to a power of two: few compiled shapes
-    padded = Correspondences(*(np.concatenate([a, np.zeros((batch - c,) + a.shape[1:], a.dtype)]) for a in pooled))
-    try:
-        found = stages.estimate_poses(jax.random.fold_in(key, 1 << 22), padded, K, threshold_px=threshold_px,
-                                      num_hypotheses=num_hypotheses)
-        found = PoseCandidates(*(a[:c] for a in found))
-    except stages.StageFailure:
-        found = PoseCandidates(np.tile(np.eye(3), (c, 1, 1)), np.zeros((c, 3)), np.zeros(c, np.int64),
-                               np.zeros(c, bool))
-    ext = Correspondences(np.concatenate([pad_columns(corr.uv, n), uv]), np.concatenate([pad_columns(corr.X, n), X]),
-                          np.concatenate([pad_columns(corr.valid, n), valid]),
-                          np.concatenate([corr.num_matches, pooled.num_matches]))
-    both = PoseCandidates(*(np.concatenate([a, b]) for a, b in zip(poses, found)))
+    ext, both = append_pooled_rows(jax.random.fold_in(key, 1 << 22), corr, poses, K, multi, threshold_px=threshold_px,
+                                   num_hypotheses=num_hypotheses, cap=cap, min_width=corr.uv.shape[1])
     return ext, both, multi

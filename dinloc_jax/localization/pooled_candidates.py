@@ -40,22 +40,44 @@ def pad_columns(a: np.ndarray, n: int) -> np.ndarray:
     return np.pad(a, pad)
 
 
+def rows_of(corr: Correspondences, rows: list[int]) -> Correspondences:
+    """The correspondences of the given rows only."""
+    r = np.asarray(rows, np.int64)
+    return Correspondences(corr.uv[r], corr.X[r], corr.valid[r], corr.num_matches[r])
+
+
+def append_pooled_rows(key: jax.Array, corr: Correspondences, poses: PoseCandidates, K: np.ndarray,
+                       groups: list[list[int]], *, threshold_px: float, num_hypotheses: int, cap: int = POOLED_CAP,
+                       min_width: int = 0) -> tuple[Correspondences, PoseCandidates]:
+    """`corr` and `poses` with one more row a group of their rows (in `groups` order): the group's
+    pooled problem (`pooled_problem`, at most `cap` correspondences, padded to >= `min_width`
+    columns) and its PnP pose (failed, 0 inliers, where RANSAC finds none), all solved in one
+    batched call keyed by `key` (the group count padded to a power of two with empty problems, so
+    few shapes compile). The other rows are unchanged (zero-padded to the new width)."""
+    problems = [pooled_problem(rows_of(corr, g), cap) for g in groups]
+    n = max(max(len(p[0]) for p in problems), min_width)
+    c = len(groups)
+    uv, X, valid = (np.stack([pad_columns(p[i][None], n)[0] for p in problems]) for i in range(3))
+    pooled = Correspondences(uv, X, valid, valid.sum(1).astype(np.int64))
+    batch = 1 << (c - 1).bit_length()
+    padded = Correspondences(*(np.concatenate([a, np.zeros((batch - c,) + a.shape[1:], a.dtype)]) for a in pooled))
+    try:
+        found = stages.estimate_poses(key, padded, K, threshold_px=threshold_px, num_hypotheses=num_hypotheses)
+        found = PoseCandidates(*(a[:c] for a in found))
+    except stages.StageFailure:
+        found = PoseCandidates(np.tile(np.eye(3), (c, 1, 1)), np.zeros((c, 3)), np.zeros(c, np.int64),
+                               np.zeros(c, bool))
+    n = max(corr.uv.shape[1], n)
+    ext = Correspondences(*(np.concatenate([pad_columns(a, n), pad_columns(b, n)])
+                            for a, b in zip((corr.uv, corr.X, corr.valid), (uv, X, valid))),
+                          np.concatenate([corr.num_matches, pooled.num_matches]))
+    both = PoseCandidates(*(np.concatenate([a, b]) for a, b in zip(poses, found)))
+    return ext, both
+
+
 def with_pooled_candidate(key: jax.Array, corr: Correspondences, poses: PoseCandidates, K: np.ndarray, *,
                           threshold_px: float, num_hypotheses: int) -> tuple[Correspondences, PoseCandidates]:
-    """`corr` and `poses` with one more row, k: the pooled problem and its PnP pose (failed, 0
-    inliers, when RANSAC finds none). The other rows are unchanged (zero-padded to the pooled
-    problem's size when it is larger)."""
-    uv, X, valid = pooled_problem(corr)
-    one = Correspondences(uv[None], X[None], valid[None], np.array([int(valid.sum())]))
-    try:
-        pooled = stages.estimate_poses(jax.random.fold_in(key, 1 << 20), one, K, threshold_px=threshold_px,
-                                       num_hypotheses=num_hypotheses)
-    except stages.StageFailure:
-        pooled = PoseCandidates(np.eye(3)[None], np.zeros((1, 3)), np.zeros(1, np.int64), np.zeros(1, bool))
-    n = max(corr.uv.shape[1], len(uv))
-    ext = Correspondences(np.concatenate([pad_columns(corr.uv, n), pad_columns(uv[None], n)]),
-                          np.concatenate([pad_columns(corr.X, n), pad_columns(X[None], n)]),
-                          np.concatenate([pad_columns(corr.valid, n), pad_columns(valid[None], n)]),
-                          np.concatenate([corr.num_matches, one.num_matches]))
-    both = PoseCandidates(*(np.concatenate([a, b]) for a, b in zip(poses, pooled)))
-    return ext, both
+    """`corr` and `poses` with one more row, k: the pooled problem of all rows and its PnP pose
+    (`append_pooled_rows`)."""
+    return append_pooled_rows(jax.random.fold_in(key, 1 << 20), corr, poses, K, [list(range(corr.uv.shape[0]))],
+                              threshold_px=threshold_px, num_hypotheses=num_hypotheses)
