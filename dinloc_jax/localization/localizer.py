@@ -24,17 +24,9 @@ from dinloc_jax.features.retrieval import GlobalDescriptor
 from dinloc_jax.features.similarity_ranking import SimilarityPart, exact_weighted_similarity, max_row_norm
 from dinloc_jax.geometry.pose import Pose
 from dinloc_jax.localization import stages
+from dinloc_jax.localization.candidate_extensions import fused_selection, with_corrected, with_pooled_and_covisible
 from dinloc_jax.localization.config import LocalizeConfig
-from dinloc_jax.localization.covisible_candidates import (
-    COVISIBLE,
-    covisibility_clusters,
-    image_tracks,
-    with_covisible_candidates,
-)
 from dinloc_jax.localization.mapping import Map, cache_dir, load_map
-from dinloc_jax.localization.pooled_candidates import POOLED, with_pooled_candidate
-from dinloc_jax.localization.pose_correction import CorrectionSettings, with_corrected_candidates
-from dinloc_jax.localization.pose_fusion import fuse_agreeing
 from dinloc_jax.localization.records import Candidate, QueryRecord
 from dinloc_jax.localization.refinement_step import refine_selected
 from dinloc_jax.localization.retrieval_training import head_if_any, load_retrieval_head, vlad_if_any
@@ -284,18 +276,10 @@ class Localizer:
                                       confidence=cfg.pnp_confidence)
         out.inliers = poses.num_inliers.tolist()
         names = [self.db_names[int(i)] for i in front.retrieved.indices]
-        if cfg.pool:
-            corr, poses = with_pooled_candidate(key, corr, poses, self.K, threshold_px=cfg.pnp_threshold_px,
-                                                num_hypotheses=cfg.pnp_hypotheses)
-            names.append(POOLED)
-        if cfg.covisible:
-            corr, poses, names = self._with_covisible(key, front.retrieved, corr, poses, names)
+        corr, poses, names = with_pooled_and_covisible(self, key, front.retrieved, corr, poses, names)
         tick("pnp")
         if cfg.correct:
-            corr, poses, names = with_corrected_candidates(
-                jax.random.fold_in(key, 1 << 21), self, front.features, corr, poses, names,
-                CorrectionSettings(cfg.correct, cfg.correct_rounds, cfg.correct_views, cfg.correct_radius_px,
-                                   cfg.correct_min_similarity), drop_dynamic=var.masks_in_matching)
+            corr, poses, names = with_corrected(self, key, front, corr, poses, names)
             tick("correction")
         dynamic = front.masks.dynamic if var.masks_in_verification else None
         if self.pruner is not None:
@@ -327,34 +311,11 @@ class Localizer:
             best = refine_selected(self, front.rgb, dynamic, corr, poses, order, errors, ranking, out.refinement)
             tick("refinement")
         if cfg.fuse:
-            best = self._fused(best, poses, order, errors)
+            best = fused_selection(best, poses, order, errors, cfg.fuse_radius_m, cfg.fuse_radius_deg)
         cues = candidate_cues(*cue_args, out.refinement)
         out.candidates = [replace(c, cues=q) for c, q in zip(out.candidates, cues)]
         out.pose, out.num_inliers, out.selected = Pose(best.R, best.t), best.num_inliers, best.index
         out.renders = renders if keep_renders else None
-
-    def _with_covisible(self, key, retrieved: stages.Retrieved, corr, poses, names: list[str]):
-        """One pooled PnP candidate per covisible cluster of the retrieved images (`covisible_candidates`)."""
-        k = len(retrieved.indices)
-        tracks = image_tracks(self.map.kp_track, [self.map.image_slice(int(i)) for i in retrieved.indices])
-        clusters = covisibility_clusters(tracks, self.config.covisible)
-        corr, poses, rows = with_covisible_candidates(key, corr, poses, self.K, clusters,
-                                                      threshold_px=self.config.pnp_threshold_px,
-                                                      num_hypotheses=self.config.pnp_hypotheses)
-        return corr, poses, names + [COVISIBLE + "+".join(names[r] for r in c if r < k) for c in rows]
-
-    def _fused(self, best: stages.Selection, poses, order: np.ndarray, errors: np.ndarray) -> stages.Selection:
-        """`best` averaged with the scored shortlisted candidates that agree with it (`fuse_agreeing`)."""
-        cfg = self.config
-        scored = order[np.isfinite(errors)]
-        if scored.size < 2:
-            return best
-        R = np.concatenate([best.R[None], poses.R[scored]])
-        t = np.concatenate([best.t[None], poses.t[scored]])
-        w = np.concatenate([[best.num_inliers], poses.num_inliers[scored]]).astype(np.float64)
-        w[1:][scored == order[best.index]] = 0.0           # the selected one counts once (refined or not)
-        Rf, tf, _ = fuse_agreeing(R, t, w, 0, cfg.fuse_radius_m, cfg.fuse_radius_deg)
-        return stages.Selection(best.index, Rf, tf, best.num_inliers)
 
     def texture_views(self, n: int):
         """A `texture_views` function giving the n database images nearest a pose (None for n = 0)."""

@@ -1,0 +1,82 @@
+"""The PnP candidates a `Localizer` adds beside the k per-image ones, and the pose fusion after
+selection; each is off unless its `LocalizeConfig` field is set:
+
+- `--pool` (`config.pool`): one candidate from all k images' matches pooled (`pooled_candidates`);
+- `--covisible N` (`config.covisible`): one per covisible cluster of the retrieved images
+  (`covisible_candidates`);
+- `--correct N` (`config.correct`): the N best re-solved by guided matching (`pose_correction`);
+- `--fuse` (`config.fuse`): the selected pose averaged with the scored candidates that agree with it
+  (`pose_fusion`).
+
+Candidates are rows of (`Correspondences`, `PoseCandidates`) with one name each (the database image,
+or a prefixed name for the pooled ones), as the shortlist, verification and records read them.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import jax
+import numpy as np
+
+from dinloc_jax.localization import stages
+from dinloc_jax.localization.covisible_candidates import (
+    COVISIBLE,
+    covisibility_clusters,
+    image_tracks,
+    with_covisible_candidates,
+)
+from dinloc_jax.localization.pooled_candidates import POOLED, with_pooled_candidate
+from dinloc_jax.localization.pose_correction import CorrectionSettings, with_corrected_candidates
+from dinloc_jax.localization.pose_fusion import fuse_agreeing
+from dinloc_jax.localization.stage_types import Correspondences, PoseCandidates
+
+if TYPE_CHECKING:
+    from dinloc_jax.localization.localizer import Localizer, QueryFront
+
+
+def with_pooled_and_covisible(loc: Localizer, key: jax.Array, retrieved: stages.Retrieved, corr: Correspondences,
+                              poses: PoseCandidates, names: list[str]
+                              ) -> tuple[Correspondences, PoseCandidates, list[str]]:
+    """The k per-image rows, then the all-k pooled row (`config.pool`), then one row a covisible
+    cluster (`config.covisible`); `names` grows with them."""
+    cfg = loc.config
+    if cfg.pool:
+        corr, poses = with_pooled_candidate(key, corr, poses, loc.K, threshold_px=cfg.pnp_threshold_px,
+                                            num_hypotheses=cfg.pnp_hypotheses)
+        names = names + [POOLED]
+    if cfg.covisible:
+        k = len(retrieved.indices)
+        tracks = image_tracks(loc.map.kp_track, [loc.map.image_slice(int(i)) for i in retrieved.indices])
+        clusters = covisibility_clusters(tracks, cfg.covisible)
+        corr, poses, rows = with_covisible_candidates(key, corr, poses, loc.K, clusters,
+                                                      threshold_px=cfg.pnp_threshold_px,
+                                                      num_hypotheses=cfg.pnp_hypotheses)
+        names = names + [COVISIBLE + "+".join(names[r] for r in c if r < k) for c in rows]
+    return corr, poses, names
+
+
+def with_corrected(loc: Localizer, key: jax.Array, front: QueryFront, corr: Correspondences, poses: PoseCandidates,
+                   names: list[str]) -> tuple[Correspondences, PoseCandidates, list[str]]:
+    """The `config.correct` best candidates corrected by guided matching, as more rows (`pose_correction`)."""
+    cfg = loc.config
+    return with_corrected_candidates(
+        jax.random.fold_in(key, 1 << 21), loc, front.features, corr, poses, names,
+        CorrectionSettings(cfg.correct, cfg.correct_rounds, cfg.correct_views, cfg.correct_radius_px,
+                           cfg.correct_min_similarity), drop_dynamic=loc.variant.masks_in_matching)
+
+
+def fused_selection(best: stages.Selection, poses: PoseCandidates, order: np.ndarray, errors: np.ndarray,
+                    radius_m: float, radius_deg: float) -> stages.Selection:
+    """`best` averaged with the scored shortlisted candidates (`order` (l,), `errors` (l,)) within
+    (`radius_m`, `radius_deg`) of it, weighted by inliers (`fuse_agreeing`); `best` itself when
+    fewer than two were scored."""
+    scored = order[np.isfinite(errors)]
+    if scored.size < 2:
+        return best
+    R = np.concatenate([best.R[None], poses.R[scored]])
+    t = np.concatenate([best.t[None], poses.t[scored]])
+    w = np.concatenate([[best.num_inliers], poses.num_inliers[scored]]).astype(np.float64)
+    w[1:][scored == order[best.index]] = 0.0           # the selected one counts once (refined or not)
+    Rf, tf, _ = fuse_agreeing(R, t, w, 0, radius_m, radius_deg)
+    return stages.Selection(best.index, Rf, tf, best.num_inliers)
