@@ -20,6 +20,8 @@ def cmd_convert(args) -> int:
 
     rule = {"split_every": args.split_every, "query_blocks": args.query_blocks, "queries": args.queries}
     if args.format == "tum":
+        if args.poses is not None:
+            raise SystemExit("dinloc convert tum: --poses is for 7scenes (TUM poses come from groundtruth.txt)")
         camera = args.intrinsics if args.intrinsics else args.camera
         s = convert_tum(args.src, args.out, camera=camera, max_time_diff=args.max_time_diff, frames=args.frames,
                         start=args.start, force=args.force, **rule)
@@ -27,7 +29,8 @@ def cmd_convert(args) -> int:
         if args.query_blocks is not None:
             rule["query_blocks"] = int(args.query_blocks)
         s = convert_7scenes(args.src, args.out, frames=args.frames, start=args.start, registration=args.registration,
-                            colour_focal=args.colour_focal, force=args.force, **rule)
+                            colour_focal=args.colour_focal, poses=args.poses,
+                            poses_sequence=args.poses_sequence, force=args.force, **rule)
     print(f"{args.out}: {s['db']} database and {s['query']} query frames (split 'db' and 'query'); "
           f"mean depth-hole fraction {s['depth_hole_fraction_mean']:.3f}"
           + ("; lens distortion removed" if s["distortion_removed"] else ""))
@@ -56,8 +59,14 @@ def convert_parser(sub) -> None:
                     help="7scenes: depth re-projected into the colour camera by the two focal lengths (focal), also "
                          "with the Kinect's depth-to-colour extrinsics (kinect), and with the poses moved to the "
                          "colour camera (kinect-poses), or used as recorded (none: f 585)")
-    cv.add_argument("--colour-focal", type=_focal, default=525.0,
+    cv.add_argument("--colour-focal", type=_focal, default=None,
                     help="7scenes: the colour camera's focal length (px), or 'auto': estimated from the database "
-                         "frames' matches and poses")
+                         "frames' matches and poses (default 525, or the --poses file's f)")
+    cv.add_argument("--poses", default=None,
+                    help="7scenes: reference poses of the colour camera replacing the pose files, one line an image "
+                         "'rgb_file qw qx qy qz tx ty tz [f]' (world-to-camera, COLMAP's convention: the SfM pseudo "
+                         "ground truth of Brachmann et al. 2021); use with --registration kinect or focal")
+    cv.add_argument("--poses-sequence", default=None,
+                    help="7scenes, with --poses: the file's lines of this sequence folder (e.g. seq-01)")
     cv.add_argument("--force", action="store_true", help="replace a non-empty --out")
     cv.set_defaults(func=cmd_convert)

@@ -117,7 +117,7 @@ def _dirs(data: str, split: str, converter: str, localize: str, out: Path) -> tu
     """(dataset folder, results folder) of one run; runs with the same settings share them."""
     overrides = CONVERTERS[data][converter]
     settings, refine = LOCALIZE[localize]
-    tag = "-".join(f"{k}={v}" for k, v in sorted(overrides.items())) or "default"
+    tag = "-".join(f"{k}={Path(v).stem if k == 'poses' else v}" for k, v in sorted(overrides.items())) or "default"
     run = "-".join(f"{k}={v}" for k, v in sorted(settings.items())) or "defaults"
     return out / data / f"{split}.{tag}" / "data", out / data / split / f"{tag}.{run}{'.refine' if refine else ''}"
 

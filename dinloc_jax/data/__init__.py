@@ -10,6 +10,7 @@ _SUBMODULES = (
     "sevenscenes",
     "depth_registration",
     "self_calibration",
+    "pose_files",
 )
 _EXPORTS = {
     "SPLITS": "dinloc_jax.data.dataset",
@@ -46,6 +47,8 @@ _EXPORTS = {
     "sampson_errors": "dinloc_jax.data.self_calibration",
     "focal_from_matches": "dinloc_jax.data.self_calibration",
     "colour_focal_from_frames": "dinloc_jax.data.self_calibration",
+    "ReferencePose": "dinloc_jax.data.pose_files",
+    "read_reference_poses": "dinloc_jax.data.pose_files",
 }
 __all__ = [
     "CATEGORY_NAMES",
@@ -57,6 +60,7 @@ __all__ = [
     "Frame",
     "Intrinsics",
     "KINECT_DEPTH_TO_COLOUR",
+    "ReferencePose",
     "SEVENSCENES_COLOUR_F",
     "SEVENSCENES_DEFAULT_BLOCK",
     "SEVENSCENES_K",
@@ -74,6 +78,7 @@ __all__ = [
     "load",
     "pose_interpolator",
     "read_poses",
+    "read_reference_poses",
     "register_depth_in_time",
     "reproject_depth",
     "sampson_errors",

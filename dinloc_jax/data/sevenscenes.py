@@ -82,6 +82,22 @@ def colour_camera_pose(R_cw: np.ndarray, C: np.ndarray, R: np.ndarray, t: np.nda
     return Rc, C - Rc @ t
 
 
+def _with_reference_poses(frames: list[Frame], path: Path, sequence: str | None) -> tuple[list[Frame], float]:
+    """`frames` with the poses of `path` (`read_reference_poses`), and the file's colour focal length (px;
+    the median over these frames, NaN when the file gives none). ConvertError naming the first frame
+    the file lacks."""
+    from dinloc_jax.data.pose_files import read_reference_poses
+
+    table = read_reference_poses(path, sequence)
+    missing = [f.name for f in frames if f.name not in table]
+    if missing:
+        raise ConvertError(f"--poses {path}: no pose for {missing[0]} ({len(missing)} of {len(frames)} frames"
+                           + (f" in sequence {sequence!r}" if sequence else "") + ")")
+    focal = np.array([table[f.name].f for f in frames])
+    moved = [replace(f, R_cw=table[f.name].R_cw, C=table[f.name].C) for f in frames]
+    return moved, float(np.median(focal)) if np.all(np.isfinite(focal)) else float("nan")
+
+
 def sevenscenes_camera(src: Path) -> Camera:
     """The depth camera of a 7-Scenes folder: `camera-intrinsics.txt` if there is one, else SEVENSCENES_K."""
     path = src / "camera-intrinsics.txt"
@@ -112,21 +128,32 @@ def _estimate_colour_focal(frames: list[Frame], depth_cam: Camera) -> float:
 def convert_7scenes(src: str | Path, out: str | Path, *, split_every: int | None = None,
                     query_blocks: int | None = None, queries: str | Path | None = None, frames: int | None = None,
                     start: int = 0,
-                    registration: str = "focal", colour_focal: float | str = SEVENSCENES_COLOUR_F,
+                    registration: str = "focal", colour_focal: float | str | None = None,
+                    poses: str | Path | None = None, poses_sequence: str | None = None,
                     force: bool = False, progress: bool = True) -> dict:
     """7-Scenes sequence folder -> dataset folder (module docstring); `start`, `frames`: N frames from
     the `start`-th (0-based, default all);
     `registration`: one of SEVENSCENES_REGISTRATIONS; `colour_focal`: the colour camera's focal
     length in pixels (registration "kinect" / "focal"), or "auto": estimated from the database
     frames' matches and poses (`self_calibration.colour_focal_from_frames`; the queries' poses are
-    never read for it). Returns the summary."""
+    never read for it); None: the pose file's f where it gives one, else SEVENSCENES_COLOUR_F;
+    `poses`: reference poses of the colour camera replacing the pose files' (`pose_files.read_reference_poses`,
+    e.g. the SfM pseudo ground truth, lines of folder `poses_sequence`), registration "focal" or
+    "kinect". Returns the summary."""
     src, out = Path(src), Path(out)
     if registration not in SEVENSCENES_REGISTRATIONS:
         raise ConvertError(f"--registration {registration!r}: choose one of {', '.join(SEVENSCENES_REGISTRATIONS)}")
-    if colour_focal != "auto" and not (isinstance(colour_focal, (int, float)) and np.isfinite(colour_focal)
+    if poses is not None and registration == "kinect-poses":
+        raise ConvertError("--poses: the file's poses are the colour camera's already; use --registration kinect "
+                           "(depth moved into the colour camera by the extrinsics) or focal")
+    if colour_focal is not None and colour_focal != "auto" and not (isinstance(colour_focal, (int, float)) and np.isfinite(colour_focal)
                                        and colour_focal > 0):
         raise ConvertError(f"--colour-focal {colour_focal}: must be a positive number of pixels or 'auto'")
     frames = _window(sevenscenes_frames(src), start, frames)
+    if poses is not None:
+        frames, file_focal = _with_reference_poses(frames, Path(poses), poses_sequence)
+        colour_focal = file_focal if colour_focal is None and np.isfinite(file_focal) else colour_focal
+    colour_focal = SEVENSCENES_COLOUR_F if colour_focal is None else colour_focal
     if split_every is None and query_blocks is None and queries is None:
         query_blocks = SEVENSCENES_DEFAULT_BLOCK
     splits = assign_splits(frames, split_every=split_every, query_blocks=query_blocks,
@@ -146,6 +173,7 @@ def convert_7scenes(src: str | Path, out: str | Path, *, split_every: int | None
             return reproject_depth(depth, depth_cam.K, cam.K, R, t)
     rule = {"split_every": split_every, "query_blocks_frames": query_blocks,
             "queries": str(queries) if queries else None, "registration": registration,
-            "colour_focal": cam.fx}
+            "colour_focal": cam.fx, "poses": str(Path(poses).resolve()) if poses is not None else None,
+            "poses_sequence": poses_sequence}
     return _write(frames, splits, cam, out, lambda raw: np.where(raw == 65535, 0, raw).astype(np.uint16),
                   {"format": "7scenes", "path": str(src.resolve()), **rule}, force, progress, register=register)
