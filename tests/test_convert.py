@@ -261,3 +261,47 @@ def test_depth_moved_to_the_colour_time(seed):
     cols = np.nonzero(moved[240] > 0)[0]
     assert abs(cols.min() - (40 - shift)) <= 1.5, (cols.min(), 40 - shift)
     assert set(np.unique(moved[moved > 0])) == {2000}
+
+
+def test_dense_ground_truth_is_interpolated_at_the_rgb_time(tmp_path, seed):
+    """With samples on both sides of each rgb frame within max_time_diff (a 100 Hz ground truth),
+    the pose is the trajectory's at the rgb timestamp (a constant-rate turn about a fixed axis and a
+    straight move, which slerp and linear interpolation follow exactly), not the nearest sample's,
+    up to 5 ms (0.3 deg here) away; a subsampled ground truth (one sample a frame, 0.16 s apart,
+    as the shared one) keeps the nearest sample."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(seed)
+    src = _copy(TUM, tmp_path / "tum")
+    times = np.array([float(line.split()[0]) for line in (src / "associations.txt").read_text().splitlines()
+                      if line.strip() and not line.startswith("#")])
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    omega, v = np.radians(60.0), rng.uniform(-0.5, 0.5, 3)           # rad/s, m/s
+    R0, C0, t0 = Rotation.random(random_state=rng), rng.uniform(-2.0, 2.0, 3), times[0]
+
+    def pose(t):
+        return Rotation.from_rotvec(omega * (t - t0) * axis) * R0, C0 + v * (t - t0)
+
+    def write(samples):
+        lines = [f"{t:.6f} " + " ".join(f"{x:.12f}" for x in [*C, *R.as_quat()]) for t in samples
+                 for R, C in [pose(t)]]
+        (src / "groundtruth.txt").write_text("# timestamp tx ty tz qx qy qz qw\n" + "\n".join(lines) + "\n")
+
+    write(np.arange(times.min() - 0.05, times.max() + 0.05, 0.01) + rng.uniform(0.0, 0.01))
+    convert_tum(src, tmp_path / "o", frames=8, split_every=2, register_depth_time=False, progress=False)
+    ds = load(tmp_path / "o")
+    for split in ("db", "query"):
+        for name, R_wc, C in zip(ds[split].names, ds[split].R, ds[split].centers):
+            R, C_true = pose(float(name))
+            # 1e-6: timestamps near 1.3e9 s carry ~2e-7 s in float64; the nearest sample would be ~5e-3 off
+            assert np.allclose(R_wc.T, R.as_matrix(), atol=1e-6) and np.allclose(C, C_true, atol=1e-6), name
+    offsets = rng.uniform(-0.005, 0.005, len(times))                   # one sample a frame, off by <= 5 ms
+    assert np.diff(times).min() > 0.05
+    write(times + offsets)
+    convert_tum(src, tmp_path / "s", frames=8, split_every=2, register_depth_time=False, progress=False)
+    ds = load(tmp_path / "s")
+    for split in ("db", "query"):
+        for name, R_wc in zip(ds[split].names, ds[split].R):
+            k = int(np.argmin(np.abs(times - float(name))))
+            assert np.allclose(R_wc.T, pose(times[k] + offsets[k])[0].as_matrix(), atol=1e-6), name

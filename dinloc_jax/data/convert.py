@@ -1,10 +1,11 @@
 """Converters from real RGB-D datasets to the library's dataset format (README, 'Dataset format').
 
 - `convert_tum(src, out, ...)`: a TUM RGB-D folder (`rgb/`, `depth/`, `associations.txt`,
-  `groundtruth.txt`); ground truth matched to each rgb frame by nearest timestamp (within
-  `max_time_diff` s); depth 16-bit with factor 5000 -> millimetres; images and depth undistorted
-  once here (fr1 / fr2 have radial-tangential distortion) onto the pinhole intrinsics written
-  to `intrinsics.json` (depth by nearest-neighbour remapping, so no value is invented at an edge).
+  `groundtruth.txt`); ground truth interpolated at each rgb frame's timestamp where samples on both
+  sides lie within `max_time_diff` s, else the nearest sample (within `max_time_diff` s); depth
+  16-bit with factor 5000 -> millimetres; images and depth undistorted once here (fr1 / fr2 have
+  radial-tangential distortion) onto the pinhole intrinsics written to `intrinsics.json` (depth by
+  nearest-neighbour remapping, so no value is invented at an edge).
 - `convert_7scenes` (Microsoft 7-Scenes): `dinloc_jax.data.sevenscenes`, on the writer here.
 
 Both write the splits `db` and `query` (`split_every` N: every N-th frame, counting from the
@@ -127,7 +128,9 @@ class Frame:
 
 
 def tum_frames(src: Path, max_time_diff: float = 0.02) -> list[Frame]:
-    """Frames of a TUM folder, each with the ground-truth sample nearest its rgb timestamp."""
+    """Frames of a TUM folder, each with the ground-truth pose at its rgb timestamp: interpolated
+    (`pose_interpolator`) where samples on both sides lie within `max_time_diff` s (the recordings'
+    100 Hz ground truth), else the nearest sample (a subsampled ground truth, as the shared frames')."""
     assoc = _numeric_lines(src / "associations.txt", 4, "rgb_timestamp rgb_file depth_timestamp depth_file")
     gt = _numeric_lines(src / "groundtruth.txt", 8, "timestamp tx ty tz qx qy qz qw")
     try:
@@ -160,12 +163,16 @@ def tum_frames(src: Path, max_time_diff: float = 0.02) -> list[Frame]:
             R = _quat_to_R(qx, qy, qz, qw)
         except ValueError:
             raise ConvertError(f"{src / 'groundtruth.txt'}: zero quaternion at {gt_t[j]}") from None
+        C = np.array([tx, ty, tz])
+        b = int(np.searchsorted(gt_t, t))                  # the samples bracketing t, both within max_time_diff
+        if 0 < b < len(gt_t) and gt_t[b] - t <= max_time_diff and t - gt_t[b - 1] <= max_time_diff:
+            R, C = interpolate(t)                          # dense ground truth: the pose at the rgb time itself
         try:
             depth_pose = interpolate(float(ts_depth))
         except ValueError:
             raise ConvertError(f"{src / 'associations.txt'}: line {i + 1}: depth timestamp {ts_depth!r} is not a "
                                f"number") from None
-        frames.append(Frame(ts, src / rgb, src / depth, R, np.array([tx, ty, tz]), t, depth_pose))
+        frames.append(Frame(ts, src / rgb, src / depth, R, C, t, depth_pose))
     return frames
 
 
