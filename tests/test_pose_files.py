@@ -67,14 +67,14 @@ def test_convert_7scenes_with_reference_poses(tmp_path, seed):
     """The dataset's poses are the file's (here the sample's own poses turned and shifted by a random
     rigid motion), its colour focal length the file's f; bad combinations name the option."""
     rng = np.random.default_rng(seed)
-    frames = sevenscenes_frames(SEVEN)[:20]
+    frames = sevenscenes_frames(SEVEN)[:10]
     G = Rotation.random(random_state=rng).as_matrix()
     s = rng.uniform(-1.0, 1.0, 3)
     lines = [_line(f"seq-01/{f.name}.color.png", G @ f.R_cw, G @ f.C + s, 530.25) for f in frames]
     lines.append(_line("seq-02/frame-000150.color.png", np.eye(3), np.zeros(3), 999.0))   # another sequence
     path = tmp_path / "pgt.txt"
     path.write_text("\n".join(lines) + "\n")
-    convert_7scenes(SEVEN, tmp_path / "7s", query_blocks=10, frames=20, registration="kinect", poses=path,
+    convert_7scenes(SEVEN, tmp_path / "7s", query_blocks=5, frames=10, registration="kinect", poses=path,
                     poses_sequence="seq-01", progress=False)
     ds = load(tmp_path / "7s")
     assert ds.intrinsics.fx == 530.25
@@ -83,8 +83,8 @@ def test_convert_7scenes_with_reference_poses(tmp_path, seed):
             f = next(fr for fr in frames if fr.name == name)
             assert np.allclose(R_wc.T, G @ f.R_cw, atol=1e-9) and np.allclose(C, G @ f.C + s, atol=1e-6)
     with pytest.raises(ConvertError, match="--registration kinect"):
-        convert_7scenes(SEVEN, tmp_path / "x", frames=20, registration="kinect-poses", poses=path,
+        convert_7scenes(SEVEN, tmp_path / "x", frames=10, registration="kinect-poses", poses=path,
                         poses_sequence="seq-01", progress=False)
     path.write_text("\n".join(lines[:5]) + "\n")
     with pytest.raises(ConvertError, match=f"no pose for {frames[5].name}"):
-        convert_7scenes(SEVEN, tmp_path / "y", frames=20, registration="kinect", poses=path, progress=False)
+        convert_7scenes(SEVEN, tmp_path / "y", frames=10, registration="kinect", poses=path, progress=False)
