@@ -68,6 +68,10 @@ LOCALIZE_OPTIONS = (
                          "choose the --candidates rendered among all PnP candidates by it (default: most inliers)"),
     ("--ranker", "ranker", "a ranker checkpoint (`dinloc train-ranker`): order the verified candidates by their cues "
                            "(default: lowest error, near-ties to most inliers)"),
+    ("--roll-search", "roll_search", "deg: also try the photo turned by +-this about its optical axis (a tilted "
+                                     "camera; --roll-steps turns each way) and keep the attempt with the most PnP "
+                                     "inliers (0: off)"),
+    ("--roll-steps", "roll_steps", "with --roll-search: turns tried each way"),
     ("--refine", "refine", "refine the best candidates featuremetrically against renders of the map"),
     ("--fuse", "fuse", "average the verified candidates that agree with the selected one (within --fuse-radius-m "
                        "and --fuse-radius-deg), weighted by PnP inliers"),

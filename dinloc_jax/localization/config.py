@@ -69,6 +69,9 @@ class LocalizeConfig:
     refine_features: str = "intensity"  # the refinement's dense features: "intensity" or "dsift" (refine.RefineConfig)
     verification_texture: int = 0    # database images projected onto the verification renders (0: mesh colours)
     refine_texture: int = 3          # database images projected onto the refinement's renders (0: mesh colours)
+    roll_search: float = 0.0         # deg: also try the photo turned by +-this (.. +-roll_steps x this) about its
+    #                                  optical axis, keep the attempt with the most PnP inliers (roll_search; 0: off)
+    roll_steps: int = 1
     seed: int = 0
 
     def __post_init__(self):
@@ -83,6 +86,9 @@ class LocalizeConfig:
             raise ValueError(f"correct {self.correct}, correct_rounds {self.correct_rounds}, correct_views "
                              f"{self.correct_views}, correct_radius_px {self.correct_radius_px}: need correct >= 0, "
                              f"rounds >= 1, views >= 1, radius > 0")
+        from dinloc_jax.localization.roll_search import roll_angles
+
+        roll_angles(self.roll_search, self.roll_steps)         # raises on a bad turn or step count
         if self.scorer is not None:
 
             if self.scorer not in scorer_names():

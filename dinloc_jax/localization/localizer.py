@@ -30,6 +30,7 @@ from dinloc_jax.localization.mapping import Map, cache_dir, load_map
 from dinloc_jax.localization.records import Candidate, QueryRecord
 from dinloc_jax.localization.refinement_step import refine_selected
 from dinloc_jax.localization.retrieval_training import head_if_any, load_retrieval_head, vlad_if_any
+from dinloc_jax.localization.roll_search import front_by_roll, unroll_localization
 from dinloc_jax.localization.shortlist_pruning import load_pruner, pruned_shortlist
 from dinloc_jax.localization.verification_cues import candidate_cues
 from dinloc_jax.masks.segmenters import Segmenter, make_segmenter
@@ -75,6 +76,8 @@ class Localization:
     refinement: list[dict] = field(default_factory=list)
     timings: dict[str, float] = field(default_factory=dict)
     renders: stages.Renders | None = None
+    roll_deg: float = 0.0            # the turn the photo was localized under (`roll_search`); the 2D data
+    #                                  (correspondences, renders) are the turned image's, the poses the photo's
 
     @property
     def localized(self) -> bool:
@@ -262,18 +265,30 @@ class Localizer:
         tick("matching")
         return QueryFront(rgb, qm, feat, retrieved, raw)
 
-    def back(self, front: QueryFront, out: Localization, key: jax.Array, keep_renders: bool = False) -> None:
-        """Lines 21-37 on `front`, filling `out`. Raises `stages.StageFailure`."""
+    def solve(self, front: QueryFront, key: jax.Array, timings: dict | None = None
+              ) -> tuple[stages.Correspondences, stages.PoseCandidates]:
+        """Lines 21-22 on `front`: the mask filter and 2D-3D correspondences, one PnP problem a
+        retrieved image. Raises `stages.StageFailure`."""
         cfg, var = self.config, self.variant
-        tick = _Clock(out.timings)
+        tick = _Clock(timings if timings is not None else {})
         corr = stages.correspondences_from_matches(
             front.raw, front.masks if var.masks_in_matching else None, max_correspondences=cfg.max_correspondences,
             min_track_length=cfg.min_track_length, delta=cfg.delta)
-        out.correspondences, out.matches = corr, corr.num_matches.tolist()
         tick("matching")
         poses = stages.estimate_poses(key, corr, self.K, threshold_px=cfg.pnp_threshold_px,
                                       num_hypotheses=cfg.pnp_hypotheses, adaptive=cfg.pnp_adaptive,
                                       confidence=cfg.pnp_confidence)
+        tick("pnp")
+        return corr, poses
+
+    def back(self, front: QueryFront, out: Localization, key: jax.Array, keep_renders: bool = False,
+             solved: tuple[stages.Correspondences, stages.PoseCandidates] | None = None) -> None:
+        """Lines 21-37 on `front`, filling `out` (`solved`: `solve(front, key)` when already run).
+        Raises `stages.StageFailure`."""
+        cfg, var = self.config, self.variant
+        corr, poses = self.solve(front, key, out.timings) if solved is None else solved
+        tick = _Clock(out.timings)
+        out.correspondences, out.matches = corr, corr.num_matches.tolist()
         out.inliers = poses.num_inliers.tolist()
         names = [self.db_names[int(i)] for i in front.retrieved.indices]
         corr, poses, names = with_pooled_and_covisible(self, key, front.retrieved, corr, poses, names)
@@ -336,13 +351,18 @@ class Localizer:
         key = jax.random.PRNGKey(self.config.seed) if key is None else key
         try:
             with single_threaded_blas():
-                front = self.front(rgb, masks=masks, features=features, timings=out.timings, retrieved=retrieved)
+                if self.config.roll_search:
+                    front, solved, out.roll_deg = front_by_roll(self, rgb, masks, features, retrieved, key,
+                                                                out.timings)
+                else:
+                    front = self.front(rgb, masks=masks, features=features, timings=out.timings, retrieved=retrieved)
+                    solved = None
                 out.retrieved = [self.db_names[int(i)] for i in front.retrieved.indices]
                 out.similarity = front.retrieved.similarity
-                self.back(front, out, key, keep_renders)
+                self.back(front, out, key, keep_renders, solved)
         except stages.StageFailure as e:
             out.pose, out.failure, out.reason = None, e.code, e.message
-        return out
+        return unroll_localization(out) if out.roll_deg else out
 
 
 class _GivenMasks:
