@@ -1,0 +1,130 @@
+"""Queries held tilted: the fr1/desk tune / test splits of `real_protocol.py` with every query photo
+turned about its optical axis by a set of angles (the exact homography K Rz K^-1 at the same
+intrinsics, the ground truth turned with it; the corners the photo does not reach are black), each
+localized with and without `--roll-search` (`localization.roll_search`).
+
+    python experiments/rolled_queries.py [--out out/rolled] [--turns 0 15 30 45]
+        [--searches off 30x1 20x2 45x1] [--preset-real]
+
+The rule: the search setting with the most hits at (10 cm, 5 deg) on the `tune` split, all turns
+pooled (ties: the cheaper, fewer attempts); `test` is reported, never used to choose. Each (split,
+setting, turn) keeps its errors in OUT/<split>/<setting>/turn<T>.json, so a second call only adds
+what is missing. Writes OUT/table.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import real_protocol as rp  # noqa: E402
+
+from dinloc_jax.data.dataset import load  # noqa: E402
+from dinloc_jax.evaluation.statistics import bootstrap_ci  # noqa: E402
+from dinloc_jax.localization.config import PRESETS, LocalizeConfig  # noqa: E402
+from dinloc_jax.localization.localizer import Localizer  # noqa: E402
+from dinloc_jax.localization.mapping import MapConfig, MapError, build_map, load_map  # noqa: E402
+from dinloc_jax.localization.roll_search import roll_image, roll_rotation  # noqa: E402
+
+THRESHOLDS = ((0.05, 2.0), (0.1, 5.0), (0.25, 10.0))
+
+
+def _search(name: str) -> dict:
+    """'off' | 'AxS' -> LocalizeConfig fields."""
+    if name == "off":
+        return {}
+    a, s = name.split("x")
+    return {"roll_search": float(a), "roll_steps": int(s)}
+
+
+def split_paths(split: str, out: Path) -> tuple[Path, Path]:
+    """(dataset, map) of a real_protocol fr1 split, converted and mapped once."""
+    data = out / "fr1" / split / "data"
+    rp.convert_split("fr1", split, {}, data)
+    map_dir = data.parent / "map"
+    try:
+        load_map(map_dir)
+    except MapError:
+        build_map(data, map_dir, MapConfig(segmenter="none"), force=True, progress=False)
+    return data, map_dir
+
+
+def run(split: str, setting: str, turn: float, preset: bool, out: Path) -> np.ndarray:
+    """(Q, 2) position (m) and rotation (deg) errors of one (split, search setting, turn); inf: failed."""
+    tag = ("preset-real-" if preset else "") + setting
+    path = out / split / tag / f"turn{turn:g}.json"
+    if path.exists():
+        return np.array(json.loads(path.read_text()), float)
+    data, map_dir = split_paths(split, out)
+    ds = load(data, splits=("db", "query"))
+    fields = {"variant": "inloc", "retrieval": "global", **(PRESETS["real"] if preset else {}), **_search(setting)}
+    loc = Localizer(load_map(map_dir), LocalizeConfig(**fields))
+    q, Rz = ds["query"], roll_rotation(turn)
+    errors = []
+    for i, name in enumerate(q.names):
+        res = loc.localize(roll_image(ds.read_rgb("query", name), loc.K, turn))
+        if res.pose is None:
+            errors.append((np.inf, np.inf))
+            continue
+        R_true, t_true = Rz @ q.R[i], Rz @ q.t[i]
+        R = np.asarray(res.pose.R, np.float64)
+        cos = np.clip((np.trace(R @ R_true.T) - 1) / 2, -1.0, 1.0)
+        errors.append((float(np.linalg.norm(-R.T @ np.asarray(res.pose.t) + R_true.T @ t_true)),
+                       float(np.degrees(np.arccos(cos)))))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(errors))
+    tmp.replace(path)
+    return np.array(errors, float)
+
+
+def _rate(e: np.ndarray, d: float, a: float) -> str:
+    hits = (e[:, 0] < d) & (e[:, 1] < a)
+    lo, hi = bootstrap_ci(hits)
+    return f"{100 * hits.mean():.1f} [{lo:.1f}, {hi:.1f}]"
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--out", type=Path, default=Path("out/rolled"))
+    ap.add_argument("--turns", nargs="+", type=float, default=[0.0, 15.0, 30.0, 45.0])
+    ap.add_argument("--searches", nargs="+", default=["off", "30x1", "20x2", "45x1"])
+    ap.add_argument("--preset-real", action="store_true", help="also the chosen search with --preset real on test")
+    args = ap.parse_args(argv)
+    from tqdm import tqdm
+
+    runs = [(s, c, t) for s in ("tune", "test") for c in args.searches for t in args.turns]
+    res = {r: run(*r, False, args.out) for r in tqdm(runs, desc="split x setting x turn", unit="run")}
+
+    def hits(split, setting):
+        e = np.concatenate([res[(split, setting, t)] for t in args.turns])
+        return int(((e[:, 0] < 0.1) & (e[:, 1] < 5.0)).sum())
+
+    cost = {c: 2 * _search(c)["roll_steps"] if _search(c) else 0 for c in args.searches}   # extra attempts
+    chosen = max(args.searches, key=lambda c: (hits("tune", c), -cost[c]))
+    lines = [f"Chosen on tune (hits at (10 cm, 5 deg), turns {', '.join(f'{t:g}' for t in args.turns)} pooled): "
+             f"**{chosen}**\n", "| split | search | turn (deg) | (5 cm, 2 deg) | (10 cm, 5 deg) | (0.25 m, 10 deg) |",
+             "|---|---|---|---|---|---|"]
+    for (split, setting, turn), e in res.items():
+        mark = " **(chosen)**" if setting == chosen else ""
+        lines.append(f"| {split} | {setting}{mark} | {turn:g} | " + " | ".join(_rate(e, d, a) for d, a in THRESHOLDS)
+                     + " |")
+    if args.preset_real:
+        for setting in dict.fromkeys(["off", chosen]):
+            for turn in args.turns:
+                e = run("test", setting, turn, True, args.out)
+                lines.append(f"| test | `--preset real` + {setting} | {turn:g} | "
+                             + " | ".join(_rate(e, d, a) for d, a in THRESHOLDS) + " |")
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "table.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
