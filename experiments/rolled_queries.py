@@ -5,6 +5,10 @@ localized with and without `--roll-search` (`localization.roll_search`).
 
     python experiments/rolled_queries.py [--out out/rolled] [--turns 0 15 30 45]
         [--searches off 30x1 20x2 45x1] [--preset-real]
+    python experiments/rolled_queries.py --data DIR --map MAP [--split query] [--limit N] ...
+
+With `--data` / `--map` (any converted dataset and its map, e.g. your own recording) the one split
+is reported, no rule applied.
 
 The rule: the search setting with the most hits at (10 cm, 5 deg) on the `tune` split, all turns
 pooled (ties: the cheaper, fewer attempts); `test` is reported, never used to choose. Each (split,
@@ -42,8 +46,10 @@ def _search(name: str) -> dict:
     return {"roll_search": float(a), "roll_steps": int(s)}
 
 
-def split_paths(split: str, out: Path) -> tuple[Path, Path]:
-    """(dataset, map) of a real_protocol fr1 split, converted and mapped once."""
+def split_paths(split: str, out: Path, given: tuple[Path, Path] | None = None) -> tuple[Path, Path]:
+    """(dataset, map) of a real_protocol fr1 split, converted and mapped once (`given`: those)."""
+    if given is not None:
+        return given
     data = out / "fr1" / split / "data"
     rp.convert_split("fr1", split, {}, data)
     map_dir = data.parent / "map"
@@ -54,20 +60,23 @@ def split_paths(split: str, out: Path) -> tuple[Path, Path]:
     return data, map_dir
 
 
-def run(split: str, setting: str, turn: float, preset: bool, out: Path) -> np.ndarray:
-    """(Q, 2) position (m) and rotation (deg) errors of one (split, search setting, turn); inf: failed."""
+def run(split: str, setting: str, turn: float, preset: bool, out: Path, given: tuple[Path, Path] | None = None,
+        limit: int | None = None) -> np.ndarray:
+    """(Q, 2) position (m) and rotation (deg) errors of one (split, search setting, turn); inf: failed.
+    `given`: (dataset, map) instead of real_protocol's fr1 split; `limit`: the first queries only."""
     tag = ("preset-real-" if preset else "") + setting
-    path = out / split / tag / f"turn{turn:g}.json"
+    path = out / split / tag / (f"turn{turn:g}" + (f"-first{limit}" if limit else "") + ".json")
     if path.exists():
         return np.array(json.loads(path.read_text()), float)
-    data, map_dir = split_paths(split, out)
-    ds = load(data, splits=("db", "query"))
+    data, map_dir = split_paths(split, out, given)
+    query = split if given is not None else "query"
+    ds = load(data, splits=("db", query))
     fields = {"variant": "inloc", "retrieval": "global", **(PRESETS["real"] if preset else {}), **_search(setting)}
     loc = Localizer(load_map(map_dir), LocalizeConfig(**fields))
-    q, Rz = ds["query"], roll_rotation(turn)
+    q, Rz = ds[query], roll_rotation(turn)
     errors = []
-    for i, name in enumerate(q.names):
-        res = loc.localize(roll_image(ds.read_rgb("query", name), loc.K, turn))
+    for i, name in enumerate(q.names[:limit]):
+        res = loc.localize(roll_image(ds.read_rgb(query, name), loc.K, turn))
         if res.pose is None:
             errors.append((np.inf, np.inf))
             continue
@@ -95,30 +104,46 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--turns", nargs="+", type=float, default=[0.0, 15.0, 30.0, 45.0])
     ap.add_argument("--searches", nargs="+", default=["off", "30x1", "20x2", "45x1"])
     ap.add_argument("--preset-real", action="store_true", help="also the chosen search with --preset real on test")
+    ap.add_argument("--data", type=Path, help="a converted dataset instead of real_protocol's fr1 splits")
+    ap.add_argument("--map", type=Path, help="with --data: its map")
+    ap.add_argument("--split", default="query", help="with --data: the query split")
+    ap.add_argument("--limit", type=int, default=None, help="the first N queries of each split")
     args = ap.parse_args(argv)
     from tqdm import tqdm
 
-    runs = [(s, c, t) for s in ("tune", "test") for c in args.searches for t in args.turns]
-    res = {r: run(*r, False, args.out) for r in tqdm(runs, desc="split x setting x turn", unit="run")}
+    if (args.data is None) != (args.map is None):
+        ap.error("--data and --map go together")
+    given = (args.data, args.map) if args.data is not None else None
+    source = {"data": str(args.data.resolve()), "map": str(args.map.resolve())} if given else {"data": "fr1 splits"}
+    record = args.out / "source.json"
+    if record.exists() and json.loads(record.read_text()) != source:
+        ap.error(f"--out {args.out} holds the runs of {json.loads(record.read_text())}: choose another --out")
+    args.out.mkdir(parents=True, exist_ok=True)
+    record.write_text(json.dumps(source))
+    splits = [args.split] if given else ["tune", "test"]
+    runs = [(s, c, t) for s in splits for c in args.searches for t in args.turns]
+    res = {r: run(*r, False, args.out, given, args.limit)
+           for r in tqdm(runs, desc="split x setting x turn", unit="run")}
 
     def hits(split, setting):
         e = np.concatenate([res[(split, setting, t)] for t in args.turns])
         return int(((e[:, 0] < 0.1) & (e[:, 1] < 5.0)).sum())
 
     cost = {c: 2 * _search(c)["roll_steps"] if _search(c) else 0 for c in args.searches}   # extra attempts
-    chosen = max(args.searches, key=lambda c: (hits("tune", c), -cost[c]))
-    lines = [f"Chosen on tune (hits at (10 cm, 5 deg), turns {', '.join(f'{t:g}' for t in args.turns)} pooled): "
-             f"**{chosen}**\n", "| split | search | turn (deg) | (5 cm, 2 deg) | (10 cm, 5 deg) | (0.25 m, 10 deg) |",
+    chosen = None if given else max(args.searches, key=lambda c: (hits("tune", c), -cost[c]))
+    head = (f"Chosen on tune (hits at (10 cm, 5 deg), turns {', '.join(f'{t:g}' for t in args.turns)} pooled): "
+            f"**{chosen}**\n") if chosen else f"{args.data} `{args.split}` (no tuning split: reported only)\n"
+    lines = [head, "| split | search | turn (deg) | (5 cm, 2 deg) | (10 cm, 5 deg) | (0.25 m, 10 deg) |",
              "|---|---|---|---|---|---|"]
     for (split, setting, turn), e in res.items():
         mark = " **(chosen)**" if setting == chosen else ""
         lines.append(f"| {split} | {setting}{mark} | {turn:g} | " + " | ".join(_rate(e, d, a) for d, a in THRESHOLDS)
                      + " |")
     if args.preset_real:
-        for setting in dict.fromkeys(["off", chosen]):
+        for setting in dict.fromkeys(["off", chosen or "off"]):
             for turn in args.turns:
-                e = run("test", setting, turn, True, args.out)
-                lines.append(f"| test | `--preset real` + {setting} | {turn:g} | "
+                e = run(splits[-1], setting, turn, True, args.out, given, args.limit)
+                lines.append(f"| {splits[-1]} | `--preset real` + {setting} | {turn:g} | "
                              + " | ".join(_rate(e, d, a) for d, a in THRESHOLDS) + " |")
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "table.md").write_text("\n".join(lines) + "\n")

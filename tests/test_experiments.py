@@ -24,7 +24,8 @@ def test_every_script_is_covered():
                                                            "occupancy", "refine_basin", "refine_references",
                                                            "tum_fr1_desk", "sevenscenes", "retrieval_recall",
                                                            "real_protocol", "hloc_recipe", "shortlist_grid",
-                                                           "candidate_steps"}
+                                                           "candidate_steps", "rolled_queries",
+                                                           "sevenscenes_reference"}
 
 
 @pytest.fixture(scope="module")
@@ -238,3 +239,45 @@ def test_candidate_steps_script(tiny_map, tiny_dataset, tmp_path):
         assert abs(lost - round(3 * (100 - row["coarse"]) / 100)) == 0 and row["ceiling"] >= row["coarse"] - 1e-9
     table = (out / "table.md").read_text()
     assert "| query_static | correct3 |" in table and "| query_static | base |" in table
+
+
+@pytest.mark.slow
+def test_rolled_queries_script(tiny_map, tiny_dataset, tmp_path):
+    """Two `tiny` queries upright and turned by 30 deg, with and without a search, tabled; the runs
+    are kept (a second call reads them back) and another dataset in the same --out is refused."""
+    mod = _script("rolled_queries")
+    args = ["--data", str(tiny_dataset), "--map", str(tiny_map), "--split", "query_static", "--limit", "2",
+            "--turns", "0", "30", "--searches", "off", "30x1", "--out", str(tmp_path)]
+    assert mod.main(args) == 0
+    table = (tmp_path / "table.md").read_text()
+    assert table.count("| query_static |") == 4 and "reported only" in table
+    errors = np.array(json.loads((tmp_path / "query_static" / "30x1" / "turn30-first2.json").read_text()))
+    assert errors.shape == (2, 2) and np.isfinite(errors).all()
+    assert mod.main(args) == 0
+    with pytest.raises(SystemExit):
+        mod.main([a if a != str(tiny_dataset) else str(tmp_path) for a in args])
+
+
+@pytest.mark.shared_data
+def test_sevenscenes_reference_disagreement(tmp_path, seed):
+    """The references' disagreement is zero when the second reference is the dataset's own poses
+    moved by one rigid motion (the relative rotations are the same), and the script refuses a
+    missing pose file."""
+    from scipy.spatial.transform import Rotation
+
+    mod = _script("sevenscenes_reference")
+    rng = np.random.default_rng(seed)
+    frames = mod.sevenscenes_frames(mod.rp.SHARED / "sevenscenes_redkitchen_sample")
+    G = Rotation.random(random_state=rng).as_matrix()
+    lines = []
+    for f in frames:
+        R_wc = (G @ f.R_cw).T
+        x, y, z, w = Rotation.from_matrix(R_wc).as_quat()
+        t = -R_wc @ (G @ f.C + 1.0)
+        lines.append(f"seq-01/{f.name}.color.png {w} {x} {y} {z} {t[0]} {t[1]} {t[2]} 525.5")
+    path = tmp_path / "pgt.txt"
+    path.write_text("\n".join(lines) + "\n")
+    rows = mod.rotation_disagreement(path)
+    assert len(rows) == len(frames) and max(abs(d) for *_, d in rows) < 1e-5          # deg
+    with pytest.raises(SystemExit):
+        mod.main(["--poses", str(tmp_path / "missing.txt"), "--out", str(tmp_path)])
