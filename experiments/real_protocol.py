@@ -61,6 +61,9 @@ LOCALIZE = {
         {"refine_features": "dsift", "selection_tolerance": 0.01, "retrieval": "global"}, True),
     "inloc --correct 3, global retrieval": ({"correct": 3, "retrieval": "global"}, False),
     "inloc, the shipped ranker (as inloc++), global retrieval": ({"ranker": "shipped", "retrieval": "global"}, False),
+    "inloc --refine, dsift features, tolerance 0.01, global retrieval, --roll-search 20 --roll-steps 2": (
+        {"refine_features": "dsift", "selection_tolerance": 0.01, "retrieval": "global", "roll_search": 20.0,
+         "roll_steps": 2}, True),
     "inloc --fuse": ({"fuse": True}, False),
     "inloc --fuse --refine": ({"fuse": True}, True),
 }
