@@ -9,8 +9,6 @@ Pseudo Ground Truth in Visual Camera Re-localisation", ICCV 2021, `pgt/sfm/7scen
 hloc's 7-Scenes pipeline also reads. `read_reference_poses(path, sequence)` -> {frame name: ReferencePose}.
 """
 
-from __future__ import annotations
-
 from pathlib import Path
 from typing import NamedTuple
 
