@@ -29,6 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import real_protocol as rp  # noqa: E402
 
 from dinloc_jax.data.dataset import load  # noqa: E402
+from dinloc_jax.evaluation.evaluate import pose_errors  # noqa: E402
 from dinloc_jax.evaluation.statistics import bootstrap_ci  # noqa: E402
 from dinloc_jax.localization.config import PRESETS, LocalizeConfig  # noqa: E402
 from dinloc_jax.localization.localizer import Localizer  # noqa: E402
@@ -74,22 +75,18 @@ def run(split: str, setting: str, turn: float, preset: bool, out: Path, given: t
     fields = {"variant": "inloc", "retrieval": "global", **(PRESETS["real"] if preset else {}), **_search(setting)}
     loc = Localizer(load_map(map_dir), LocalizeConfig(**fields))
     q, Rz = ds[query], roll_rotation(turn)
-    errors = []
-    for i, name in enumerate(q.names[:limit]):
+    names, found = q.names[:limit], {}
+    for name in names:
         res = loc.localize(roll_image(ds.read_rgb(query, name), loc.K, turn))
-        if res.pose is None:
-            errors.append((np.inf, np.inf))
-            continue
-        R_true, t_true = Rz @ q.R[i], Rz @ q.t[i]
-        R = np.asarray(res.pose.R, np.float64)
-        cos = np.clip((np.trace(R @ R_true.T) - 1) / 2, -1.0, 1.0)
-        errors.append((float(np.linalg.norm(-R.T @ np.asarray(res.pose.t) + R_true.T @ t_true)),
-                       float(np.degrees(np.arccos(cos)))))
+        if res.pose is not None:
+            found[name] = (np.asarray(res.pose.R, np.float64), np.asarray(res.pose.t, np.float64))
+    pos, rot = pose_errors(found, names, Rz @ q.R[:len(names)], q.t[:len(names)] @ Rz.T)   # the turned truth
+    errors = np.stack([pos, rot], 1)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(errors))
+    tmp.write_text(json.dumps(errors.tolist()))
     tmp.replace(path)
-    return np.array(errors, float)
+    return errors
 
 
 def _rate(e: np.ndarray, d: float, a: float) -> str:
@@ -145,7 +142,6 @@ def main(argv: list[str] | None = None) -> int:
                 e = run(splits[-1], setting, turn, True, args.out, given, args.limit)
                 lines.append(f"| {splits[-1]} | `--preset real` + {setting} | {turn:g} | "
                              + " | ".join(_rate(e, d, a) for d, a in THRESHOLDS) + " |")
-    args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "table.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     return 0

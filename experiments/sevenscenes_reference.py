@@ -61,22 +61,16 @@ def main(argv: list[str] | None = None) -> int:
 
     if not args.poses.is_file():
         ap.error(f"--poses {args.poses}: no such file")
-    references = {
-        "dataset poses (D-SLAM), depth by the focal lengths (real_protocol's default)": None,
-        "SfM pseudo ground truth, depth by the Kinect extrinsics": {"registration": "kinect"},
-        "SfM pseudo ground truth, depth by the focal lengths": {"registration": "focal"},
-    }
-    convs = list(rp.CONVERTERS["7scenes"])[:1]
-    for name, over in references.items():
-        if over is not None:
-            rp.CONVERTERS["7scenes"][name] = {**over, "poses": str(args.poses.resolve()), "poses_sequence": SEQUENCE,
-                                              "colour_focal": None}
-            convs.append(name)
+    sfm = {"SfM pseudo ground truth, depth by the Kinect extrinsics": "kinect",
+           "SfM pseudo ground truth, depth by the focal lengths": "focal"}
+    for name, registration in sfm.items():
+        rp.CONVERTERS["7scenes"][name] = {"registration": registration, "poses": str(args.poses.resolve()),
+                                          "poses_sequence": SEQUENCE, "colour_focal": None}
+    dataset_poses = next(iter(rp.CONVERTERS["7scenes"]))         # real_protocol's default converter
     splits = ["tune", "test"]
-    sfm = [c for c in convs[1:]]
     chosen = max(sfm, key=lambda c: rp._rank([rp.run_one("7scenes", "tune", c, args.localize[0], args.out)]))
     results = {}
-    for c in tqdm([convs[0], chosen], desc="references", unit="reference"):
+    for c in tqdm([dataset_poses, chosen], desc="references", unit="reference"):
         for loc in args.localize:
             results[f"{c} + {loc}"] = {s: rp.run_one("7scenes", s, c, loc, args.out) for s in splits}
     regs = {c: {s: rp.run_one("7scenes", s, c, args.localize[0], args.out) for s in splits} for c in sfm}

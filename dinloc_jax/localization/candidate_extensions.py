@@ -10,11 +10,11 @@ selection; each is off unless its `LocalizeConfig` field is set:
 
 Candidates are rows of (`Correspondences`, `PoseCandidates`) with one name each (the database image,
 or a prefixed name for the pooled ones), as the shortlist, verification and records read them.
+`loc` is the calling `Localizer` (its config, K and map), `front` its `QueryFront` (not imported
+here: the localizer imports this module).
 """
 
 from __future__ import annotations
-
-from typing import TYPE_CHECKING
 
 import jax
 import numpy as np
@@ -31,11 +31,8 @@ from dinloc_jax.localization.pose_correction import CorrectionSettings, with_cor
 from dinloc_jax.localization.pose_fusion import fuse_agreeing
 from dinloc_jax.localization.stage_types import Correspondences, PoseCandidates
 
-if TYPE_CHECKING:
-    from dinloc_jax.localization.localizer import Localizer, QueryFront
 
-
-def with_pooled_and_covisible(loc: Localizer, key: jax.Array, retrieved: stages.Retrieved, corr: Correspondences,
+def with_pooled_and_covisible(loc, key: jax.Array, retrieved: stages.Retrieved, corr: Correspondences,
                               poses: PoseCandidates, names: list[str]
                               ) -> tuple[Correspondences, PoseCandidates, list[str]]:
     """The k per-image rows, then the all-k pooled row (`config.pool`), then one row a covisible
@@ -56,7 +53,7 @@ def with_pooled_and_covisible(loc: Localizer, key: jax.Array, retrieved: stages.
     return corr, poses, names
 
 
-def with_corrected(loc: Localizer, key: jax.Array, front: QueryFront, corr: Correspondences, poses: PoseCandidates,
+def with_corrected(loc, key: jax.Array, front, corr: Correspondences, poses: PoseCandidates,
                    names: list[str]) -> tuple[Correspondences, PoseCandidates, list[str]]:
     """The `config.correct` best candidates corrected by guided matching, as more rows (`pose_correction`)."""
     cfg = loc.config
