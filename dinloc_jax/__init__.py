@@ -42,6 +42,8 @@ _EXPORTS = {
     "Map": "dinloc_jax.localization.mapping",
     "MapConfig": "dinloc_jax.localization.mapping",
     "load_dataset": ("dinloc_jax.data.dataset", "load"),
+    "densify": "dinloc_jax.data.densify",
+    "DensifyConfig": "dinloc_jax.data.densify",
     "LocalizeConfig": "dinloc_jax.localization.config",
     "LocalizeError": "dinloc_jax.localization.config",
     "Localizer": "dinloc_jax.localization.localizer",
@@ -60,6 +62,7 @@ _EXPORTS = {
 }
 __all__ = [
     "CandidatePose",
+    "DensifyConfig",
     "Localization",
     "LocalizeConfig",
     "LocalizeError",
@@ -70,6 +73,7 @@ __all__ = [
     "Scorer",
     "Variant",
     "build_map",
+    "densify",
     "evaluate",
     "load_dataset",
     "load_map",

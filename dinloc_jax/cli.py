@@ -11,6 +11,7 @@ import warnings
 from pathlib import Path
 
 from dinloc_jax.cli_convert import convert_parser
+from dinloc_jax.cli_densify import densify_parser
 from dinloc_jax.cli_ranker import train_ranker_parser
 from dinloc_jax.cli_retrieval import train_retrieval_parser
 
@@ -338,6 +339,7 @@ def build_parser() -> argparse.ArgumentParser:
     _train_scorer_parser(sub)
     train_ranker_parser(sub)
     train_retrieval_parser(sub)
+    densify_parser(sub)
     _report_parser(sub)
     _demo_parser(sub)
     return p

@@ -25,7 +25,8 @@ def test_every_script_is_covered():
                                                            "tum_fr1_desk", "sevenscenes", "retrieval_recall",
                                                            "real_protocol", "hloc_recipe", "shortlist_grid",
                                                            "candidate_steps", "rolled_queries",
-                                                           "sevenscenes_reference"}
+                                                           "sevenscenes_reference",
+                                                           "virtual_views"}   # tested in test_densify.py
 
 
 @pytest.fixture(scope="module")

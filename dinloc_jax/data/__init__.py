@@ -11,6 +11,7 @@ _SUBMODULES = (
     "depth_registration",
     "self_calibration",
     "pose_files",
+    "densify",
 )
 _EXPORTS = {
     "SPLITS": "dinloc_jax.data.dataset",
@@ -49,6 +50,10 @@ _EXPORTS = {
     "colour_focal_from_frames": "dinloc_jax.data.self_calibration",
     "ReferencePose": "dinloc_jax.data.pose_files",
     "read_reference_poses": "dinloc_jax.data.pose_files",
+    "DensifyConfig": "dinloc_jax.data.densify",
+    "densify": "dinloc_jax.data.densify",
+    "VIRTUAL_LIST": "dinloc_jax.data.densify",
+    "TEXTURE_SOURCES": "dinloc_jax.data.densify",
 }
 __all__ = [
     "CATEGORY_NAMES",
@@ -56,6 +61,7 @@ __all__ = [
     "ConvertError",
     "Dataset",
     "DatasetError",
+    "DensifyConfig",
     "FOCAL_RANGE",
     "Frame",
     "Intrinsics",
@@ -67,13 +73,16 @@ __all__ = [
     "SEVENSCENES_REGISTRATIONS",
     "SPLITS",
     "Split",
+    "TEXTURE_SOURCES",
     "TUM_CAMERAS",
     "TUM_DEFAULT_BLOCK_S",
     "TUM_DEPTH_FACTOR",
+    "VIRTUAL_LIST",
     "assign_splits",
     "colour_focal_from_frames",
     "convert_7scenes",
     "convert_tum",
+    "densify",
     "focal_from_matches",
     "load",
     "pose_interpolator",

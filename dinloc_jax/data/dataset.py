@@ -47,6 +47,7 @@ class Split:
     R: np.ndarray
     t: np.ndarray
     occupancy: dict[str, float] = field(default_factory=dict)
+    virtual: frozenset[str] = frozenset()   # names of rendered views (`dinloc densify`, `virtual.txt`)
 
     def __len__(self) -> int:
         return len(self.names)
@@ -175,6 +176,18 @@ def _read_occupancy(path: Path) -> dict[str, float]:
     return occ
 
 
+def _read_virtual(split_root: Path, names: list[str]) -> frozenset[str]:
+    """The names in `split_root/virtual.txt` (views rendered by `dinloc densify`), empty without one."""
+    path = split_root / "virtual.txt"
+    if not path.exists():
+        return frozenset()
+    listed = [n.strip() for n in path.read_text(errors="replace").splitlines() if n.strip()]
+    unknown = sorted(set(listed) - set(names))
+    if unknown:
+        raise DatasetError(f"{path}: {len(unknown)} name(s) not in {split_root / 'poses.txt'}, e.g. {unknown[0]!r}")
+    return frozenset(listed)
+
+
 def read_poses(path: Path) -> tuple[list[str], np.ndarray, np.ndarray]:
     """Reads `name qw qx qy qz tx ty tz` lines -> names, R (N, 3, 3), t (N, 3)."""
 
@@ -226,7 +239,7 @@ def load(root: str | Path, splits: tuple[str, ...] | None = None, check_files: b
                     check_png(d / sub / f"{n}.png", *_PNG_KINDS[sub], (intr.width, intr.height))
                     if sub == "instances":
                         _read_instance_table(d / sub / f"{n}.json")
-        found[s] = Split(s, d, names, R, t, _read_occupancy(d / "occupancy.txt"))
+        found[s] = Split(s, d, names, R, t, _read_occupancy(d / "occupancy.txt"), _read_virtual(d, names))
     if not found:
         raise DatasetError(f"{root}: no split folders ({', '.join(SPLITS)})")
     return Dataset(root, intr, classes, found)

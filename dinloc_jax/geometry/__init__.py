@@ -13,6 +13,7 @@ _SUBMODULES = (
     "ransac",
     "overlap",
     "tsdf",
+    "view_placement",
 )
 _EXPORTS = {
     "project": "dinloc_jax.geometry.camera",
@@ -47,6 +48,12 @@ _EXPORTS = {
     "empty_volume": "dinloc_jax.geometry.tsdf",
     "integrate": "dinloc_jax.geometry.tsdf",
     "extract_mesh": "dinloc_jax.geometry.tsdf",
+    "VirtualCameraError": "dinloc_jax.geometry.view_placement",
+    "up_direction": "dinloc_jax.geometry.view_placement",
+    "tilt_degrees": "dinloc_jax.geometry.view_placement",
+    "grid_positions": "dinloc_jax.geometry.view_placement",
+    "station_rotations": "dinloc_jax.geometry.view_placement",
+    "virtual_cameras": "dinloc_jax.geometry.view_placement",
 }
 __all__ = [
     "PnPHypotheses",
@@ -81,6 +88,12 @@ __all__ = [
     "so3_exp",
     "verify_matches",
     "write_pose_file",
+    "VirtualCameraError",
+    "up_direction",
+    "tilt_degrees",
+    "grid_positions",
+    "station_rotations",
+    "virtual_cameras",
 ]
 
 __getattr__, __dir__ = attach(__name__, _EXPORTS, _SUBMODULES)

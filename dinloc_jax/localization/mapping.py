@@ -232,6 +232,8 @@ def _build_map(dataset_root, out, config: MapConfig, progress: bool, force: bool
     old_cache = cache_dir(out, ds.root)
     if old_cache.exists():
         shutil.copytree(old_cache, cdir)
+    else:
+        _seed_cache_from_source_map(ds.root, cdir)
     try:
         t0 = time.perf_counter()
         if on_ray:
@@ -250,8 +252,12 @@ def _build_map(dataset_root, out, config: MapConfig, progress: bool, force: bool
         timings["segmentation"] = time.perf_counter() - t0
 
         t0 = time.perf_counter()
-        near = top_k(gdesc, gdesc, config.pairs_per_image, exclude_self=True)
-        pairs = sorted({(min(i, j), max(i, j)) for i in range(len(db)) for j in near[i]})
+        # Rendered views (`dinloc densify`) are indexed but neither pair-matched nor fused: their
+        # depth is the mesh's own, their content the real images'.
+        real = np.array([n not in db.virtual for n in db.names])
+        idx = np.nonzero(real)[0]
+        near = idx[top_k(gdesc[idx], gdesc[idx], config.pairs_per_image, exclude_self=True)]
+        pairs = sorted({(min(i, j), max(i, j)) for i, row in zip(idx.tolist(), near.tolist()) for j in row})
         if on_ray:
             jobs = _chunks([(db.names[i], db.names[j]) for i, j in pairs], 64)
             matches = [m for chunk in distributed.run_ordered(
@@ -287,7 +293,7 @@ def _build_map(dataset_root, out, config: MapConfig, progress: bool, force: bool
             kp_xyz[offsets[i]:offsets[i + 1]] = _keypoint_xyz(feats[name].keypoints, depth, K, db.R[i], db.t[i])
             d = depth[::s, ::s]
             v, u = np.nonzero(d > 0)
-            if len(u):
+            if len(u) and real[i]:
                 X = _world_points(K_s, db.R[i], db.t[i], u, v, d[v, u])
                 lo, hi = np.minimum(lo, X.min(0)), np.maximum(hi, X.max(0))
         track_xyz = np.zeros((num_tracks, 3), np.float32)
@@ -303,8 +309,9 @@ def _build_map(dataset_root, out, config: MapConfig, progress: bool, force: bool
         margin = 2 * config.voxel_size
         volume = empty_volume(lo - margin, hi + margin, config.voxel_size)
         grid = (volume.origin, volume.voxel_size, tuple(int(d) for d in volume.weight.shape), K_s, s)
-        jobs = [(db.R[b:b + TSDF_SHARD_IMAGES], db.t[b:b + TSDF_SHARD_IMAGES], db.names[b:b + TSDF_SHARD_IMAGES])
-                for b in range(0, len(db), TSDF_SHARD_IMAGES)]
+        fused = np.nonzero(real)[0]
+        shards = [fused[b:b + TSDF_SHARD_IMAGES] for b in range(0, len(fused), TSDF_SHARD_IMAGES)]
+        jobs = [(db.R[sh], db.t[sh], [db.names[i] for i in sh]) for sh in shards]
         if on_ray:
             results = distributed.run_pool(_tsdf_worker, (grid, str(ds.root)), _fuse_shard, jobs, workers=workers,
                                            address=ray_address, desc="TSDF fusion", unit="img", progress=progress,
@@ -332,7 +339,8 @@ def _build_map(dataset_root, out, config: MapConfig, progress: bool, force: bool
                     intrinsics=asdict(ds.intrinsics), num_images=len(db), num_keypoints=int(len(keypoints)),
                     num_pairs=len(pairs), num_verified_matches=int(len(edges)), num_tracks=int(num_tracks),
                     tracks_length_ge3=int(len(np.unique(track[(track >= 0) & (length >= 3)]))),
-                    mesh_faces=int(len(faces)), volume_dims=list(volume.weight.shape), timings=timings)
+                    mesh_faces=int(len(faces)), volume_dims=list(volume.weight.shape), timings=timings,
+                    num_virtual=int((~real).sum()))
         np.savez(tmp / "map.npz", **arrays)
         np.savez(tmp / "mesh.npz", vertices=vertices, faces=faces, colors=colors)
         if len(faces):
@@ -347,6 +355,21 @@ def _build_map(dataset_root, out, config: MapConfig, progress: bool, force: bool
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return load_map(out)
+
+
+def _seed_cache_from_source_map(dataset_root: Path, cdir: Path) -> None:
+    """A densified dataset (`dinloc densify`) links the real images of the dataset its source map was
+    built from: that map's feature caches (keyed by image name) hold their features already."""
+    info = dataset_root / "densify.json"
+    if not info.exists():
+        return
+    try:
+        meta = json.loads(info.read_text())
+        source = cache_dir(Path(meta["map"]), Path(meta["source"]))
+    except (ValueError, KeyError, TypeError):
+        return
+    if source.is_dir():
+        shutil.copytree(source, cdir, dirs_exist_ok=True)
 
 
 def _check_image_sizes(split_root: Path, names: list[str], size: tuple[int, int]) -> None:

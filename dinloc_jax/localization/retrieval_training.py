@@ -57,12 +57,15 @@ def train_retrieval(map_root: str | Path, config: WhiteningConfig = WhiteningCon
     root = Path(map_root)
     map_ = load_map(root)
     ds = load(map_.info["dataset"], splits=("db",), check_files=False)
+    # The head learns from the real database images only: rendered views (`dinloc densify`) would
+    # multiply the (N, N) overlaps and only repeat the real images' content.
     names = [str(n) for n in map_.db_names]
+    real = np.array([n not in ds["db"].virtual for n in names])
     t0 = time.perf_counter()
-    overlaps = database_overlaps(ds, names, map_.R, map_.t, progress)
+    overlaps = database_overlaps(ds, [n for n, r in zip(names, real) if r], map_.R[real], map_.t[real], progress)
     t1 = time.perf_counter()
     try:
-        head, counts = learn_whitening(map_.global_desc, overlaps, config)
+        head, counts = learn_whitening(map_.global_desc[real], overlaps, config)
     except RetrievalHeadError as e:
         (root / HEAD_FILE).unlink(missing_ok=True)
         _write_json(root / HEAD_INFO, {"error": str(e), "config": asdict(config), "images": len(names)})

@@ -1,0 +1,125 @@
+"""`dinloc densify` on the `tiny` dataset: virtual views between the stations, checked against the
+real database images (depth and colour), and a map built on the result (fusion and tracks of the
+real images only, the same mesh)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from dinloc_jax.data.dataset import DatasetError, load
+from dinloc_jax.data.densify import DensifyConfig, densify
+from dinloc_jax.geometry.view_placement import tilt_degrees, up_direction
+
+
+def _project(K, R, t, X):
+    x = X @ R.T + t
+    z = x[:, 2]
+    uv = x[:, :2] / np.where(z > 1e-6, z, 1.0)[:, None] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+    return uv, z
+
+
+@pytest.fixture(scope="module")
+def dense(tiny_dataset, tiny_map, tmp_path_factory):
+    out = tmp_path_factory.mktemp("dense") / "tiny_dense"
+    summary = densify(tiny_dataset, tiny_map, out, DensifyConfig(spacing=0.8), progress=False)
+    return out, summary
+
+
+def test_virtual_views_agree_with_the_real_images(dense, tiny_dataset, seed):
+    out, summary = dense
+    src, ds = load(tiny_dataset), load(out)
+    db, real = ds["db"], src["db"]
+    assert summary["virtual"] > 0 and len(db.virtual) == summary["virtual"]
+    assert [n for n in db.names if n not in db.virtual] == real.names
+    np.testing.assert_allclose(db.R[:len(real)], real.R) and np.testing.assert_allclose(db.t[:len(real)], real.t)
+    up = up_direction(real.R)
+    virt = [i for i, n in enumerate(db.names) if n in db.virtual]
+    assert np.all(np.abs(tilt_degrees(db.R[virt], up)) <= 15.0 + 1e-6)
+    d = np.linalg.norm(db.centers[virt][:, None] - real.centers[None], axis=2).min(1)
+    assert np.all(d >= 0.4 - 1e-6)                       # spacing / 2: none on top of a real camera
+    K, W, H = ds.intrinsics.K, ds.intrinsics.width, ds.intrinsics.height
+    rng = np.random.default_rng(seed)
+    seen = agree = 0
+    for i in rng.choice(virt, size=min(4, len(virt)), replace=False):
+        depth, rgb = ds.read_depth("db", db.names[i]), ds.read_rgb("db", db.names[i]).astype(np.float64)
+        v, u = np.nonzero(depth > 0)
+        pick = rng.choice(len(u), size=min(400, len(u)), replace=False)
+        u, v = u[pick], v[pick]
+        z = depth[v, u].astype(np.float64)
+        X = (np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], 1) - db.t[i]) @ db.R[i]
+        for j in np.argsort(np.linalg.norm(real.centers - db.centers[i], axis=1))[:12]:
+            # float64 reference: the real images whose own depth sees the virtual view's surface point
+            uv, zj = _project(K, real.R[j], real.t[j], X)
+            ui, vi = np.rint(uv[:, 0]).astype(int), np.rint(uv[:, 1]).astype(int)
+            inside = (zj > 0.1) & (ui >= 0) & (ui < W) & (vi >= 0) & (vi < H)
+            ui, vi = np.clip(ui, 0, W - 1), np.clip(vi, 0, H - 1)
+            dj = np.where(inside, src.read_depth("db", real.names[j])[vi, ui], 0.0)
+            sees = inside & (dj > 0) & (np.abs(dj - zj) < 0.05 + 0.02 * zj)
+            colour = src.read_rgb("db", real.names[j])[vi[sees], ui[sees]].astype(np.float64)
+            seen += int(sees.sum())
+            agree += int((np.abs(colour - rgb[v[sees], u[sees]]).max(1) <= 40).sum())
+    # the mesh's depth puts the virtual pixels on surfaces the real images see, and their colours are
+    # the real images' there (up to sampling and the choice among the images that see the point)
+    assert seen > 200, f"only {seen} (point, real image) pairs agree in depth"
+    assert agree / seen > 0.7, f"{agree} of {seen} colours agree"
+
+
+def test_densify_refuses_bad_inputs(dense, tiny_dataset, tiny_map, tmp_path):
+    out, _ = dense
+    with pytest.raises(DatasetError, match="exists"):
+        densify(tiny_dataset, tiny_map, out, progress=False)
+    with pytest.raises(DatasetError, match="already holds virtual views"):
+        densify(out, tiny_map, tmp_path / "again", progress=False)
+
+
+@pytest.fixture(scope="module")
+def dense_map(dense, tmp_path_factory):
+    from dinloc_jax.localization.mapping import build_map
+
+    return build_map(dense[0], tmp_path_factory.mktemp("dense_map") / "map", progress=False)
+
+
+def test_map_of_a_densified_dataset(dense, dense_map, tiny_map):
+    from dinloc_jax.localization.map_store import load_map
+
+    out, summary = dense
+    m, base = dense_map, load_map(tiny_map)
+    assert m.info["num_virtual"] == summary["virtual"]
+    assert m.info["num_images"] == len(base.db_names) + summary["virtual"]
+    # pair matching and fusion read the real images only: the same pairs, tracks and mesh as the map of
+    # the original dataset, the virtual views appended
+    assert m.info["num_pairs"] == base.info["num_pairs"] and m.info["num_tracks"] == base.info["num_tracks"]
+    n_real = int(base.kp_offsets[-1])
+    np.testing.assert_array_equal(m.kp_track[:n_real], base.kp_track)
+    np.testing.assert_array_equal(m.keypoints[:n_real], base.keypoints)
+    np.testing.assert_array_equal(m.mesh_faces, base.mesh_faces)
+    np.testing.assert_array_equal(m.mesh_vertices, base.mesh_vertices)
+    virtual = load(out)["db"].virtual
+    for i, n in enumerate(m.db_names):
+        if str(n) in virtual:
+            assert np.all(m.kp_track[m.image_slice(i)] == -1), f"{n}: a virtual view joined a track"
+            assert np.isfinite(m.kp_xyz[m.image_slice(i)]).mean() > 0.9
+
+
+def test_virtual_views_script(dense, dense_map, tiny_map, tiny_dataset, tmp_path):
+    """experiments/virtual_views.py (listed in test_experiments' coverage) on two `tiny` queries, on the
+    densified dataset and map made above: both rows, the cost line."""
+    import importlib.util
+    import json
+    import os
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "experiments" / "virtual_views.py"
+    spec = importlib.util.spec_from_file_location("experiments_virtual_views", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    os.symlink(dense[0], tmp_path / "dense")
+    os.symlink(dense_map.root, tmp_path / "dense_map")
+    assert mod.main([str(tiny_map), str(tiny_dataset), "--out", str(tmp_path), "--splits", "query_static",
+                     "--limit", "2"]) == 0
+    m = json.loads((tmp_path / "metrics.json").read_text())
+    assert set(m["query_static"]) == {"base", "virtual"}
+    assert m["cost"]["virtual"]["images"] == m["cost"]["base"]["images"] + dense[1]["virtual"]
+    table = (tmp_path / "table.md").read_text()
+    assert "| query_static | virtual |" in table and "Cost: base map" in table
