@@ -123,3 +123,36 @@ def test_virtual_views_script(dense, dense_map, tiny_map, tiny_dataset, tmp_path
     assert m["cost"]["virtual"]["images"] == m["cost"]["base"]["images"] + dense[1]["virtual"]
     table = (tmp_path / "table.md").read_text()
     assert "| query_static | virtual |" in table and "Cost: base map" in table
+
+
+def test_densify_resumes_an_interrupted_run(dense, tiny_dataset, tiny_map, tmp_path):
+    """A run stopped part-way (its `.OUT.partial` folder, some views missing) finishes with the files
+    of an uninterrupted run; a partial folder of other settings is started afresh."""
+    import hashlib
+    import json
+    import shutil
+
+    out, summary = dense
+    part = tmp_path / ".again.partial"
+    shutil.copytree(out, part, symlinks=True)
+    (part / "db" / "poses.txt").unlink()
+    (part / "db" / "virtual.txt").unlink()
+    (part / "densify.json").unlink()
+    started = {k: summary[k] for k in ("source", "map", "config")}
+    (part / "started.json").write_text(json.dumps(started))
+    views = sorted((part / "db" / "rgb").glob("virtual_*.png"))
+    for v in views[len(views) // 2:]:
+        v.unlink()
+    again = densify(tiny_dataset, tiny_map, tmp_path / "again", DensifyConfig(spacing=0.8), progress=False)
+    assert again == summary and not part.exists()
+
+    def digest(root):
+        return {p.relative_to(root).as_posix(): hashlib.sha1(p.read_bytes()).hexdigest()
+                for p in sorted(root.rglob("*.png")) + [root / "db" / "poses.txt", root / "db" / "virtual.txt"]
+                if "virtual" in p.name or p.suffix == ".txt"}
+    assert digest(tmp_path / "again") == digest(out)
+    stale = tmp_path / ".other.partial"
+    shutil.copytree(part.parent / "again", stale, symlinks=True)
+    (stale / "started.json").write_text(json.dumps({**started, "config": {"spacing": 9.0}}))
+    densify(tiny_dataset, tiny_map, tmp_path / "other", DensifyConfig(spacing=0.8), progress=False)
+    assert digest(tmp_path / "other") == digest(out)

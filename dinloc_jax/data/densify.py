@@ -101,7 +101,12 @@ def densify(dataset_root: str | Path, map_root: str | Path, out: str | Path, con
     R_v, t_v, point = virtual_cameras(db.R, db.t, config.spacing, config.max_from_db, config.max_tilt)
 
     work = out.parent / f".{out.name}.partial"
+    started = {"source": str(src.resolve()), "map": str(Path(map_root).resolve()), "config": asdict(config)}
+    if work.exists() and (not (work / "started.json").exists()
+                          or json.loads((work / "started.json").read_text()) != started):
+        shutil.rmtree(work)                                  # a partial run of other inputs: start afresh
     (work / "db").mkdir(parents=True, exist_ok=True)
+    (work / "started.json").write_text(json.dumps(started))
     for f in ("intrinsics.json", "classes.json"):
         shutil.copyfile(src / f, work / f)
     for s in ds.splits:
@@ -153,7 +158,8 @@ def densify(dataset_root: str | Path, map_root: str | Path, out: str | Path, con
     (work / "db" / VIRTUAL_LIST).write_text("".join(f"{n}\n" for n, _ in kept))
     summary = {"virtual": len(kept), "points": int(len(np.unique(point)) - dropped_points),
                "dropped_points": dropped_points, "dropped_views": dropped_views, "database": len(db.names),
-               "source": str(src.resolve()), "map": str(Path(map_root).resolve()), "config": asdict(config)}
+               **started}
     (work / "densify.json").write_text(json.dumps(summary, indent=1))
+    (work / "started.json").unlink()
     os.replace(work, out)
     return summary
