@@ -1,11 +1,11 @@
 """`dinloc densify DATASET --map MAP --out OUT`: the dataset with virtual database views rendered
-from its map between the database's stations (`data.densify`); build a map of OUT to use them."""
+from its map between the database's stations (`data.virtual_views`); build a map of OUT to use them."""
 
 from __future__ import annotations
 
 
 def cmd_densify(args) -> int:
-    from dinloc_jax.data.densify import DensifyConfig, densify
+    from dinloc_jax.data.virtual_views import DensifyConfig, densify
 
     config = DensifyConfig(spacing=args.spacing, max_from_db=args.max_from_db, max_tilt=args.max_tilt,
                            min_valid=args.min_valid, min_clearance=args.min_clearance)
@@ -18,7 +18,7 @@ def cmd_densify(args) -> int:
 
 def densify_parser(sub) -> None:
     """`dinloc densify DATASET --map MAP --out OUT [--spacing M] [--max-from-db M] [--max-tilt DEG]`."""
-    from dinloc_jax.data.densify import DensifyConfig
+    from dinloc_jax.data.virtual_views import DensifyConfig
 
     d = DensifyConfig()
     p = sub.add_parser("densify", help="a copy of a dataset whose database also holds views rendered from its map "

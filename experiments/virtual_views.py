@@ -22,7 +22,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import candidate_steps as cs  # noqa: E402
 
 from dinloc_jax.data.dataset import load  # noqa: E402
-from dinloc_jax.data.densify import DensifyConfig, densify  # noqa: E402
+from dinloc_jax.data.virtual_views import DensifyConfig, densify  # noqa: E402
 from dinloc_jax.jax_setup import enable_compilation_cache  # noqa: E402
 from dinloc_jax.localization.config import LocalizeConfig  # noqa: E402
 from dinloc_jax.localization.map_store import read_map_info  # noqa: E402

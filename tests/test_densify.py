@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from dinloc_jax.data.dataset import DatasetError, load
-from dinloc_jax.data.densify import DensifyConfig, densify
+from dinloc_jax.data.virtual_views import DensifyConfig, densify
 from dinloc_jax.geometry.view_placement import tilt_degrees, up_direction
 
 

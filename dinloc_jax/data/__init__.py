@@ -11,7 +11,7 @@ _SUBMODULES = (
     "depth_registration",
     "self_calibration",
     "pose_files",
-    "densify",
+    "virtual_views",
 )
 _EXPORTS = {
     "SPLITS": "dinloc_jax.data.dataset",
@@ -50,10 +50,10 @@ _EXPORTS = {
     "colour_focal_from_frames": "dinloc_jax.data.self_calibration",
     "ReferencePose": "dinloc_jax.data.pose_files",
     "read_reference_poses": "dinloc_jax.data.pose_files",
-    "DensifyConfig": "dinloc_jax.data.densify",
-    "densify": "dinloc_jax.data.densify",
-    "VIRTUAL_LIST": "dinloc_jax.data.densify",
-    "TEXTURE_SOURCES": "dinloc_jax.data.densify",
+    "DensifyConfig": "dinloc_jax.data.virtual_views",
+    "densify": "dinloc_jax.data.virtual_views",
+    "VIRTUAL_LIST": "dinloc_jax.data.virtual_views",
+    "TEXTURE_SOURCES": "dinloc_jax.data.virtual_views",
 }
 __all__ = [
     "CATEGORY_NAMES",

@@ -4,7 +4,7 @@ A query photographed between two database stations sees every surface from 1-2 m
 where the database saw it; local features often fail across such baselines (the `pose` losses of
 docs/results/candidates.md). Rendered views at positions the database never occupied close the
 gap (RenderNet, InLoc's "virtual views"). This module chooses the positions and orientations,
-NumPy only; `data.densify` renders them.
+NumPy only; `data.virtual_views` renders them.
 
 Conventions: world-to-camera poses (x_cam = R X + t), OpenCV camera axes (y down).
 """
