@@ -88,6 +88,9 @@ LOCALIZE_OPTIONS = (
     ("--selection-tolerance", "selection_tolerance", "verification errors within this of the lowest are ties, "
                                                      "broken by most PnP inliers (default: the scorer's resolution, "
                                                      "0.005 for dense RootSIFT; 0: by error alone)"),
+    ("--selection-min-inliers", "selection_min_inliers", "candidates with fewer PnP inliers than this share of "
+                                                         "the most are selected only after all others (0: off; "
+                                                         "default: 0.5 on a map with virtual views, else off)"),
     ("--verification-texture", "verification_texture", "database images whose values are projected onto the "
                                                        "verification renders (0: the mesh's vertex colours)"),
     ("--scorer-checkpoint", "scorer_checkpoint", "learned scorer (.npz of `dinloc train-scorer`) for inloc++ / "

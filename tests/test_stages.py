@@ -237,17 +237,41 @@ def test_selection_ranking_matches_a_brute_force_reference(seed):
         errors[rng.random(c) < 0.2] = rng.choice([np.inf, np.nan])
         inliers = rng.integers(0, 500, c)
         tol = float(rng.choice([0.0, 0.002, 0.01, 0.1]))
-        ranking = stages.selection_ranking(errors, inliers, tol)
+        share = float(rng.choice([0.0, 0.0, 0.3, 0.5, 1.0]))
+        ranking = stages.selection_ranking(errors, inliers, tol, share)
         scored = [i for i in range(c) if np.isfinite(errors[i])]
         if not scored:
             assert ranking.size == 0
             continue
-        best = min(errors[i] for i in scored)
-        tied = sorted((i for i in scored if errors[i] <= best + tol), key=lambda i: (-inliers[i], errors[i], i))
-        rest = sorted((i for i in scored if errors[i] > best + tol), key=lambda i: (errors[i], i))
-        assert ranking.tolist() == tied + rest, (errors, inliers, tol)
-        if tol == 0.0:
-            assert errors[ranking[0]] == best
+        most = max(inliers[i] for i in scored)
+        eligible = [i for i in scored if inliers[i] >= share * most]
+        best = min(errors[i] for i in eligible)
+        tied = sorted((i for i in eligible if errors[i] <= best + tol), key=lambda i: (-inliers[i], errors[i], i))
+        rest = sorted((i for i in eligible if errors[i] > best + tol), key=lambda i: (errors[i], i))
+        demoted = sorted((i for i in scored if i not in eligible), key=lambda i: (errors[i], i))
+        assert ranking.tolist() == tied + rest + demoted, (errors, inliers, tol, share)
+        if tol == 0.0 and share == 0.0:
+            assert errors[ranking[0]] == min(errors[i] for i in scored)
+
+
+def test_a_pose_on_a_handful_of_inliers_does_not_win_on_its_render():
+    """Session 10's selection losses: 8 inliers and the lowest error against 960 inliers and a
+    slightly higher one; with a minimum inlier share the well-supported pose is chosen."""
+    errors, inliers = np.array([0.752, 0.840, 0.838]), np.array([8, 960, 540])
+    assert stages.selection_ranking(errors, inliers).tolist() == [0, 2, 1]
+    assert stages.selection_ranking(errors, inliers, 0.0, 0.5).tolist() == [2, 1, 0]
+    assert stages.selection_ranking(errors, inliers, 0.005, 0.5).tolist() == [1, 2, 0]   # 0.838 / 0.840 tie
+    assert stages.selection_ranking(errors, np.zeros(3, int), 0.0, 0.5).tolist() == [0, 2, 1]   # no inliers: off
+
+
+def test_minimum_inlier_share_is_on_by_default_only_on_maps_with_virtual_views():
+    from dinloc_jax.localization.config import LocalizeConfig
+
+    assert LocalizeConfig().min_inliers_for({"num_virtual": 2362}) == 0.5
+    assert LocalizeConfig().min_inliers_for({}) == 0.0 == LocalizeConfig().min_inliers_for({"num_virtual": 0})
+    assert LocalizeConfig(selection_min_inliers=0.0).min_inliers_for({"num_virtual": 9}) == 0.0
+    with pytest.raises(ValueError, match="selection_min_inliers"):
+        LocalizeConfig(selection_min_inliers=1.5)
 
 
 def test_select_pose_with_a_tolerance_takes_the_most_inliers_among_ties():

@@ -214,7 +214,8 @@ def run_query_grid(loc, q: QueryInputs, rgb: np.ndarray, index: int, settings: l
             out.append(SettingResult(None, None, "no_consensus", 0))
             continue
         poses, order, slots = entry
-        best = stages.select_pose(poses, order, errors[slots], s.tolerance_for(loc.scorer))
+        best = stages.select_pose(poses, order, errors[slots], s.tolerance_for(loc.scorer),
+                                  s.min_inliers_for(loc.map.info))
         out.append(SettingResult(best.R, best.t, "", best.num_inliers))
     return out
 
@@ -259,7 +260,8 @@ def run_query_loop(loc, q: QueryInputs, rgb: np.ndarray, index: int, settings: l
                                                          s.verification_scale, s.candidates)
         errors = stages.score_candidates(loc.scorer, rgb, q.dynamic if var.masks_in_verification else None, renders,
                                          gate_renders)
-        best = stages.select_pose(poses, order, errors, s.tolerance_for(loc.scorer))
+        best = stages.select_pose(poses, order, errors, s.tolerance_for(loc.scorer),
+                                  s.min_inliers_for(loc.map.info))
         out.append(SettingResult(best.R, best.t, "", best.num_inliers))
     return out
 

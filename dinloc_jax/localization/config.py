@@ -20,6 +20,8 @@ PRESETS = {
 }
 
 
+VIRTUAL_MIN_INLIER_SHARE = 0.5     # `selection_min_inliers` by default on a map with virtual views
+
 @dataclass(frozen=True)
 class LocalizeConfig:
     variant: str = "inloc"           # a registered variant (`register_variant`): which masks go where
@@ -54,6 +56,8 @@ class LocalizeConfig:
     max_correspondences: int = 2048  # padded size of each PnP problem
     verification_scale: float = 1 / 3
     selection_tolerance: float | None = None  # errors this close to the lowest tie -> most inliers (None: scorer's)
+    selection_min_inliers: float | None = None  # candidates with fewer PnP inliers than this share of the most rank
+    #   last (None: 0.5 on a map with virtual views, `dinloc densify`, else 0 = off)
     segmenter: str = "oracle"
     scorer_checkpoint: str | None = None   # the learned scorers' checkpoint (None: the one shipped)
     ranker: str | None = None        # a ranker checkpoint (`dinloc train-ranker`) ordering the verified candidates
@@ -76,6 +80,9 @@ class LocalizeConfig:
 
     def __post_init__(self):
         get_variant(self.variant)
+        if self.selection_min_inliers is not None and not 0.0 <= self.selection_min_inliers <= 1.0:
+            raise ValueError(f"selection_min_inliers {self.selection_min_inliers}: a share of the most inliers, "
+                             "in [0, 1]")
         if self.retrieval not in RETRIEVALS:
             raise ValueError(f"retrieval {self.retrieval!r}: choose one of {', '.join(RETRIEVALS)}")
         if not self.retrieval_vlad_weight >= 0:
@@ -108,6 +115,14 @@ class LocalizeConfig:
         """The selection tolerance in force with `scorer` (a `scoring.Scorer`): `selection_tolerance`,
         or the scorer's resolution when it is None."""
         return scorer.resolution if self.selection_tolerance is None else float(self.selection_tolerance)
+
+    def min_inliers_for(self, map_info: dict) -> float:
+        """The minimum inlier share in force on a map (its map.json `info`): `selection_min_inliers`,
+        or when that is None 0.5 on a map with virtual views (chosen on `medium` seed 0, tested on
+        seed 1: docs/results/candidates.md) and 0 (off) on any other."""
+        if self.selection_min_inliers is not None:
+            return float(self.selection_min_inliers)
+        return VIRTUAL_MIN_INLIER_SHARE if map_info.get("num_virtual", 0) > 0 else 0.0
 
 
 def apply_preset(fields: dict, name: str) -> dict:

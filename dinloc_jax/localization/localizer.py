@@ -164,6 +164,7 @@ class Localizer:
         if not isinstance(self.scorer, Scorer):
             raise TypeError(f"scorer: expected a dinloc_jax.Scorer, got {type(self.scorer).__name__}")
         self.selection_tolerance = config.tolerance_for(self.scorer)
+        self.selection_min_inliers = config.min_inliers_for(self.map.info)
         ranker = config.ranker or self.variant.ranker
         self.ranker = TrainedRanker.load(ranker) if ranker else None
         self.pruner = load_pruner(config.prune) if config.prune else None
@@ -313,7 +314,8 @@ class Localizer:
         if self.ranker is not None and len(order):
             ranking = self.ranker.rank(candidate_cues(*cue_args, []))   # the cues before refinement
         else:
-            ranking = stages.selection_ranking(errors, poses.num_inliers[order], self.selection_tolerance)
+            ranking = stages.selection_ranking(errors, poses.num_inliers[order], self.selection_tolerance,
+                                               self.selection_min_inliers)
         best = stages.select_ranked(poses, order, ranking)
         tick("verification")
         unscored = np.setdiff1d(np.arange(len(order)), ranking)       # ranked last, in shortlist order

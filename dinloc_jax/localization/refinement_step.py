@@ -51,7 +51,7 @@ def refine_selected(loc, rgb: np.ndarray, dynamic: np.ndarray | None, corr: stag
         if accepted:
             R[j], t[j], errs[i] = ref.R[n], ref.t[n], min(errors[i], new_errors[n])
     return stages.select_pose(stages.PoseCandidates(R, t, poses.num_inliers, poses.success), order, errs,
-                              loc.selection_tolerance)
+                              loc.selection_tolerance, loc.selection_min_inliers)
 
 
 def _num(x) -> float | None:

@@ -86,26 +86,35 @@ def render_for_scorer(renderer, scorer, poses: PoseCandidates, order: np.ndarray
     return renders, gate_renders
 
 
-def selection_ranking(errors: np.ndarray, inliers: np.ndarray, tolerance: float = 0.0) -> np.ndarray:
+def selection_ranking(errors: np.ndarray, inliers: np.ndarray, tolerance: float = 0.0,
+                      min_inlier_share: float = 0.0) -> np.ndarray:
     """Candidate indices (into `errors`, (C,)) best first: those scored within `tolerance` of the
     lowest error are ties of the scorer and come first by most PnP `inliers` (C,) (then lower
     error), the other scored ones follow by error; unscored (inf / NaN) ones are left out.
-    tolerance 0: by error alone (paper line 37, sort_poses_ascending)."""
+    tolerance 0: by error alone (paper line 37, sort_poses_ascending). With `min_inlier_share` > 0
+    the candidates with fewer inliers than that share of the most among the scored ones rank after
+    all others (the same order among themselves): a pose on a handful of inliers does not win on
+    its render alone."""
     errors = np.asarray(errors, np.float64)
     scored = np.flatnonzero(np.isfinite(errors))
     if scored.size == 0:
         return scored
-    tied = errors[scored] <= errors[scored].min() + tolerance
-    key_inliers = np.where(tied, -np.asarray(inliers, np.float64)[scored], 0.0)
-    return scored[np.lexsort((errors[scored], key_inliers, ~tied))]
+    inl = np.asarray(inliers, np.float64)[scored]
+    eligible = inl >= min_inlier_share * inl.max()
+    err = errors[scored]
+    tied = eligible & (err <= err[eligible].min() + tolerance)
+    key_inliers = np.where(tied, -inl, 0.0)
+    return scored[np.lexsort((err, key_inliers, ~tied, ~eligible))]
 
 
-def select_pose(poses: PoseCandidates, order: np.ndarray, errors: np.ndarray, tolerance: float = 0.0) -> Selection:
+def select_pose(poses: PoseCandidates, order: np.ndarray, errors: np.ndarray, tolerance: float = 0.0,
+                min_inlier_share: float = 0.0) -> Selection:
     """The first of `selection_ranking` over the shortlisted candidates (`order` (C,) indexes
     `poses`; errors (C,)): the lowest error, or with `tolerance` > 0 the one with most inliers
-    among those within it of the lowest; when no candidate could be scored, the one with most
-    inliers (the shortlist's first)."""
-    return select_ranked(poses, order, selection_ranking(errors, poses.num_inliers[np.asarray(order)], tolerance))
+    among those within it of the lowest (among those with at least `min_inlier_share` of the most
+    inliers); when no candidate could be scored, the one with most inliers (the shortlist's first)."""
+    return select_ranked(poses, order, selection_ranking(errors, poses.num_inliers[np.asarray(order)], tolerance,
+                                                         min_inlier_share))
 
 
 def select_ranked(poses: PoseCandidates, order: np.ndarray, ranking: np.ndarray) -> Selection:
