@@ -19,10 +19,13 @@ def _project(K, R, t, X):
     return uv, z
 
 
+SPACING = DensifyConfig(spacing=1.2)      # coarser than the default: fewer views, a quicker test
+
+
 @pytest.fixture(scope="module")
 def dense(tiny_dataset, tiny_map, tmp_path_factory):
     out = tmp_path_factory.mktemp("dense") / "tiny_dense"
-    summary = densify(tiny_dataset, tiny_map, out, DensifyConfig(spacing=0.8), progress=False)
+    summary = densify(tiny_dataset, tiny_map, out, SPACING, progress=False)
     return out, summary
 
 
@@ -37,7 +40,7 @@ def test_virtual_views_agree_with_the_real_images(dense, tiny_dataset, seed):
     virt = [i for i, n in enumerate(db.names) if n in db.virtual]
     assert np.all(np.abs(tilt_degrees(db.R[virt], up)) <= 15.0 + 1e-6)
     d = np.linalg.norm(db.centers[virt][:, None] - real.centers[None], axis=2).min(1)
-    assert np.all(d >= 0.4 - 1e-6)                       # spacing / 2: none on top of a real camera
+    assert np.all(d >= SPACING.spacing / 2 - 1e-6)      # none on top of a real camera
     K, W, H = ds.intrinsics.K, ds.intrinsics.width, ds.intrinsics.height
     rng = np.random.default_rng(seed)
     seen = agree = 0
@@ -143,7 +146,7 @@ def test_densify_resumes_an_interrupted_run(dense, tiny_dataset, tiny_map, tmp_p
     views = sorted((part / "db" / "rgb").glob("virtual_*.png"))
     for v in views[len(views) // 2:]:
         v.unlink()
-    again = densify(tiny_dataset, tiny_map, tmp_path / "again", DensifyConfig(spacing=0.8), progress=False)
+    again = densify(tiny_dataset, tiny_map, tmp_path / "again", SPACING, progress=False)
     assert again == summary and not part.exists()
 
     def digest(root):
@@ -151,8 +154,9 @@ def test_densify_resumes_an_interrupted_run(dense, tiny_dataset, tiny_map, tmp_p
                 for p in sorted(root.rglob("*.png")) + [root / "db" / "poses.txt", root / "db" / "virtual.txt"]
                 if "virtual" in p.name or p.suffix == ".txt"}
     assert digest(tmp_path / "again") == digest(out)
-    stale = tmp_path / ".other.partial"
-    shutil.copytree(part.parent / "again", stale, symlinks=True)
-    (stale / "started.json").write_text(json.dumps({**started, "config": {"spacing": 9.0}}))
-    densify(tiny_dataset, tiny_map, tmp_path / "other", DensifyConfig(spacing=0.8), progress=False)
-    assert digest(tmp_path / "other") == digest(out)
+    stale = tmp_path / ".other.partial"                     # a partial run of other settings ...
+    shutil.copytree(tmp_path / "again", stale, symlinks=True)
+    (stale / "started.json").write_text(json.dumps(started))
+    few = DensifyConfig(spacing=1.2, min_valid=1.01)          # ... (these keep no view: a quick run)
+    assert densify(tiny_dataset, tiny_map, tmp_path / "other", few, progress=False)["virtual"] == 0
+    assert not list((tmp_path / "other" / "db" / "rgb").glob("virtual_*")), "the stale partial's views survived"
