@@ -66,11 +66,12 @@ def main(argv: list[str] | None = None) -> int:
     enable_compilation_cache()
     a.out.mkdir(parents=True, exist_ok=True)
     dense, dense_map, seconds = dense_inputs(a.map, a.dataset, a.out, DensifyConfig(spacing=a.spacing))
-    runs = {"base": (a.map, a.dataset), "virtual": (dense_map, dense)}
+    # the dense dataset knows the virtual views' poses (the loss table's "retrieval" column)
+    runs = {"base": (a.map, a.dataset, load(a.dataset, check_files=False)),
+            "virtual": (dense_map, dense, load(dense, check_files=False))}
     metrics: dict[str, dict[str, dict]] = {}
     for split in a.splits:
-        for step, (m, d) in runs.items():
-            ds = load(d, check_files=False)        # the dense dataset knows the virtual views' poses
+        for step, (m, d, ds) in runs.items():
             names = ds[split].names[:a.limit] if a.limit else ds[split].names
             res = a.out / f"{step}-{split.removeprefix('query_')}.txt"
             localize(m, d, split, res, LocalizeConfig(variant=cs.SPLITS[split]), limit=a.limit)

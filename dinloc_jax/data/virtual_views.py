@@ -56,26 +56,6 @@ def _write_png(path: Path, image: np.ndarray) -> None:
     os.replace(tmp, path)
 
 
-def _rgb_views(ds, names: list[str], R_db: np.ndarray, t_db: np.ndarray):
-    """A `texture_renders` views function over the real database images, in RGB (values in [0, 1])."""
-    from dinloc_jax.localization.texture_views import nearest_views
-
-    cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-
-    def read(i: int):
-        if i not in cache:
-            if len(cache) > 256:
-                cache.pop(next(iter(cache)))
-            cache[i] = (ds.read_rgb("db", names[i]).astype(np.float32) / 255.0, ds.read_depth("db", names[i]))
-        return cache[i]
-
-    def views(R: np.ndarray, t: np.ndarray):
-        idx = nearest_views(R_db, t_db, R, t, TEXTURE_SOURCES)
-        ims = [read(int(i)) for i in idx]
-        return np.stack([a for a, _ in ims]), np.stack([d for _, d in ims]), R_db[idx], t_db[idx]
-    return views
-
-
 def densify(dataset_root: str | Path, map_root: str | Path, out: str | Path, config: DensifyConfig = DensifyConfig(),
             progress: bool = True) -> dict:
     """Writes `out`: the dataset at `dataset_root` with virtual database views rendered from the map
@@ -84,7 +64,7 @@ def densify(dataset_root: str | Path, map_root: str | Path, out: str | Path, con
     from tqdm import tqdm
 
     from dinloc_jax.localization.map_store import load_map
-    from dinloc_jax.localization.texture_views import texture_renders
+    from dinloc_jax.localization.texture_views import DatabaseImages, texture_renders
     from dinloc_jax.rendering.mesh import ColoredMeshRenderer
 
     src, out = Path(dataset_root), Path(out)
@@ -121,10 +101,11 @@ def densify(dataset_root: str | Path, map_root: str | Path, out: str | Path, con
                 _link(db.root / k / f"{n}.json", work / "db" / k / f"{n}.json")
 
     renderer = ColoredMeshRenderer(map_.mesh_vertices, map_.mesh_faces, map_.mesh_colors)
-    views = _rgb_views(ds, db.names, db.R, db.t)
+    views = DatabaseImages(ds, db.names, db.R, db.t, keep=256, colour=True).nearest(TEXTURE_SOURCES)
     kept: list[tuple[str, int]] = []
     dropped_points = dropped_views = 0
-    for p in tqdm(np.unique(point), desc="virtual views", unit="point", disable=not progress):
+    points = np.unique(point)
+    for p in tqdm(points, desc="virtual views", unit="point", disable=not progress):
         idx = np.nonzero(point == p)[0]
         names = [f"virtual_{p:04d}_{j:02d}" for j in range(len(idx))]
         done = all((work / "db" / "rgb" / f"{n}.png").exists() for n in names)
@@ -156,7 +137,7 @@ def densify(dataset_root: str | Path, map_root: str | Path, out: str | Path, con
     lines += [format_pose_line(n, R_v[i], t_v[i]) for n, i in kept]
     (work / "db" / "poses.txt").write_text("\n".join(lines) + "\n")
     (work / "db" / VIRTUAL_LIST).write_text("".join(f"{n}\n" for n, _ in kept))
-    summary = {"virtual": len(kept), "points": int(len(np.unique(point)) - dropped_points),
+    summary = {"virtual": len(kept), "points": int(len(points) - dropped_points),
                "dropped_points": dropped_points, "dropped_views": dropped_views, "database": len(db.names),
                **started}
     (work / "densify.json").write_text(json.dumps(summary, indent=1))

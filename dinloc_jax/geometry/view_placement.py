@@ -85,7 +85,7 @@ def station_rotations(R: np.ndarray, centres: np.ndarray, position: np.ndarray, 
     return np.stack(out) if out else np.zeros((0, 3, 3))
 
 
-def virtual_cameras(R_db: np.ndarray, t_db: np.ndarray, spacing: float = 0.8, max_from_db: float = 1.5,
+def virtual_cameras(R_db: np.ndarray, t_db: np.ndarray, spacing: float = 0.8, max_from_db: float = 2.0,
                     max_tilt_deg: float = 15.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Virtual cameras between the database's (R_db (N, 3, 3), t_db (N, 3) world-to-camera):
     at every `grid_positions` point, the rotations of the nearest station (`station_rotations`).

@@ -22,6 +22,7 @@ PRESETS = {
 
 VIRTUAL_MIN_INLIER_SHARE = 0.5     # `selection_min_inliers` by default on a map with virtual views
 
+
 @dataclass(frozen=True)
 class LocalizeConfig:
     variant: str = "inloc"           # a registered variant (`register_variant`): which masks go where

@@ -255,9 +255,9 @@ def _build_map(dataset_root, out, config: MapConfig, progress: bool, force: bool
         # Rendered views (`dinloc densify`) are indexed but neither pair-matched nor fused: their
         # depth is the mesh's own, their content the real images'.
         real = np.array([n not in db.virtual for n in db.names])
-        idx = np.nonzero(real)[0]
-        near = idx[top_k(gdesc[idx], gdesc[idx], config.pairs_per_image, exclude_self=True)]
-        pairs = sorted({(min(i, j), max(i, j)) for i, row in zip(idx.tolist(), near.tolist()) for j in row})
+        real_idx = np.nonzero(real)[0]
+        near = real_idx[top_k(gdesc[real_idx], gdesc[real_idx], config.pairs_per_image, exclude_self=True)]
+        pairs = sorted({(min(i, j), max(i, j)) for i, row in zip(real_idx.tolist(), near.tolist()) for j in row})
         if on_ray:
             jobs = _chunks([(db.names[i], db.names[j]) for i, j in pairs], 64)
             matches = [m for chunk in distributed.run_ordered(
@@ -309,8 +309,7 @@ def _build_map(dataset_root, out, config: MapConfig, progress: bool, force: bool
         margin = 2 * config.voxel_size
         volume = empty_volume(lo - margin, hi + margin, config.voxel_size)
         grid = (volume.origin, volume.voxel_size, tuple(int(d) for d in volume.weight.shape), K_s, s)
-        fused = np.nonzero(real)[0]
-        shards = [fused[b:b + TSDF_SHARD_IMAGES] for b in range(0, len(fused), TSDF_SHARD_IMAGES)]
+        shards = [real_idx[b:b + TSDF_SHARD_IMAGES] for b in range(0, len(real_idx), TSDF_SHARD_IMAGES)]
         jobs = [(db.R[sh], db.t[sh], [db.names[i] for i in sh]) for sh in shards]
         if on_ray:
             results = distributed.run_pool(_tsdf_worker, (grid, str(ds.root)), _fuse_shard, jobs, workers=workers,

@@ -32,30 +32,35 @@ def nearest_views(R_db: np.ndarray, t_db: np.ndarray, R: np.ndarray, t: np.ndarr
 
 
 class DatabaseImages:
-    """Grey and depth images of a dataset's database views (names (N,), world-to-camera R (N, 3, 3),
-    t (N, 3)) read on demand, the last `keep` kept in memory: the source of projected textures."""
+    """Grey (or, with `colour`, RGB) and depth images of a dataset's database views (names (N,),
+    world-to-camera R (N, 3, 3), t (N, 3)) read on demand, the last `keep` kept in memory: the
+    source of projected textures."""
 
-    def __init__(self, dataset, names: list[str], R: np.ndarray, t: np.ndarray, keep: int = 128):
+    def __init__(self, dataset, names: list[str], R: np.ndarray, t: np.ndarray, keep: int = 128,
+                 colour: bool = False):
         self.dataset, self.names, self.R, self.t, self.keep = dataset, list(names), R, t, keep
+        self.colour = colour
         self._cache: OrderedDict[int, tuple[np.ndarray, np.ndarray]] = OrderedDict()
 
     def grey_depth(self, i: int) -> tuple[np.ndarray, np.ndarray]:
-        """Grey (H, W, 1) float32 in [0, 1] and depth (H, W) m of database view i."""
+        """Grey (H, W, 1) (RGB (H, W, 3) with `colour`) float32 in [0, 1] and depth (H, W) m of
+        database view i."""
         import cv2
 
         if i in self._cache:
             self._cache.move_to_end(i)
         else:
             name = self.names[i]
-            grey = cv2.cvtColor(self.dataset.read_rgb("db", name), cv2.COLOR_RGB2GRAY).astype(np.float32) / 255.0
-            self._cache[i] = (grey[..., None], self.dataset.read_depth("db", name))
+            rgb = self.dataset.read_rgb("db", name)
+            image = rgb if self.colour else cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)[..., None]
+            self._cache[i] = (image.astype(np.float32) / 255.0, self.dataset.read_depth("db", name))
             if len(self._cache) > self.keep:
                 self._cache.popitem(last=False)
         return self._cache[i]
 
     def nearest(self, n: int):
-        """A `texture_views` function: the n views nearest a pose (`nearest_views`) as (greys
-        (n, H, W, 1), depths (n, H, W), R (n, 3, 3), t (n, 3))."""
+        """A `texture_views` function: the n views nearest a pose (`nearest_views`) as (images
+        (n, H, W, 1), or (n, H, W, 3) with `colour`, depths (n, H, W), R (n, 3, 3), t (n, 3))."""
         def views(R: np.ndarray, t: np.ndarray):
             idx = nearest_views(self.R, self.t, R, t, n)
             images = [self.grey_depth(int(i)) for i in idx]
