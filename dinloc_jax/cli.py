@@ -6,6 +6,7 @@ and `dinloc --help` should not wait for them."""
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import warnings
 from pathlib import Path
@@ -33,9 +34,19 @@ def _cmd_build_map(args) -> int:
     segmenter = args.segmenter or default_segmenter(args.dataset)
     if args.segmenter is None and segmenter == "none":
         print(f"{args.dataset}: no instance masks (db/instances/ is absent): building with --segmenter none")
-    m = build_map(args.dataset, args.out, MapConfig(features=args.features, pairs_per_image=args.pairs,
-                                                    segmenter=segmenter), force=args.force,
-                  workers=args.workers, ray_address=args.ray_address)
+    config = MapConfig(features=args.features, pairs_per_image=args.pairs, segmenter=segmenter)
+    if args.virtual_views:
+        from dinloc_jax.localization.virtual_map import BUILD_INFO, build_virtual_map, side_folders
+
+        m = build_virtual_map(args.dataset, args.out, config, force=args.force, workers=args.workers,
+                              ray_address=args.ray_address)
+        done = json.loads((Path(args.out) / BUILD_INFO).read_text())
+        base, views = side_folders(args.out)
+        print(f"virtual views: {done['virtual']} in {views} (the map's database images); the map without them: "
+              f"{base}; " + ", ".join(f"{k.replace('_', ' ')} {v:.0f} s" for k, v in done["seconds"].items()))
+    else:
+        m = build_map(args.dataset, args.out, config, force=args.force, workers=args.workers,
+                      ray_address=args.ray_address)
     info = m.info
     print(f"map {args.out}: {info['num_images']} images, {info['num_keypoints']} keypoints, {info['num_pairs']} pairs, "
           f"{info['num_verified_matches']} verified matches, {info['num_tracks']} tracks "
@@ -264,6 +275,9 @@ def _build_map_parser(sub) -> None:
                    "the dataset's masks, or none when it has no masks): "
                    + " | ".join(SEGMENTERS))
     b.add_argument("--force", action="store_true", help="rebuild an existing map")
+    b.add_argument("--virtual-views", action="store_true",
+                   help="also render virtual database views between the stations (`dinloc densify` with its "
+                        "defaults) and index them: writes OUT-base and OUT-views beside OUT")
     _add_ray_arguments(b)
     b.set_defaults(func=_cmd_build_map)
 

@@ -8,7 +8,7 @@ def cmd_densify(args) -> int:
     from dinloc_jax.data.virtual_views import DensifyConfig, densify
 
     config = DensifyConfig(spacing=args.spacing, max_from_db=args.max_from_db, max_tilt=args.max_tilt,
-                           min_valid=args.min_valid, min_clearance=args.min_clearance)
+                           min_valid=args.min_valid, min_clearance=args.min_clearance, yaw_step=args.yaw_step)
     s = densify(args.dataset, args.map, args.out, config)
     print(f"{args.out}: {s['database']} database images + {s['virtual']} virtual views at {s['points']} points "
           f"({s['dropped_points']} points too near the mesh, {s['dropped_views']} views mostly off it); "
@@ -17,7 +17,8 @@ def cmd_densify(args) -> int:
 
 
 def densify_parser(sub) -> None:
-    """`dinloc densify DATASET --map MAP --out OUT [--spacing M] [--max-from-db M] [--max-tilt DEG]`."""
+    """`dinloc densify DATASET --map MAP --out OUT [--spacing M] [--max-from-db M] [--max-tilt DEG]
+    [--yaw-step DEG]`."""
     from dinloc_jax.data.virtual_views import DensifyConfig
 
     d = DensifyConfig()
@@ -35,4 +36,7 @@ def densify_parser(sub) -> None:
                    help=f"share of a view that must hit the mesh (default: {d.min_valid})")
     p.add_argument("--min-clearance", type=float, default=d.min_clearance,
                    help=f"m, a point is dropped when any view sees mesh nearer (default: {d.min_clearance})")
+    p.add_argument("--yaw-step", type=float, default=d.yaw_step,
+                   help=f"deg, headings kept at a point at least this far apart; 0 keeps all the nearest "
+                        f"station's (default: {d.yaw_step})")
     p.set_defaults(func=cmd_densify)

@@ -160,3 +160,43 @@ def test_densify_resumes_an_interrupted_run(dense, tiny_dataset, tiny_map, tmp_p
     few = DensifyConfig(spacing=1.2, min_valid=1.01)          # ... (these keep no view: a quick run)
     assert densify(tiny_dataset, tiny_map, tmp_path / "other", few, progress=False)["virtual"] == 0
     assert not list((tmp_path / "other" / "db" / "rgb").glob("virtual_*")), "the stale partial's views survived"
+
+
+def test_reused_real_part_equals_a_full_rebuild(dense, dense_map, tmp_path):
+    """build-map of a densified dataset takes the real images' part from the source map
+    (`map_reuse`): every array and the mesh equal a build that computes it all again."""
+    from dinloc_jax.localization.mapping import build_map
+
+    assert dense_map.info["reused_from"]
+    full = build_map(dense[0], tmp_path / "full", progress=False, reuse=False, train_head=False)
+    assert "reused_from" not in full.info
+    assert full.arrays.keys() == dense_map.arrays.keys()
+    for k, v in full.arrays.items():
+        nan = v.dtype.kind == "f"
+        assert v.dtype == dense_map.arrays[k].dtype and np.array_equal(v, dense_map.arrays[k], equal_nan=nan), k
+    for k in ("num_pairs", "num_verified_matches", "num_tracks", "tracks_length_ge3", "mesh_faces", "num_virtual"):
+        assert full.info[k] == dense_map.info[k], k
+
+
+def test_build_map_with_virtual_views_in_one_command(tiny_dataset, tiny_map, tmp_path, capsys):
+    """`dinloc build-map DATASET --out MAP --virtual-views`: the map of the real images (here already
+    there, so kept: the step resumes), the views beside it, the map of both; a rerun refuses, a
+    dataset without a level database is a one-line error."""
+    import json
+    import shutil
+
+    from dinloc_jax.cli import main
+    from dinloc_jax.localization.map_store import load_map
+
+    out = tmp_path / "map"
+    shutil.copytree(tiny_map, tmp_path / "map-base")
+    assert main(["build-map", str(tiny_dataset), "--out", str(out), "--virtual-views"]) == 0
+    said = capsys.readouterr().out
+    assert "virtual views:" in said and str(tmp_path / "map-views") in said
+    m = load_map(out)
+    info = json.loads((out / "virtual_build.json").read_text())
+    assert m.info["num_virtual"] == info["virtual"] > 0 and m.info["reused_from"] == str((tmp_path / "map-base"))
+    assert info["seconds"]["base_map"] < 5.0, "the map of the real images was rebuilt, not kept"
+    assert load(tmp_path / "map-views")["db"].virtual and (out / "retrieval.json").exists()
+    assert main(["build-map", str(tiny_dataset), "--out", str(out), "--virtual-views"]) == 2
+    assert "already holds a map" in capsys.readouterr().err

@@ -13,6 +13,7 @@ import pytest
 from dinloc_jax import LocalizeConfig, localize
 from dinloc_jax.data.dataset import DatasetError
 from dinloc_jax.evaluation.evaluate import evaluate, read_results
+from dinloc_jax.localization.map_tracks import track_medians
 from dinloc_jax.localization.mapping import MapError, build_map, load_map
 
 
@@ -33,6 +34,28 @@ def test_map_has_tracks_mesh_and_reloads_exactly(tiny_map, tiny_dataset):
         build_map(tiny_dataset, tiny_map, progress=False)
     with pytest.raises(MapError, match="not a map folder"):
         load_map(tiny_map.parent / "nothing")
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_track_medians_equal_a_nanmedian_per_track(seed):
+    rng = np.random.default_rng(seed)
+    print("seed", seed)
+    n, num_tracks = 5000, 700
+    track = rng.integers(-1, num_tracks, n)
+    track[track == 5] = -1                                     # a track with no keypoint
+    xyz = rng.normal(size=(n, 3)).astype(np.float32)
+    xyz[rng.random(n) < 0.3] = np.nan                          # keypoints without depth
+    xyz[track == 7] = np.nan                                   # a track without one finite point
+    xyz[(track == 9)] = 1.5                                    # ties
+    ref = np.full((num_tracks, 3), np.nan, np.float32)
+    for k in range(num_tracks):
+        members = xyz[track == k]
+        if np.isfinite(members[:, 0]).any():
+            ref[k] = np.nanmedian(members, axis=0)
+    got = track_medians(track, xyz, num_tracks)
+    assert got.dtype == np.float32 and np.array_equal(got, ref, equal_nan=True)
+    assert np.isnan(got[[5, 7]]).all()
+    assert track_medians(np.full(3, -1), np.zeros((3, 3), np.float32), 0).shape == (0, 3)
 
 
 def test_localizes_most_static_queries_reproducibly(tiny_map, tiny_dataset, tmp_path):

@@ -75,6 +75,22 @@ def test_virtual_cameras_copy_the_level_rotations_of_the_nearest_station(seed):
         assert np.allclose(C[at], C[at][0]) and len(np.unique(np.round(R[at][:, 2], 6), axis=0)) == 12
 
 
+@pytest.mark.parametrize("step, kept", [(60.0, 6), (90.0, 4), (45.0, 6), (30.0, 12), (120.0, 3)])
+def test_yaw_step_thins_headings_evenly(seed, step, kept):
+    rng = np.random.default_rng(seed)
+    world = Rotation.random(random_state=rng).as_matrix()
+    centres = np.array([[0.0, 0.0, 1.5], [3.0, 0.0, 1.5]])
+    R_db, t_db = _database(centres, world)
+    R, _, point = virtual_cameras(R_db, t_db, spacing=0.75, max_tilt_deg=15.0, yaw_step_deg=step)
+    assert len(R) == kept * len(np.unique(point)) > 0
+    for p in np.unique(point):
+        axes = R[point == p][:, 2, :] @ world                  # optical axes in the z-up frame
+        yaw = np.sort(np.mod(np.degrees(np.arctan2(axes[:, 1], axes[:, 0])), 360.0))
+        gaps = np.diff(np.r_[yaw, yaw[0] + 360.0])
+        assert gaps.min() >= step - 0.5 - 1e-9                 # no two headings nearer than the step
+        assert gaps.max() <= max(step, 30.0) + 30.0 + 1e-9     # and no side left uncovered
+
+
 def test_virtual_cameras_edge_cases():
     with pytest.raises(VirtualCameraError, match="no up direction"):
         virtual_cameras(Rotation.random(200, random_state=1).as_matrix(), np.zeros((200, 3)))

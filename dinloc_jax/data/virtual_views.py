@@ -40,6 +40,7 @@ class DensifyConfig:
     max_tilt: float = 15.0        # deg, only station rotations this close to level are copied
     min_valid: float = 0.8        # share of a view that must hit the mesh
     min_clearance: float = 0.3    # m, nearest mesh surface any view of a point may see
+    yaw_step: float = 60.0        # deg, headings kept at a point at least this far apart (0: all the station's)
 
 
 def _link(src: Path, dst: Path) -> None:
@@ -78,7 +79,8 @@ def densify(dataset_root: str | Path, map_root: str | Path, out: str | Path, con
     if list(map(str, map_.db_names)) != db.names:
         raise DatasetError(f"{map_root}: the map was not built from {src} (its database images differ)")
     K, W, H = ds.intrinsics.K, ds.intrinsics.width, ds.intrinsics.height
-    R_v, t_v, point = virtual_cameras(db.R, db.t, config.spacing, config.max_from_db, config.max_tilt)
+    R_v, t_v, point = virtual_cameras(db.R, db.t, config.spacing, config.max_from_db, config.max_tilt,
+                                      config.yaw_step)
 
     work = out.parent / f".{out.name}.partial"
     started = {"source": str(src.resolve()), "map": str(Path(map_root).resolve()), "config": asdict(config)}

@@ -71,10 +71,13 @@ def grid_positions(centres: np.ndarray, up: np.ndarray, spacing: float, max_from
 
 
 def station_rotations(R: np.ndarray, centres: np.ndarray, position: np.ndarray, up: np.ndarray,
-                      max_tilt_deg: float, station_radius: float = 0.05) -> np.ndarray:
+                      max_tilt_deg: float, station_radius: float = 0.05, yaw_step_deg: float = 0.0) -> np.ndarray:
     """(M, 3, 3) rotations for a virtual camera at `position`: those of the database images at the
     nearest station (centres within `station_radius` m of the nearest database centre), whose tilt
-    (`tilt_degrees`) is at most `max_tilt_deg`; duplicates (within 1e-6) dropped."""
+    (`tilt_degrees`) is at most `max_tilt_deg`; duplicates (within 1e-6) dropped. With
+    `yaw_step_deg` > 0, thinned in order of yaw (heading in the plane of `up`, from the station's
+    first kept rotation): a rotation is kept when its yaw is at least yaw_step_deg - 0.5 from every
+    one kept before it (30 deg stations with a 60 deg step keep every other heading)."""
     d = np.linalg.norm(np.asarray(centres) - position, axis=1)
     at = np.nonzero(np.linalg.norm(centres - centres[np.argmin(d)], axis=1) <= station_radius)[0]
     at = at[np.abs(tilt_degrees(R[at], up)) <= max_tilt_deg]
@@ -82,13 +85,27 @@ def station_rotations(R: np.ndarray, centres: np.ndarray, position: np.ndarray, 
     for i in at:
         if not any(np.abs(R[i] - r).max() < 1e-6 for r in out):
             out.append(np.asarray(R[i], np.float64))
-    return np.stack(out) if out else np.zeros((0, 3, 3))
+    if not out:
+        return np.zeros((0, 3, 3))
+    rots = np.stack(out)
+    if yaw_step_deg > 0:
+        axes = rots[:, 2, :] @ _plane_basis(up).T                  # (M, 2) optical axes in the plane
+        yaw = np.degrees(np.arctan2(axes[:, 1], axes[:, 0]))
+        yaw = np.mod(yaw - yaw[0], 360.0)
+        kept: list[int] = []
+        for i in np.argsort(yaw, kind="stable"):
+            gap = [min(abs(yaw[i] - yaw[j]), 360.0 - abs(yaw[i] - yaw[j])) for j in kept]
+            if all(g >= yaw_step_deg - 0.5 for g in gap):
+                kept.append(int(i))
+        rots = rots[np.sort(kept)]
+    return rots
 
 
 def virtual_cameras(R_db: np.ndarray, t_db: np.ndarray, spacing: float = 0.8, max_from_db: float = 2.0,
-                    max_tilt_deg: float = 15.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                    max_tilt_deg: float = 15.0, yaw_step_deg: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Virtual cameras between the database's (R_db (N, 3, 3), t_db (N, 3) world-to-camera):
-    at every `grid_positions` point, the rotations of the nearest station (`station_rotations`).
+    at every `grid_positions` point, the rotations of the nearest station (`station_rotations`,
+    thinned to headings `yaw_step_deg` apart).
     Returns R (V, 3, 3), t (V, 3) world-to-camera and point (V,) int64, the grid point of each."""
     R_db, t_db = np.asarray(R_db, np.float64), np.asarray(t_db, np.float64)
     if R_db.shape != (len(t_db), 3, 3) or t_db.shape[1:] != (3,):
@@ -97,7 +114,7 @@ def virtual_cameras(R_db: np.ndarray, t_db: np.ndarray, spacing: float = 0.8, ma
     centres = -np.einsum("nji,nj->ni", R_db, t_db)
     Rs, ts, point = [], [], []
     for k, p in enumerate(grid_positions(centres, up, spacing, max_from_db)):
-        for r in station_rotations(R_db, centres, p, up, max_tilt_deg):
+        for r in station_rotations(R_db, centres, p, up, max_tilt_deg, yaw_step_deg=yaw_step_deg):
             Rs.append(r), ts.append(-r @ p), point.append(k)
     if not Rs:
         return np.zeros((0, 3, 3)), np.zeros((0, 3)), np.zeros(0, np.int64)

@@ -26,6 +26,7 @@ from dinloc_jax.features.local import Extractor, FeatureCache, extract_split
 from dinloc_jax.features.retrieval import GlobalDescriptor, describe_split, top_k
 from dinloc_jax.geometry.epipolar import verify_matches
 from dinloc_jax.geometry.tsdf import Volume, empty_volume, extract_mesh
+from dinloc_jax.localization.map_reuse import copy_mesh, extend_source, reusable_source
 from dinloc_jax.localization.map_store import (  # noqa: F401
     FORMAT_VERSION,
     Map,
@@ -34,6 +35,7 @@ from dinloc_jax.localization.map_store import (  # noqa: F401
     cache_dir,
     load_map,
 )
+from dinloc_jax.localization.map_tracks import track_medians, union_tracks
 from dinloc_jax.localization.map_workers import (
     TSDF_SHARD_IMAGES,
     _chunks,
@@ -46,29 +48,6 @@ from dinloc_jax.localization.map_workers import (
 from dinloc_jax.locks import run_lock
 from dinloc_jax.masks.criteria import NUM_INSTANCES, keypoint_instances, mask_sizes, reassign_small_by_size
 from dinloc_jax.masks.segmenters import SegmentationError, make_segmenter, segment_compact
-
-
-def _union_tracks(num_points: int, image_of: np.ndarray, edges: np.ndarray):
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
-    if len(edges) == 0:
-        return np.full(num_points, -1, np.int32), np.ones(num_points, np.int32), 0
-    graph = coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(num_points, num_points))
-    _, labels = connected_components(graph, directed=False)
-    sizes = np.bincount(labels)
-    in_track = sizes[labels] > 1
-    # Renumber components with more than one keypoint 0..T-1 in order of first appearance.
-    uniq, first = np.unique(labels[in_track], return_index=True)
-    order = np.argsort(first, kind="stable")
-    remap = np.full(labels.max() + 1, -1, np.int64)
-    remap[uniq[order]] = np.arange(len(uniq))
-    track = np.where(in_track, remap[labels], -1).astype(np.int32)
-    # Track length: distinct images per track.
-    pairs = np.unique(np.stack([track[in_track], image_of[in_track]], 1), axis=0)
-    per_track = np.bincount(pairs[:, 0], minlength=len(uniq))
-    length = np.where(track >= 0, per_track[np.maximum(track, 0)], 1).astype(np.int32)
-    return track, length, len(uniq)
 
 
 def _verify_pairs(K, R, t, pairs, matches, keypoints_of, threshold_px, pad=None):
@@ -153,23 +132,6 @@ def _keypoint_xyz(kp: np.ndarray, depth: np.ndarray, K: np.ndarray, R: np.ndarra
 
 
 
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
 def default_segmenter(dataset_root: str | Path) -> str:
     """The database segmenter a dataset calls for: `oracle` (its own ground-truth masks) when its
     db split has instance masks, else `none` (real recordings: `dinloc convert` writes no masks)."""
@@ -177,20 +139,24 @@ def default_segmenter(dataset_root: str | Path) -> str:
 
 
 def build_map(dataset_root: str | Path, out: str | Path, config: MapConfig = MapConfig(), *,
-              progress: bool = True, force: bool = False, workers: int = 1, ray_address: str | None = None) -> Map:
+              progress: bool = True, force: bool = False, workers: int = 1, ray_address: str | None = None,
+              reuse: bool = True, train_head: bool = True) -> Map:
     """Builds the map of `dataset_root`'s `db` split into the folder `out` (written atomically:
     a temp folder renamed at the end). Returns the loaded map.
 
     With `workers` > 1 (or a Ray cluster `ray_address`), features, global descriptors, pair
     matching and TSDF fusion run as Ray tasks; every array of the map is identical to the
     one-process map (the TSDF is always fused in fixed shards of TSDF_SHARD_IMAGES images, summed
-    in shard order, whoever fuses them)."""
+    in shard order, whoever fuses them). On a densified dataset (`dinloc densify`) with `reuse`,
+    the real images' part is taken from the map the views were rendered from when it fits
+    (`map_reuse`: same settings and real images); `train_head=False` skips the retrieval head."""
     with contextlib.ExitStack() as stack:
         stack.enter_context(run_lock(out, "dinloc build-map"))
         if distributed.wanted(workers, ray_address):
             stack.enter_context(distributed.ray_session(workers, ray_address))
-        map_ = _build_map(dataset_root, out, config, progress, force, workers, ray_address)
-        _train_head(out, progress)
+        map_ = _build_map(dataset_root, out, config, progress, force, workers, ray_address, reuse)
+        if train_head:
+            _train_head(out, progress)
         return map_
 
 
@@ -206,10 +172,7 @@ def _train_head(out: str | Path, progress: bool) -> None:
 
 
 def _build_map(dataset_root, out, config: MapConfig, progress: bool, force: bool, workers: int,
-               ray_address: str | None) -> Map:
-    from tqdm import tqdm
-
-
+               ray_address: str | None, reuse: bool = True) -> Map:
     on_ray = distributed.wanted(workers, ray_address)
 
     out = Path(out)
@@ -219,7 +182,6 @@ def _build_map(dataset_root, out, config: MapConfig, progress: bool, force: bool
         raise MapError(f"{out} exists and is not empty")
     ds = load(dataset_root, splits=("db",))
     db = ds["db"]
-    K = ds.intrinsics.K
     W, H = ds.intrinsics.width, ds.intrinsics.height
     _check_image_sizes(db.root, db.names, (W, H))
     timings = {}
@@ -247,105 +209,24 @@ def _build_map(dataset_root, out, config: MapConfig, progress: bool, force: bool
                                cdir / "global-efficientnet_lite0.h5", progress)
         timings["retrieval"] = time.perf_counter() - t0
 
-        t0 = time.perf_counter()
-        db_masks = _segment_database(ds, db.names, lambda n: feats[n].keypoints, config, progress)
-        timings["segmentation"] = time.perf_counter() - t0
-
-        t0 = time.perf_counter()
         # Rendered views (`dinloc densify`) are indexed but neither pair-matched nor fused: their
-        # depth is the mesh's own, their content the real images'.
+        # depth is the mesh's own, their content the real images'. Their source map has the rest.
         real = np.array([n not in db.virtual for n in db.names])
-        real_idx = np.nonzero(real)[0]
-        near = real_idx[top_k(gdesc[real_idx], gdesc[real_idx], config.pairs_per_image, exclude_self=True)]
-        pairs = sorted({(min(i, j), max(i, j)) for i, row in zip(real_idx.tolist(), near.tolist()) for j in row})
-        if on_ray:
-            jobs = _chunks([(db.names[i], db.names[j]) for i, j in pairs], 64)
-            matches = [m for chunk in distributed.run_ordered(
-                _matcher, (config.features, config.max_keypoints, feats, (W, H)), _match_chunk, jobs,
-                workers=workers, address=ray_address, desc="match db pairs", unit="pair", progress=progress,
-                weights=[len(j) for j in jobs]) for m in chunk]
+        source, why = reusable_source(ds.root, config, [n for n, r in zip(db.names, real) if r]) \
+            if reuse and not real.all() else (None, "")
+        if not real.all() and source is None and progress:
+            print(f"the real images' part is rebuilt ({why or 'reuse=False'})")
+        if source is not None:
+            arrays, info = _extend_source(ds, source, real, feats, gdesc, config, timings, progress)
+            copy_mesh(source, tmp)
         else:
-            matches = [extractor.match(feats[db.names[i]], feats[db.names[j]], (W, H))
-                       for i, j in tqdm(pairs, desc="match db pairs", unit="pair", disable=not progress)]
-        timings["pair_matching"] = time.perf_counter() - t0
-
-        t0 = time.perf_counter()
-        counts = np.array([len(feats[n]) for n in db.names])
-        offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
-        keypoints = np.concatenate([feats[n].keypoints for n in db.names]).astype(np.float32)
-        verified = _verify_pairs(K, db.R, db.t, pairs, matches,
-                                 lambda i: feats[db.names[i]].keypoints, config.epipolar_threshold_px,
-                                 pad=config.max_keypoints)
-        edges = [np.stack([offsets[i] + m[ok, 0], offsets[j] + m[ok, 1]], 1)
-                 for (i, j), m, ok in zip(pairs, matches, verified)]
-        edges = np.concatenate(edges) if edges else np.zeros((0, 2), np.int64)
-        image_of = np.repeat(np.arange(len(db)), counts)
-        track, length, num_tracks = _union_tracks(len(keypoints), image_of, edges)
-        timings["verification_tracks"] = time.perf_counter() - t0
-
-        t0 = time.perf_counter()
-        s = config.tsdf_stride
-        K_s = np.diag([1.0 / s, 1.0 / s, 1.0]) @ K
-        kp_xyz = np.zeros((len(keypoints), 3), np.float32)
-        lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
-        for i, name in enumerate(tqdm(db.names, desc="read depth", unit="img", disable=not progress)):
-            depth = ds.read_depth("db", name)        # sizes checked up front (_check_image_sizes)
-            kp_xyz[offsets[i]:offsets[i + 1]] = _keypoint_xyz(feats[name].keypoints, depth, K, db.R[i], db.t[i])
-            d = depth[::s, ::s]
-            v, u = np.nonzero(d > 0)
-            if len(u) and real[i]:
-                X = _world_points(K_s, db.R[i], db.t[i], u, v, d[v, u])
-                lo, hi = np.minimum(lo, X.min(0)), np.maximum(hi, X.max(0))
-        track_xyz = np.zeros((num_tracks, 3), np.float32)
-        if num_tracks:
-            members = np.nonzero(track >= 0)[0]
-            order = members[np.argsort(track[members], kind="stable")]
-            splits = np.cumsum(np.bincount(track[members], minlength=num_tracks))[:-1]
-            for k, idx in enumerate(np.split(order, splits)):
-                track_xyz[k] = np.nanmedian(kp_xyz[idx], axis=0) if np.isfinite(kp_xyz[idx, 0]).any() else np.nan
-        timings["points_bounds"] = time.perf_counter() - t0
-
-        t0 = time.perf_counter()
-        margin = 2 * config.voxel_size
-        volume = empty_volume(lo - margin, hi + margin, config.voxel_size)
-        grid = (volume.origin, volume.voxel_size, tuple(int(d) for d in volume.weight.shape), K_s, s)
-        shards = [real_idx[b:b + TSDF_SHARD_IMAGES] for b in range(0, len(real_idx), TSDF_SHARD_IMAGES)]
-        jobs = [(db.R[sh], db.t[sh], [db.names[i] for i in sh]) for sh in shards]
-        if on_ray:
-            results = distributed.run_pool(_tsdf_worker, (grid, str(ds.root)), _fuse_shard, jobs, workers=workers,
-                                           address=ray_address, desc="TSDF fusion", unit="img", progress=progress,
-                                           weights=[len(j[2]) for j in jobs])
-        else:
-            results = ((k, _fuse_shard((grid, ds), job)) for k, job in
-                       enumerate(tqdm(jobs, desc="TSDF fusion", unit="shard", disable=not progress)))
-        pending, nxt = {}, 0
-        for k, parts in results:                  # summed in shard order, whatever order they finish in
-            pending[k] = parts
-            while nxt in pending:
-                ts, wt, cs = pending.pop(nxt)
-                volume = Volume(volume.origin, volume.voxel_size, volume.tsdf_sum + ts, volume.weight + wt,
-                                volume.color_sum + cs)
-                nxt += 1
-        timings["tsdf_fusion"] = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        vertices, faces, colors = extract_mesh(volume)
-        timings["mesh"] = time.perf_counter() - t0
-
-        arrays = dict(db_names=np.array(db.names), R=db.R.astype(np.float64), t=db.t.astype(np.float64),
-                      global_desc=gdesc, kp_offsets=offsets, keypoints=keypoints, kp_xyz=kp_xyz,
-                      kp_track=track, kp_track_length=length, track_xyz=track_xyz, **db_masks)
+            arrays, info = _full_map(ds, real, feats, gdesc, config, timings, on_ray, workers, ray_address,
+                                     extractor, tmp, progress)
         info = dict(format=FORMAT_VERSION, dataset=str(ds.root.resolve()), config=asdict(config),
-                    intrinsics=asdict(ds.intrinsics), num_images=len(db), num_keypoints=int(len(keypoints)),
-                    num_pairs=len(pairs), num_verified_matches=int(len(edges)), num_tracks=int(num_tracks),
-                    tracks_length_ge3=int(len(np.unique(track[(track >= 0) & (length >= 3)]))),
-                    mesh_faces=int(len(faces)), volume_dims=list(volume.weight.shape), timings=timings,
+                    intrinsics=asdict(ds.intrinsics), num_images=len(db),
+                    num_keypoints=int(len(arrays["keypoints"])), **info, timings=timings,
                     num_virtual=int((~real).sum()))
         np.savez(tmp / "map.npz", **arrays)
-        np.savez(tmp / "mesh.npz", vertices=vertices, faces=faces, colors=colors)
-        if len(faces):
-            import trimesh
-
-            trimesh.Trimesh(vertices, faces, vertex_colors=colors, process=False).export(tmp / "mesh.ply")
         (tmp / "map.json").write_text(json.dumps(info, indent=1))
         if out.exists():
             shutil.rmtree(out)
@@ -354,6 +235,120 @@ def _build_map(dataset_root, out, config: MapConfig, progress: bool, force: bool
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return load_map(out)
+
+
+def _extend_source(ds, source, real: np.ndarray, feats: dict, gdesc: np.ndarray, config: MapConfig,
+                   timings: dict, progress: bool) -> tuple[dict, dict]:
+    """The map of a densified dataset from its source map (`map_reuse`): only the virtual views'
+    masks and points are computed."""
+    db, K = ds["db"], ds.intrinsics.K
+    new = np.nonzero(~real)[0]
+    t0 = time.perf_counter()
+    masks = _segment_database(ds, [db.names[i] for i in new], lambda n: feats[n].keypoints, config, progress)
+    timings["segmentation"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    xyz = [_keypoint_xyz(feats[db.names[i]].keypoints, ds.read_depth("db", db.names[i]), K, db.R[i], db.t[i])
+           for i in new]
+    arrays, counts = extend_source(source, real, [feats[n].keypoints for n in db.names], gdesc, xyz, masks,
+                                   db.names, db.R, db.t)
+    timings["points_bounds"] = time.perf_counter() - t0
+    return arrays, {**counts, "reused_from": str(source.root)}
+
+
+def _full_map(ds, real: np.ndarray, feats: dict, gdesc: np.ndarray, config: MapConfig, timings: dict, on_ray: bool,
+              workers: int, ray_address: str | None, extractor, tmp: Path, progress: bool) -> tuple[dict, dict]:
+    """Masks, pairs, verification, tracks, points and the TSDF mesh (written to `tmp`) of the
+    database; returns the map arrays and the counts for map.json."""
+    from tqdm import tqdm
+
+    db, K = ds["db"], ds.intrinsics.K
+    W, H = ds.intrinsics.width, ds.intrinsics.height
+    t0 = time.perf_counter()
+    db_masks = _segment_database(ds, db.names, lambda n: feats[n].keypoints, config, progress)
+    timings["segmentation"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    real_idx = np.nonzero(real)[0]
+    near = real_idx[top_k(gdesc[real_idx], gdesc[real_idx], config.pairs_per_image, exclude_self=True)]
+    pairs = sorted({(min(i, j), max(i, j)) for i, row in zip(real_idx.tolist(), near.tolist()) for j in row})
+    if on_ray:
+        jobs = _chunks([(db.names[i], db.names[j]) for i, j in pairs], 64)
+        matches = [m for chunk in distributed.run_ordered(
+            _matcher, (config.features, config.max_keypoints, feats, (W, H)), _match_chunk, jobs,
+            workers=workers, address=ray_address, desc="match db pairs", unit="pair", progress=progress,
+            weights=[len(j) for j in jobs]) for m in chunk]
+    else:
+        matches = [extractor.match(feats[db.names[i]], feats[db.names[j]], (W, H))
+                   for i, j in tqdm(pairs, desc="match db pairs", unit="pair", disable=not progress)]
+    timings["pair_matching"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    counts = np.array([len(feats[n]) for n in db.names])
+    offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    keypoints = np.concatenate([feats[n].keypoints for n in db.names]).astype(np.float32)
+    verified = _verify_pairs(K, db.R, db.t, pairs, matches,
+                             lambda i: feats[db.names[i]].keypoints, config.epipolar_threshold_px,
+                             pad=config.max_keypoints)
+    edges = [np.stack([offsets[i] + m[ok, 0], offsets[j] + m[ok, 1]], 1)
+             for (i, j), m, ok in zip(pairs, matches, verified)]
+    edges = np.concatenate(edges) if edges else np.zeros((0, 2), np.int64)
+    image_of = np.repeat(np.arange(len(db)), counts)
+    track, length, num_tracks = union_tracks(len(keypoints), image_of, edges)
+    timings["verification_tracks"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    s = config.tsdf_stride
+    K_s = np.diag([1.0 / s, 1.0 / s, 1.0]) @ K
+    kp_xyz = np.zeros((len(keypoints), 3), np.float32)
+    lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
+    for i, name in enumerate(tqdm(db.names, desc="read depth", unit="img", disable=not progress)):
+        depth = ds.read_depth("db", name)        # sizes checked up front (_check_image_sizes)
+        kp_xyz[offsets[i]:offsets[i + 1]] = _keypoint_xyz(feats[name].keypoints, depth, K, db.R[i], db.t[i])
+        d = depth[::s, ::s]
+        v, u = np.nonzero(d > 0)
+        if len(u) and real[i]:
+            X = _world_points(K_s, db.R[i], db.t[i], u, v, d[v, u])
+            lo, hi = np.minimum(lo, X.min(0)), np.maximum(hi, X.max(0))
+    track_xyz = track_medians(track, kp_xyz, num_tracks)
+    timings["points_bounds"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    margin = 2 * config.voxel_size
+    volume = empty_volume(lo - margin, hi + margin, config.voxel_size)
+    grid = (volume.origin, volume.voxel_size, tuple(int(d) for d in volume.weight.shape), K_s, s)
+    shards = [real_idx[b:b + TSDF_SHARD_IMAGES] for b in range(0, len(real_idx), TSDF_SHARD_IMAGES)]
+    jobs = [(db.R[sh], db.t[sh], [db.names[i] for i in sh]) for sh in shards]
+    if on_ray:
+        results = distributed.run_pool(_tsdf_worker, (grid, str(ds.root)), _fuse_shard, jobs, workers=workers,
+                                       address=ray_address, desc="TSDF fusion", unit="img", progress=progress,
+                                       weights=[len(j[2]) for j in jobs])
+    else:
+        results = ((k, _fuse_shard((grid, ds), job)) for k, job in
+                   enumerate(tqdm(jobs, desc="TSDF fusion", unit="shard", disable=not progress)))
+    pending, nxt = {}, 0
+    for k, parts in results:                  # summed in shard order, whatever order they finish in
+        pending[k] = parts
+        while nxt in pending:
+            ts, wt, cs = pending.pop(nxt)
+            volume = Volume(volume.origin, volume.voxel_size, volume.tsdf_sum + ts, volume.weight + wt,
+                            volume.color_sum + cs)
+            nxt += 1
+    timings["tsdf_fusion"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    vertices, faces, colors = extract_mesh(volume)
+    timings["mesh"] = time.perf_counter() - t0
+
+    arrays = dict(db_names=np.array(db.names), R=db.R.astype(np.float64), t=db.t.astype(np.float64),
+                  global_desc=gdesc, kp_offsets=offsets, keypoints=keypoints, kp_xyz=kp_xyz,
+                  kp_track=track, kp_track_length=length, track_xyz=track_xyz, **db_masks)
+    if len(faces):
+        import trimesh
+
+        trimesh.Trimesh(vertices, faces, vertex_colors=colors, process=False).export(tmp / "mesh.ply")
+    np.savez(tmp / "mesh.npz", vertices=vertices, faces=faces, colors=colors)
+    return arrays, dict(num_pairs=len(pairs), num_verified_matches=int(len(edges)), num_tracks=int(num_tracks),
+                        tracks_length_ge3=int(len(np.unique(track[(track >= 0) & (length >= 3)]))),
+                        mesh_faces=int(len(faces)), volume_dims=list(volume.weight.shape))
 
 
 def _seed_cache_from_source_map(dataset_root: Path, cdir: Path) -> None:

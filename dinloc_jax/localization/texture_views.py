@@ -32,7 +32,7 @@ def nearest_views(R_db: np.ndarray, t_db: np.ndarray, R: np.ndarray, t: np.ndarr
 
 
 class DatabaseImages:
-    """Grey (or, with `colour`, RGB) and depth images of a dataset's database views (names (N,),
+    """Grey (or, with `colour`, uint8 RGB) and depth images of a dataset's database views (names (N,),
     world-to-camera R (N, 3, 3), t (N, 3)) read on demand, the last `keep` kept in memory: the
     source of projected textures."""
 
@@ -43,8 +43,8 @@ class DatabaseImages:
         self._cache: OrderedDict[int, tuple[np.ndarray, np.ndarray]] = OrderedDict()
 
     def grey_depth(self, i: int) -> tuple[np.ndarray, np.ndarray]:
-        """Grey (H, W, 1) (RGB (H, W, 3) with `colour`) float32 in [0, 1] and depth (H, W) m of
-        database view i."""
+        """Grey (H, W, 1) float32 in [0, 1] (with `colour`: RGB (H, W, 3) uint8, a quarter of the
+        memory) and depth (H, W) m of database view i."""
         import cv2
 
         if i in self._cache:
@@ -52,8 +52,8 @@ class DatabaseImages:
         else:
             name = self.names[i]
             rgb = self.dataset.read_rgb("db", name)
-            image = rgb if self.colour else cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)[..., None]
-            self._cache[i] = (image.astype(np.float32) / 255.0, self.dataset.read_depth("db", name))
+            image = rgb if self.colour else cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)[..., None].astype(np.float32) / 255.0
+            self._cache[i] = (image, self.dataset.read_depth("db", name))
             if len(self._cache) > self.keep:
                 self._cache.popitem(last=False)
         return self._cache[i]
@@ -72,12 +72,12 @@ def texture_renders(images: np.ndarray, depth: np.ndarray, K_render: np.ndarray,
                     views, K_db: np.ndarray, tolerance_m: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
     """Projective texturing (`dinloc_jax.rendering.texturing`) of m renders images (m, h, w, C) float,
     depth (m, h, w) m at poses R (m, 3, 3), t (m, 3): `views(R_i, t_i)` gives the database images
-    to take values from, (images (n, H, W, C) float, depths (n, H, W) m, R (n, 3, 3), t (n, 3)).
+    to take values from, (images (n, H, W, C) float in [0, 1] or uint8, depths (n, H, W) m, R (n, 3, 3), t (n, 3)).
     Returns the textured images (m, h, w, C) float32 and which pixels took a database value (m, h, w)."""
     src = [views(R_i, t_i) for R_i, t_i in zip(R, t)]
     f32 = lambda a: jnp.asarray(np.asarray(a), jnp.float32)     # noqa: E731
     out, seen = _texture_kernel(float(tolerance_m))(
-        f32(images), f32(depth), f32(K_render), f32(R), f32(t), f32(np.stack([s[0] for s in src])),
+        f32(images), f32(depth), f32(K_render), f32(R), f32(t), jnp.asarray(np.stack([s[0] for s in src])),
         f32(np.stack([s[1] for s in src])), f32(K_db), f32(np.stack([s[2] for s in src])),
         f32(np.stack([s[3] for s in src])))
     return np.asarray(out), np.asarray(seen)

@@ -13,20 +13,18 @@ from __future__ import annotations
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
-from dinloc_jax.localization.refine import _bilinear
-
 
 def project_colours(render_rgb: Float[Array, "h w C"], render_depth: Float[Array, "h w"], K: Float[Array, "3 3"],
-                    R: Float[Array, "3 3"], t: Float[Array, "3"], images: Float[Array, "n H W C"],
+                    R: Float[Array, "3 3"], t: Float[Array, "3"], images: Array,
                     depths: Float[Array, "n H W"], K_db: Float[Array, "3 3"], R_db: Float[Array, "n 3 3"],
                     t_db: Float[Array, "n 3"], tolerance_m: float = 0.05, relative: float = 0.02
                     ) -> tuple[Float[Array, "h w C"], Bool[Array, "h w"]]:
     """Colours (h, w, C) of a render (render_rgb, render_depth z-depth m, 0 = none; intrinsics K,
-    world-to-camera R, t) replaced where one of n database images (images (n, H, W, C), depths
-    (n, H, W) z-depth m, 0 = none; intrinsics K_db; poses R_db, t_db) sees the surface point: its
-    depth there within tolerance_m + relative x distance of the point's. Per pixel the seeing image
-    with the smallest angle between its ray and the render's is used. Also returns which pixels
-    took a database colour (h, w)."""
+    world-to-camera R, t) replaced where one of n database images (images (n, H, W, C) float, or
+    uint8 read as / 255; depths (n, H, W) z-depth m, 0 = none; intrinsics K_db; poses R_db, t_db)
+    sees the surface point: its depth there within tolerance_m + relative x distance of the
+    point's. Per pixel the seeing image with the smallest angle between its ray and the render's
+    is used. Also returns which pixels took a database colour (h, w)."""
     if images.ndim != 4 or images.shape[0] == 0 or depths.shape != images.shape[:3]:
         raise ValueError(f"project_colours: images must be (n >= 1, H, W, C) and depths (n, H, W); got images "
                          f"{tuple(images.shape)}, depths {tuple(depths.shape)}")
@@ -35,34 +33,50 @@ def project_colours(render_rgb: Float[Array, "h w C"], render_depth: Float[Array
     v, u = jnp.meshgrid(jnp.arange(h, dtype=dt), jnp.arange(w, dtype=dt), indexing="ij")
     z = render_depth.ravel()
     has = z > 0
-    x_cam = jnp.stack([(u.ravel() - K[0, 2]) / K[0, 0] * z, (v.ravel() - K[1, 2]) / K[1, 1] * z, z], 1)
-    X = (x_cam - t) @ R                                        # (N, 3) world
+    # Component-wise (N,) arrays: XLA fuses these loops; (N, 3) @ (3, 3) products it does not.
+    xc = [(u.ravel() - K[0, 2]) / K[0, 0] * z, (v.ravel() - K[1, 2]) / K[1, 1] * z, z]
+    d = [xc[k] - t[k] for k in range(3)]
+    X = [R[0, k] * d[0] + R[1, k] * d[1] + R[2, k] * d[2] for k in range(3)]     # world, R^T (x_cam - t)
     C = -R.T @ t
-    ray = X - C
-    ray = ray / jnp.maximum(jnp.linalg.norm(ray, axis=1, keepdims=True), 1e-9)
+    ray = [X[k] - C[k] for k in range(3)]
+    norm = jnp.maximum(jnp.sqrt(ray[0] ** 2 + ray[1] ** 2 + ray[2] ** 2), 1e-9)
+    ray = [r / norm for r in ray]
     Hd, Wd = depths.shape[1:]
 
-    def one_view(img, dep, R_i, t_i):
-        xc = X @ R_i.T + t_i
-        zi = xc[:, 2]
+    def one_view(dep, R_i, t_i):
+        xi, yi, zi = (R_i[k, 0] * X[0] + R_i[k, 1] * X[1] + R_i[k, 2] * X[2] + t_i[k] for k in range(3))
         zs = jnp.where(zi > 1e-3, zi, 1.0)
-        ui, vi = K_db[0, 0] * xc[:, 0] / zs + K_db[0, 2], K_db[1, 1] * xc[:, 1] / zs + K_db[1, 2]
+        ui, vi = K_db[0, 0] * xi / zs + K_db[0, 2], K_db[1, 1] * yi / zs + K_db[1, 2]
         inside = (zi > 1e-3) & (ui >= 0) & (ui <= Wd - 1) & (vi >= 0) & (vi <= Hd - 1)
         measured = dep[jnp.clip(jnp.rint(vi), 0, Hd - 1).astype(jnp.int32),
                        jnp.clip(jnp.rint(ui), 0, Wd - 1).astype(jnp.int32)]
-        sees = inside & (measured > 0) & (jnp.abs(measured - zi) <= tolerance_m + relative * zi)
-        ray_i = X + (R_i.T @ t_i)
-        cos = jnp.sum(ray * ray_i, 1) / jnp.maximum(jnp.linalg.norm(ray_i, axis=1), 1e-9)
-        return _bilinear(img, jnp.stack([ui, vi], 1))[0], sees, cos
+        sees = inside & has & (measured > 0) & (jnp.abs(measured - zi) <= tolerance_m + relative * zi)
+        C_i = -R_i.T @ t_i
+        ray_i = [X[k] - C_i[k] for k in range(3)]
+        cos = ((ray[0] * ray_i[0] + ray[1] * ray_i[1] + ray[2] * ray_i[2])
+               / jnp.maximum(jnp.sqrt(ray_i[0] ** 2 + ray_i[1] ** 2 + ray_i[2] ** 2), 1e-9))
+        return ui, vi, sees, jnp.where(sees, cos, -2.0)
 
-    cols, sees, cos = [], [], []
+    uv, sees, cos = [], [], []
     for i in range(images.shape[0]):                           # n is small (a few views)
-        c, s, a = one_view(images[i].astype(dt), depths[i].astype(dt), R_db[i].astype(dt), t_db[i].astype(dt))
-        cols.append(c), sees.append(s & has), cos.append(jnp.where(s & has, a, -2.0))
-    cos = jnp.stack(cos)                                       # (n, N)
-    best = jnp.argmax(cos, 0)
+        ui, vi, s, a = one_view(depths[i].astype(dt), R_db[i].astype(dt), t_db[i].astype(dt))
+        uv.append(jnp.stack([ui, vi], 1)), sees.append(s), cos.append(a)
+    best = jnp.argmax(jnp.stack(cos), 0)                       # (N,) the seeing view nearest the render's ray
     seen = jnp.any(jnp.stack(sees), 0)
-    chosen = jnp.take_along_axis(jnp.stack(cols), best[None, :, None], 0)[0]
+    uv_best = jnp.take_along_axis(jnp.stack(uv), best[None, :, None], 0)[0]
+    chosen = _bilinear_from(images, best, uv_best, dt)         # one lookup per pixel, in the chosen view only
+    if jnp.issubdtype(images.dtype, jnp.integer):
+        chosen = chosen / 255.0
     out = jnp.where(seen[:, None], chosen, render_rgb.reshape(-1, render_rgb.shape[-1]).astype(dt))
     return out.reshape(h, w, -1), seen.reshape(h, w)
 
+
+def _bilinear_from(images: Array, view: Array, uv: Float[Array, "N 2"], dtype) -> Float[Array, "N C"]:
+    """Bilinear samples (N, C) in `dtype` of images[view[k]] (images (n, H, W, C), any dtype) at uv[k]
+    (pixel centres at integers), clamped to the image like `refine._bilinear`."""
+    Hd, Wd = images.shape[1:3]
+    u, v = jnp.clip(uv[:, 0], 0, Wd - 1.001), jnp.clip(uv[:, 1], 0, Hd - 1.001)
+    u0, v0 = jnp.floor(u).astype(jnp.int32), jnp.floor(v).astype(jnp.int32)
+    a, b = (u - u0)[:, None], (v - v0)[:, None]
+    tap = lambda dv, du: images[view, v0 + dv, u0 + du].astype(dtype)     # noqa: E731
+    return tap(0, 0) * (1 - a) * (1 - b) + tap(0, 1) * a * (1 - b) + tap(1, 0) * (1 - a) * b + tap(1, 1) * a * b
