@@ -117,8 +117,8 @@ def test_virtual_views_script(dense, dense_map, tiny_map, tiny_dataset, tmp_path
     spec = importlib.util.spec_from_file_location("experiments_virtual_views", path)
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
-    os.symlink(dense[0], tmp_path / "dense")
-    os.symlink(dense_map.root, tmp_path / "dense_map")
+    os.symlink(dense[0], tmp_path / "virtual_map-views")
+    os.symlink(dense_map.root, tmp_path / "virtual_map")
     assert mod.main([str(tiny_map), str(tiny_dataset), "--out", str(tmp_path), "--splits", "query_static",
                      "--limit", "2"]) == 0
     m = json.loads((tmp_path / "metrics.json").read_text())

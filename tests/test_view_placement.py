@@ -9,6 +9,8 @@ from scipy.spatial.transform import Rotation
 from dinloc_jax.geometry.view_placement import (
     VirtualCameraError,
     grid_positions,
+    placement_problem,
+    station_share,
     tilt_degrees,
     up_direction,
     virtual_cameras,
@@ -103,3 +105,23 @@ def test_virtual_cameras_edge_cases():
     assert R.shape == (0, 3, 3) and t.shape == (0, 3) and point.shape == (0,)
     R, t, point = virtual_cameras(R_db, t_db, spacing=0.8, max_tilt_deg=-1.0)   # no rotation qualifies
     assert len(R) == 0
+
+
+def test_station_share_tells_stations_from_a_hand_held_path(seed):
+    rng = np.random.default_rng(seed)
+    world = Rotation.random(random_state=rng).as_matrix()
+    R_db, t_db = _database(np.c_[rng.uniform(0, 6, (5, 2)), np.full(5, 1.5)], world)
+    assert station_share(R_db, t_db) == 1.0 and placement_problem(R_db, t_db) is None
+    # a hand-held path: 3 cm a frame, slowly turning, level-ish: places shared, no sweep of headings
+    n = 200
+    centres = np.c_[np.cumsum(np.full(n, 0.03)), np.zeros(n), np.full(n, 1.5)] @ world.T
+    R = np.stack([Rotation.from_euler("ZY", [0.5 * i, 5.0], degrees=True).as_matrix() for i in range(n)])
+    base = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
+    R = np.einsum("ij,njk,kl->nil", base, R.transpose(0, 2, 1), world.T)
+    t = -np.einsum("nij,nj->ni", R, centres)
+    assert station_share(R, t) == 0.0
+    assert "station" in placement_problem(R, t)
+    # the same path standing still (every frame at one place, turning less than 90 deg): no station either
+    assert station_share(R[:100], -np.einsum("nij,j->ni", R[:100], centres[0])) == 0.0
+    assert station_share(np.zeros((0, 3, 3)), np.zeros((0, 3))) == 0.0
+    assert "up direction" in placement_problem(Rotation.random(100, random_state=seed).as_matrix(), np.zeros((100, 3)))

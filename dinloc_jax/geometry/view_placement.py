@@ -32,6 +32,39 @@ def up_direction(R: np.ndarray) -> np.ndarray:
     return up / n
 
 
+def station_share(R: np.ndarray, t: np.ndarray, radius: float = 0.02, min_views: int = 3,
+                  min_spread_deg: float = 90.0) -> float:
+    """Share of the database images (R (N, 3, 3), t (N, 3) world-to-camera) taken at a station: at
+    least `min_views` - 1 other camera centres within `radius` m, one of them looking at least
+    `min_spread_deg` away (a panorama's cutouts, a scanner's sweep). Consecutive frames of a
+    hand-held recording share a place but not a sweep of headings."""
+    R = np.asarray(R, np.float64)
+    centres = -np.einsum("nji,nj->ni", R, np.asarray(t, np.float64))
+    if len(centres) == 0:
+        return 0.0
+    from scipy.spatial import cKDTree
+
+    axes, cos_max = R[:, 2, :], np.cos(np.radians(min_spread_deg))
+    near = cKDTree(centres).query_ball_point(centres, radius)
+    at = [len(n) >= min_views and float(np.min(axes[n] @ axes[i])) <= cos_max + 1e-9 for i, n in enumerate(near)]
+    return float(np.mean(at))
+
+
+def placement_problem(R: np.ndarray, t: np.ndarray, min_station_share: float = 0.5) -> str | None:
+    """Why virtual views cannot be placed between these database cameras (R (N, 3, 3), t (N, 3)), or
+    None: they need a level database (`up_direction`) taken at stations (`station_share` at least
+    `min_station_share`), whose rotations each virtual camera copies."""
+    try:
+        up_direction(R)
+    except VirtualCameraError as e:
+        return str(e)
+    share = station_share(R, t)
+    if share < min_station_share:
+        return (f"only {100 * share:.0f} % of the database images were taken at a station (>= 3 views within 2 cm, "
+                "headings >= 90 deg apart); virtual views copy stations' headings and need a database of stations")
+    return None
+
+
 def _plane_basis(up: np.ndarray) -> np.ndarray:
     """(2, 3) orthonormal vectors perpendicular to `up`."""
     a = np.eye(3)[np.argmin(np.abs(up))]
