@@ -127,7 +127,8 @@ def measure_part(work: Path, sweeps: int, workers: int, queries: int, seed: int)
     out = {"generate": _stage(work, f"generate_s{sweeps}_w{workers}", [sys.executable, "-c", gen_code],
                               lambda: {"summary": json.loads(gen_json.read_text()), "dataset_gb": _dir_gb(data)})}
     out["build_map"] = _stage(
-        work, f"build_map_s{sweeps}_w{workers}", ["dinloc", "build-map", str(data), "--out", str(mp), "--force", *ray],
+        work, f"build_map_s{sweeps}_w{workers}",
+        ["dinloc", "build-map", str(data), "--out", str(mp), "--force", "--virtual-views", "off", *ray],
         lambda: {"map": json.loads((mp / "map.json").read_text()), "map_gb": _dir_gb(mp)})
 
     def localize_info():

@@ -12,6 +12,7 @@ Algorithm 1 of the paper, line by line, and the function that implements each st
 | lines | step | function |
 |---|---|---|
 | 1-11 | offline map: features, pair matching, epipolar check (Eq. 3), tracks, points, mesh | `build_map` |
+| (1-11) | the same with virtual views rendered between the stations and indexed | `build_virtual_map` |
 | 13-14 | query instance masks, small unknown masks made static (gamma) | `stages.segment_query` |
 | 15 | query keypoints, dynamic ones dropped | `stages.query_keypoints` |
 | 16 | top-k database images by the global descriptor | `stages.retrieve` |
@@ -39,6 +40,7 @@ __version__ = "0.1.0"
 _EXPORTS = {
     "load_map": "dinloc_jax.localization.mapping",
     "build_map": "dinloc_jax.localization.mapping",
+    "build_virtual_map": "dinloc_jax.localization.virtual_map",
     "Map": "dinloc_jax.localization.mapping",
     "MapConfig": "dinloc_jax.localization.mapping",
     "load_dataset": ("dinloc_jax.data.dataset", "load"),
@@ -73,6 +75,7 @@ __all__ = [
     "Scorer",
     "Variant",
     "build_map",
+    "build_virtual_map",
     "densify",
     "evaluate",
     "load_dataset",
@@ -94,6 +97,7 @@ if TYPE_CHECKING:
     from dinloc_jax.localization.mapping import Map, MapConfig, build_map, load_map
     from dinloc_jax.localization.pipeline import localize
     from dinloc_jax.localization.variants import Variant, register_variant
+    from dinloc_jax.localization.virtual_map import build_virtual_map
     from dinloc_jax.plugins import make_scorer, scorer_names, variant_names
     from dinloc_jax.scoring.scorer import Scorer, register_scorer
 

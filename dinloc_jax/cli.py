@@ -6,11 +6,12 @@ and `dinloc --help` should not wait for them."""
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import warnings
 from pathlib import Path
 
+from dinloc_jax.cli_build_map import build_map_parser
+from dinloc_jax.cli_common import add_ray_arguments as _add_ray_arguments
 from dinloc_jax.cli_convert import convert_parser
 from dinloc_jax.cli_densify import densify_parser
 from dinloc_jax.cli_ranker import train_ranker_parser
@@ -23,35 +24,6 @@ def _cmd_generate(args) -> int:
     summary = generate(args.preset, args.seed, args.out, args.occupancy, force=args.force, workers=args.workers,
                        ray_address=args.ray_address, sweeps=args.sweeps)
     print(format_summary(summary))
-    return 0
-
-
-def _cmd_build_map(args) -> int:
-    from dinloc_jax.jax_setup import enable_compilation_cache
-    from dinloc_jax.localization.mapping import MapConfig, build_map, default_segmenter
-
-    enable_compilation_cache()
-    segmenter = args.segmenter or default_segmenter(args.dataset)
-    if args.segmenter is None and segmenter == "none":
-        print(f"{args.dataset}: no instance masks (db/instances/ is absent): building with --segmenter none")
-    config = MapConfig(features=args.features, pairs_per_image=args.pairs, segmenter=segmenter)
-    if args.virtual_views:
-        from dinloc_jax.localization.virtual_map import BUILD_INFO, build_virtual_map, side_folders
-
-        m = build_virtual_map(args.dataset, args.out, config, force=args.force, workers=args.workers,
-                              ray_address=args.ray_address)
-        done = json.loads((Path(args.out) / BUILD_INFO).read_text())
-        base, views = side_folders(args.out)
-        print(f"virtual views: {done['virtual']} in {views} (the map's database images); the map without them: "
-              f"{base}; " + ", ".join(f"{k.replace('_', ' ')} {v:.0f} s" for k, v in done["seconds"].items()))
-    else:
-        m = build_map(args.dataset, args.out, config, force=args.force, workers=args.workers,
-                      ray_address=args.ray_address)
-    info = m.info
-    print(f"map {args.out}: {info['num_images']} images, {info['num_keypoints']} keypoints, {info['num_pairs']} pairs, "
-          f"{info['num_verified_matches']} verified matches, {info['num_tracks']} tracks "
-          f"({info['tracks_length_ge3']} of length >= 3), mesh {info['mesh_faces']} faces")
-    print("time " + ", ".join(f"{k} {v:.1f} s" for k, v in info["timings"].items()))
     return 0
 
 
@@ -213,13 +185,6 @@ def _cmd_demo(args) -> int:
     return 0
 
 
-def _add_ray_arguments(p) -> None:
-    p.add_argument("--workers", type=int, default=1,
-                   help="Ray workers on this machine (default 1: in this process, Ray not started)")
-    p.add_argument("--ray-address", default=None,
-                   help="join an existing Ray cluster (`ray start --head` prints the address), e.g. 10.0.0.5:6379")
-
-
 def _localize_parser(sub) -> None:
     from dinloc_jax.localization.config import PRESETS, LocalizeConfig
     from dinloc_jax.masks.segmenters import SEGMENTERS
@@ -260,26 +225,6 @@ def _generate_parser(sub) -> None:
                         "sweep) and the query sweeps among them; for measuring a large preset's costs")
     _add_ray_arguments(g)
     g.set_defaults(func=_cmd_generate)
-
-
-def _build_map_parser(sub) -> None:
-    from dinloc_jax.masks.segmenters import SEGMENTERS
-
-    b = sub.add_parser("build-map", help="build the offline map of a dataset's db split")
-    b.add_argument("dataset")
-    b.add_argument("--out", required=True, help="map folder")
-    b.add_argument("--features", default="xfeat+mnn",
-                   help="xfeat+mnn | xfeat+lighterglue | aliked+lightglue | sift+mnn")
-    b.add_argument("--pairs", type=int, default=5, help="retrieved database neighbours matched per image")
-    b.add_argument("--segmenter", default=None, help="instance segmenter of the database images (default: oracle, "
-                   "the dataset's masks, or none when it has no masks): "
-                   + " | ".join(SEGMENTERS))
-    b.add_argument("--force", action="store_true", help="rebuild an existing map")
-    b.add_argument("--virtual-views", action="store_true",
-                   help="also render virtual database views between the stations (`dinloc densify` with its "
-                        "defaults) and index them: writes OUT-base and OUT-views beside OUT")
-    _add_ray_arguments(b)
-    b.set_defaults(func=_cmd_build_map)
 
 
 def _evaluate_parser(sub) -> None:
@@ -349,7 +294,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
 
     _generate_parser(sub)
-    _build_map_parser(sub)
+    build_map_parser(sub)
     _localize_parser(sub)
     _evaluate_parser(sub)
     convert_parser(sub)

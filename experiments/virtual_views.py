@@ -79,15 +79,17 @@ def main(argv: list[str] | None = None) -> int:
             res = a.out / f"{step}-{split.removeprefix('query_')}.txt"
             localize(m, d, split, res, LocalizeConfig(variant=cs.SPLITS[split]), limit=a.limit)
             metrics.setdefault(split, {})[step] = cs.step_metrics(res, ds, split, names)
-    cost = {"base": build_seconds(a.map), "virtual": {**build_seconds(dense_map), **seconds}}
+    own_base = build_seconds(side_folders(dense_map)[0])      # the base step of the virtual map (MAP when linked)
+    cost = {"base": build_seconds(a.map), "virtual": {**build_seconds(dense_map), **seconds,
+                                                       "own_base": own_base["map"]}}
     b, v = cost["base"], cost["virtual"]
     views, both = seconds.get("virtual_views", float("nan")), v["map"]
-    ratio = (b["map"] + views + both) / b["map"] if b["map"] else float("nan")
+    ratio = (own_base["map"] + views + both) / b["map"] if b["map"] else float("nan")
     text = (cs.format_table(metrics, "base") + "\n\n"
             f"Cost: base map {b['images']} images, {b['map']:.0f} s (+ {b['retrieval_training']:.0f} s retrieval "
-            f"training); with virtual views {v['images']} images: the base map, then views {views:.0f} s + "
-            f"map {both:.0f} s (+ {v['retrieval_training']:.0f} s retrieval training): {ratio:.2f}x the base "
-            "map's stages\n")
+            f"training); with virtual views {v['images']} images: its base map {own_base['map']:.0f} s, views "
+            f"{views:.0f} s, map {both:.0f} s (+ {v['retrieval_training']:.0f} s retrieval training): {ratio:.2f}x "
+            "the base map's stages\n")
     (a.out / "table.md").write_text(f"`python experiments/virtual_views.py {a.map} {a.dataset} --out {a.out} "
                                     f"--spacing {a.spacing} --yaw-step {a.yaw_step}`\n\n" + text)
     (a.out / "metrics.json").write_text(json.dumps(

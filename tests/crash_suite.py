@@ -137,7 +137,8 @@ def crashes(dataset: Path, map_dir: Path, work: Path) -> dict[str, Crash]:
     return {
         "generate": Crash("generate", lambda o: dinloc("generate", "--preset", "tiny", "--seed", "3", "--out", str(o)),
                           lambda o: (o / "summary.json").exists()),
-        "build-map": Crash("build-map", lambda o: dinloc("build-map", str(dataset), "--out", str(o)),
+        "build-map": Crash("build-map", lambda o: dinloc("build-map", str(dataset), "--out", str(o), "--virtual-views",
+                                                         "off"),
                            lambda o: (o / "map.json").exists()),
         "localize": Crash("localize", lambda o: dinloc("localize", str(map_dir), str(dataset), "--split",
                                                        "query_dynamic", "--variant", "d-inloc", "--out", str(o)),
@@ -198,7 +199,7 @@ if __name__ == "__main__":
     if not (data / "summary.json").exists():
         run(dinloc("generate", "--preset", "tiny", "--seed", "0", "--out", str(data)))
     if not (map_dir / "map.json").exists():
-        run(dinloc("build-map", str(data), "--out", str(map_dir)))
+        run(dinloc("build-map", str(data), "--out", str(map_dir), "--virtual-views", "off"))
     names = a.only or ["convert", "localize", "generate", "build-map", "train-scorer", "ablation"]
     rows = suite(data, map_dir, a.work / "crash", names, a.kills, seed)
     print("| command | uninterrupted (s) | kills | killed before it exited | of those, output already complete | "

@@ -358,7 +358,7 @@ def run_case(fx: Fixture, target: Target, fault: str, work: Path) -> tuple[str, 
         args = ["localize", str(map_dir), str(data), "--split", split, "--out", str(out / "r.txt"), "--limit", "1",
                 "--variant", "d-inloc++", "--scorer-checkpoint", str(trees["checkpoint"] / "ckpt.npz")]
     elif target.command == "build-map":
-        args = ["build-map", str(data), "--out", str(out / "map")]
+        args = ["build-map", str(data), "--out", str(out / "map"), "--virtual-views", "off"]
     elif target.command == "evaluate":
         args = ["evaluate", str(trees["results"] / "r.txt"), "--gt", str(data), "--split", split, "--out", str(out)]
     elif target.command == "report":

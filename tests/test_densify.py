@@ -190,7 +190,7 @@ def test_build_map_with_virtual_views_in_one_command(tiny_dataset, tiny_map, tmp
 
     out = tmp_path / "map"
     shutil.copytree(tiny_map, tmp_path / "map-base")
-    assert main(["build-map", str(tiny_dataset), "--out", str(out), "--virtual-views"]) == 0
+    assert main(["build-map", str(tiny_dataset), "--out", str(out), "--virtual-views", "on"]) == 0
     said = capsys.readouterr().out
     assert "virtual views:" in said and str(tmp_path / "map-views") in said
     m = load_map(out)
@@ -198,5 +198,5 @@ def test_build_map_with_virtual_views_in_one_command(tiny_dataset, tiny_map, tmp
     assert m.info["num_virtual"] == info["virtual"] > 0 and m.info["reused_from"] == str((tmp_path / "map-base"))
     assert info["seconds"]["base_map"] < 5.0, "the map of the real images was rebuilt, not kept"
     assert load(tmp_path / "map-views")["db"].virtual and (out / "retrieval.json").exists()
-    assert main(["build-map", str(tiny_dataset), "--out", str(out), "--virtual-views"]) == 2
+    assert main(["build-map", str(tiny_dataset), "--out", str(out)]) == 2
     assert "already holds a map" in capsys.readouterr().err

@@ -52,7 +52,7 @@ def _write_png(path: Path, image: np.ndarray) -> None:
     import cv2
 
     tmp = path.with_name(path.stem + ".tmp.png")
-    if not cv2.imwrite(str(tmp), image):
+    if not cv2.imwrite(str(tmp), image, [cv2.IMWRITE_PNG_COMPRESSION, 1]):   # fast; pixels the same
         raise OSError(f"could not write {tmp}")
     os.replace(tmp, path)
 

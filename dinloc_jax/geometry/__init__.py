@@ -54,6 +54,8 @@ _EXPORTS = {
     "grid_positions": "dinloc_jax.geometry.view_placement",
     "station_rotations": "dinloc_jax.geometry.view_placement",
     "virtual_cameras": "dinloc_jax.geometry.view_placement",
+    "station_share": "dinloc_jax.geometry.view_placement",
+    "placement_problem": "dinloc_jax.geometry.view_placement",
 }
 __all__ = [
     "PnPHypotheses",
@@ -94,6 +96,8 @@ __all__ = [
     "grid_positions",
     "station_rotations",
     "virtual_cameras",
+    "station_share",
+    "placement_problem",
 ]
 
 __getattr__, __dir__ = attach(__name__, _EXPORTS, _SUBMODULES)
