@@ -55,11 +55,11 @@ def test_fusion_equals_the_whole_grid_reference(seed):
     rgb = rng.integers(0, 256, (5, H, W, 3), dtype=np.uint8)
     out = integrate(vol, K, R, t, depth, rgb)
     ref = _reference(vol, K, R, t, depth, rgb, 0.3)
-    changed = (out.weight != ref[1]).mean()
-    assert changed < 1e-3, f"weights differ at {changed:.2%} of the voxels (float32 rounding at pixel borders only)"
-    same = out.weight == ref[1]
-    np.testing.assert_allclose(out.tsdf_sum[same], ref[0][same], atol=1e-4)
-    np.testing.assert_allclose(out.color_sum[same], ref[2][same], atol=1e-4)
+    # float32 against float64: a voxel whose centre projects onto a pixel border may take the
+    # neighbouring pixel (random depth: a different value); such voxels are rare, dropped updates are not
+    differ = (out.weight != ref[1]) | ~np.isclose(out.tsdf_sum, ref[0], atol=1e-4) | ~np.isclose(
+        out.color_sum, ref[2], atol=1e-4).all(-1)
+    assert differ.mean() < 1e-3, f"{differ.mean():.2%} of the voxels differ (pixel-border rounding only)"
     assert ref[1].sum() > 1000                                   # the test fuses something
     # each image's box holds every voxel it updates
     lo, hi = _frustum_boxes(K, R, t, depth, 0.3, vol.origin.astype(np.float64), 0.1, vol.weight.shape)
