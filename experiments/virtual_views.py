@@ -27,17 +27,15 @@ from dinloc_jax.jax_setup import enable_compilation_cache  # noqa: E402
 from dinloc_jax.localization.config import LocalizeConfig  # noqa: E402
 from dinloc_jax.localization.map_store import MapConfig, read_map_info  # noqa: E402
 from dinloc_jax.localization.pipeline import localize  # noqa: E402
+from dinloc_jax.localization.retrieval_training import retrieval_training_seconds  # noqa: E402
 from dinloc_jax.localization.virtual_map import BUILD_INFO, build_virtual_map, side_folders  # noqa: E402
 
 
 def build_seconds(map_root: Path) -> dict:
     """Seconds of a map's stages (map.json) and of its retrieval head and VLAD (retrieval.json)."""
     info = read_map_info(map_root)
-    head = json.loads((map_root / "retrieval.json").read_text()) if (map_root / "retrieval.json").exists() else {}
-    retrieval = head.get("overlap_seconds", 0.0) + head.get("train_seconds", 0.0) + head.get("vlad", {}).get(
-        "seconds", 0.0)
-    return {"map": round(sum(info["timings"].values()), 1), "retrieval_training": round(retrieval, 1),
-            "images": info["num_images"]}
+    return {"map": round(sum(info["timings"].values()), 1),
+            "retrieval_training": retrieval_training_seconds(map_root) or 0.0, "images": info["num_images"]}
 
 
 def dense_inputs(map_root: Path, dataset: Path, out: Path, config: DensifyConfig) -> tuple[Path, Path, dict]:

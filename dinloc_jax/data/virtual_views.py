@@ -57,6 +57,13 @@ def _write_png(path: Path, image: np.ndarray) -> None:
     os.replace(tmp, path)
 
 
+def densify_inputs(dataset_root: str | Path, map_root: str | Path, config: DensifyConfig) -> dict:
+    """What a densified dataset was made from ({"source", "map", "config"}, paths resolved): kept in
+    `started.json` while it is written and in `densify.json` after; a run resumes only on the same."""
+    return {"source": str(Path(dataset_root).resolve()), "map": str(Path(map_root).resolve()),
+            "config": asdict(config)}
+
+
 def densify(dataset_root: str | Path, map_root: str | Path, out: str | Path, config: DensifyConfig = DensifyConfig(),
             progress: bool = True) -> dict:
     """Writes `out`: the dataset at `dataset_root` with virtual database views rendered from the map
@@ -83,7 +90,7 @@ def densify(dataset_root: str | Path, map_root: str | Path, out: str | Path, con
                                       config.yaw_step)
 
     work = out.parent / f".{out.name}.partial"
-    started = {"source": str(src.resolve()), "map": str(Path(map_root).resolve()), "config": asdict(config)}
+    started = densify_inputs(src, map_root, config)
     if work.exists() and (not (work / "started.json").exists()
                           or json.loads((work / "started.json").read_text()) != started):
         shutil.rmtree(work)                                  # a partial run of other inputs: start afresh

@@ -83,6 +83,17 @@ def train_retrieval(map_root: str | Path, config: WhiteningConfig = WhiteningCon
     return info
 
 
+def retrieval_training_seconds(map_root: str | Path) -> float | None:
+    """Seconds the map's retrieval head and VLAD codebook took to learn (overlaps, whitening, VLAD;
+    from retrieval.json), or None when the map has no head."""
+    try:
+        info = json.loads((Path(map_root) / HEAD_INFO).read_text())
+    except (OSError, ValueError):
+        return None
+    return round(info.get("overlap_seconds", 0.0) + info.get("train_seconds", 0.0)
+                 + info.get("vlad", {}).get("seconds", 0.0), 1)
+
+
 def database_descriptors(map_: Map, progress: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """desc (n, D) float32 and image (n,) int64: the local descriptors of the map's database
     images off dynamic masks, from the map's feature cache (extracted and cached again where an

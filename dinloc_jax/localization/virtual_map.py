@@ -18,9 +18,10 @@ import time
 from dataclasses import asdict
 from pathlib import Path
 
-from dinloc_jax.data.virtual_views import DensifyConfig, densify
+from dinloc_jax.data.virtual_views import DensifyConfig, densify, densify_inputs
 from dinloc_jax.localization.map_store import Map, MapConfig, MapError, load_map
 from dinloc_jax.localization.mapping import build_map
+from dinloc_jax.localization.retrieval_training import retrieval_training_seconds
 
 BUILD_INFO = "virtual_build.json"
 
@@ -44,8 +45,8 @@ def _views_fit(views: Path, dataset_root: Path, base: Path, config: DensifyConfi
         meta = json.loads((views / "densify.json").read_text())
     except (OSError, ValueError):
         return False
-    return (meta.get("source") == str(dataset_root.resolve()) and meta.get("map") == str(base.resolve())
-            and meta.get("config") == asdict(config))
+    made_from = densify_inputs(dataset_root, base, config)
+    return isinstance(meta, dict) and {k: meta.get(k) for k in made_from} == made_from
 
 
 def build_virtual_map(dataset_root: str | Path, out: str | Path, config: MapConfig = MapConfig(),
@@ -72,7 +73,7 @@ def build_virtual_map(dataset_root: str | Path, out: str | Path, config: MapConf
     t0 = time.perf_counter()
     map_ = build_map(views, out, config, progress=progress, force=force, workers=workers, ray_address=ray_address)
     seconds["map_with_views"] = time.perf_counter() - t0
-    head = _head_seconds(out)
+    head = retrieval_training_seconds(out)
     summary = {"seconds": {k: round(v, 1) for k, v in seconds.items()}, "retrieval_head_seconds": head,
                "base": str(base.resolve()), "views": str(views.resolve()), "densify": asdict(densify_config),
                "virtual": map_.info.get("num_virtual", 0)}
@@ -80,13 +81,3 @@ def build_virtual_map(dataset_root: str | Path, out: str | Path, config: MapConf
     tmp.write_text(json.dumps(summary, indent=1))
     os.replace(tmp, out / BUILD_INFO)
     return map_
-
-
-def _head_seconds(out: Path) -> float | None:
-    """Seconds the retrieval head and VLAD codebook took (part of the last build_map), from retrieval.json."""
-    try:
-        info = json.loads((out / "retrieval.json").read_text())
-    except (OSError, ValueError):
-        return None
-    return round(info.get("overlap_seconds", 0) + info.get("train_seconds", 0) + info.get("vlad", {}).get(
-        "seconds", 0), 1)
