@@ -200,3 +200,26 @@ def test_build_map_with_virtual_views_in_one_command(tiny_dataset, tiny_map, tmp
     assert load(tmp_path / "map-views")["db"].virtual and (out / "retrieval.json").exists()
     assert main(["build-map", str(tiny_dataset), "--out", str(out)]) == 2
     assert "already holds a map" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("segmenter", ["oracle", "none"])
+def test_maskless_images_equal_their_segmentation(dense, dense_map, segmenter):
+    """The images `maskless_images` skips (the rendered views with the oracle, all with `none`) get
+    the arrays segmenting them gives: their instance maps are empty."""
+    from dataclasses import replace
+
+    from dinloc_jax.localization.map_masks import maskless_images, segment_database
+
+    ds = load(dense[0])
+    db, m = ds["db"], dense_map
+    skip = maskless_images(db, segmenter)
+    assert skip == (frozenset(db.names) if segmenter == "none" else db.virtual) and db.virtual
+    keypoints = {str(n): m.keypoints[m.image_slice(i)] for i, n in enumerate(m.db_names)}
+    config = replace(m.config, segmenter=segmenter)
+    fast = segment_database(ds, db.names, keypoints.get, config, False, skip)
+    slow = segment_database(ds, db.names, keypoints.get, config, False)
+    assert fast.keys() == slow.keys()
+    for k in fast:
+        assert fast[k].dtype == slow[k].dtype and np.array_equal(fast[k], slow[k]), k
+    if segmenter == "oracle":     # the real images' dynamic masks are there (not all background)
+        assert (fast["mask_category_raw"] != fast["mask_category_raw"][0]).any()

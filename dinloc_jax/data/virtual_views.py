@@ -57,6 +57,44 @@ def _write_png(path: Path, image: np.ndarray) -> None:
     os.replace(tmp, path)
 
 
+class PngWriter:
+    """PNG files written by one background thread (in the order given, each atomically) while the
+    next views render; at most `pending` images wait in memory. Leaving the context waits for all
+    and raises the first error."""
+
+    def __init__(self, pending: int = 36):
+        from concurrent.futures import ThreadPoolExecutor
+
+        self._pool, self._futures, self._pending = ThreadPoolExecutor(max_workers=1), [], pending
+
+    def write(self, path: Path, image: np.ndarray) -> None:
+        self._futures.append(self._pool.submit(_write_png, path, image))
+        while len(self._futures) > self._pending:
+            self._futures.pop(0).result()
+
+    def __enter__(self) -> "PngWriter":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        try:
+            for f in self._futures:
+                f.result()
+        finally:
+            self._pool.shutdown(wait=True)
+
+
+def _by_sources(points: np.ndarray, point: np.ndarray, R_v: np.ndarray, t_v: np.ndarray, db) -> list[int]:
+    """The grid points in the order their views are best rendered: by the median index of the
+    database images they take colours from (`nearest_views`), so that consecutive points share
+    sources and each source is read about once (a station's images are usually consecutive).
+    Only the visiting order: every view is the same in any order."""
+    from dinloc_jax.localization.texture_views import nearest_views
+
+    key = {int(p): float(np.median([nearest_views(db.R, db.t, R_v[i], t_v[i], TEXTURE_SOURCES)
+                                    for i in np.nonzero(point == p)[0]])) for p in points}
+    return sorted(key, key=lambda p: (key[p], p))
+
+
 def densify_inputs(dataset_root: str | Path, map_root: str | Path, config: DensifyConfig) -> dict:
     """What a densified dataset was made from ({"source", "map", "config"}, paths resolved): kept in
     `started.json` while it is written and in `densify.json` after; a run resumes only on the same."""
@@ -111,36 +149,39 @@ def densify(dataset_root: str | Path, map_root: str | Path, out: str | Path, con
 
     renderer = ColoredMeshRenderer(map_.mesh_vertices, map_.mesh_faces, map_.mesh_colors)
     views = DatabaseImages(ds, db.names, db.R, db.t, keep=256, colour=True).nearest(TEXTURE_SOURCES)
-    kept: list[tuple[str, int]] = []
+    kept: list[tuple[int, int, str, int]] = []
     dropped_points = dropped_views = 0
     points = np.unique(point)
-    for p in tqdm(points, desc="virtual views", unit="point", disable=not progress):
-        idx = np.nonzero(point == p)[0]
-        names = [f"virtual_{p:04d}_{j:02d}" for j in range(len(idx))]
-        done = all((work / "db" / "rgb" / f"{n}.png").exists() for n in names)
-        poses = [(R_v[i], t_v[i]) for i in idx]
-        rgb, depth, valid = renderer.render_views(K, poses, W, H)
-        hit = depth[depth > 0]
-        if len(hit) == 0 or hit.min() < config.min_clearance:
-            dropped_points += 1
-            continue
-        share = valid.reshape(len(idx), -1).mean(1)
-        if not done:
-            tex, _ = texture_renders(rgb.astype(np.float32) / 255.0, depth, K, R_v[idx], t_v[idx], views, K)
-        for j, i in enumerate(idx):
-            if share[j] < config.min_valid:
-                dropped_views += 1
+    with PngWriter() as writer:
+        for p in tqdm(_by_sources(points, point, R_v, t_v, db), desc="virtual views", unit="point",
+                      disable=not progress):
+            idx = np.nonzero(point == p)[0]
+            names = [f"virtual_{p:04d}_{j:02d}" for j in range(len(idx))]
+            done = all((work / "db" / "rgb" / f"{n}.png").exists() for n in names)
+            poses = [(R_v[i], t_v[i]) for i in idx]
+            rgb, depth, valid = renderer.render_views(K, poses, W, H)
+            hit = depth[depth > 0]
+            if len(hit) == 0 or hit.min() < config.min_clearance:
+                dropped_points += 1
                 continue
-            n = names[j]
+            share = valid.reshape(len(idx), -1).mean(1)
             if not done:
-                _write_png(work / "db" / "depth" / f"{n}.png",
-                           np.clip(np.rint(depth[j] * 1000.0), 0, 65535).astype(np.uint16))
-                if "instances" in kinds:
-                    _write_png(work / "db" / "instances" / f"{n}.png", np.zeros((H, W), np.uint16))
-                    (work / "db" / "instances" / f"{n}.json").write_text("{}")
-                bgr = np.clip(np.rint(tex[j][..., ::-1] * 255.0), 0, 255).astype(np.uint8)
-                _write_png(work / "db" / "rgb" / f"{n}.png", bgr)   # last: marks the view as done
-            kept.append((n, int(i)))
+                tex, _ = texture_renders(rgb.astype(np.float32) / 255.0, depth, K, R_v[idx], t_v[idx], views, K)
+            for j, i in enumerate(idx):
+                if share[j] < config.min_valid:
+                    dropped_views += 1
+                    continue
+                n = names[j]
+                if not done:
+                    writer.write(work / "db" / "depth" / f"{n}.png",
+                                 np.clip(np.rint(depth[j] * 1000.0), 0, 65535).astype(np.uint16))
+                    if "instances" in kinds:
+                        writer.write(work / "db" / "instances" / f"{n}.png", np.zeros((H, W), np.uint16))
+                        (work / "db" / "instances" / f"{n}.json").write_text("{}")
+                    bgr = np.clip(np.rint(tex[j][..., ::-1] * 255.0), 0, 255).astype(np.uint8)
+                    writer.write(work / "db" / "rgb" / f"{n}.png", bgr)   # last: marks the view as done
+                kept.append((int(p), j, n, int(i)))
+    kept = [(n, i) for _, _, n, i in sorted(kept)]           # listed by point and view, whatever the visiting order
 
     lines = (db.root / "poses.txt").read_text().rstrip("\n").split("\n")
     lines += [format_pose_line(n, R_v[i], t_v[i]) for n, i in kept]

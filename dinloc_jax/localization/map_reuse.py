@@ -45,7 +45,7 @@ def extend_source(source: Map, real: np.ndarray, keypoints: list[np.ndarray], gd
     """The map arrays (as `build_map` writes them) of all N images, real ones first (real (N,) bool,
     True for the first `real.sum()`): the source map's for the real images, the virtual views'
     keypoints (one (n_i, 2) array an image, all N), their world points kp_xyz_new (one (n_i, 3) a
-    virtual view) and masks (`_segment_database` of the virtual views) appended; gdesc (N, D) and
+    virtual view) and masks (`segment_database` of the virtual views) appended; gdesc (N, D) and
     names, R, t of all N. Returns (arrays, the counts of the source map's info to keep)."""
     n_real = int(real.sum())
     if not real[:n_real].all() or real[n_real:].any():

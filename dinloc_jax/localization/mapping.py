@@ -26,6 +26,7 @@ from dinloc_jax.features.local import Extractor, FeatureCache, extract_split
 from dinloc_jax.features.retrieval import GlobalDescriptor, describe_split, top_k
 from dinloc_jax.geometry.epipolar import verify_matches
 from dinloc_jax.geometry.tsdf import Volume, empty_volume, extract_mesh
+from dinloc_jax.localization.map_masks import maskless_images, segment_database
 from dinloc_jax.localization.map_reuse import copy_mesh, extend_source, reusable_source
 from dinloc_jax.localization.map_store import (  # noqa: F401
     FORMAT_VERSION,
@@ -46,8 +47,6 @@ from dinloc_jax.localization.map_workers import (
     _tsdf_worker,
 )
 from dinloc_jax.locks import run_lock
-from dinloc_jax.masks.criteria import NUM_INSTANCES, keypoint_instances, mask_sizes, reassign_small_by_size
-from dinloc_jax.masks.segmenters import SegmentationError, make_segmenter, segment_compact
 
 
 def _verify_pairs(K, R, t, pairs, matches, keypoints_of, threshold_px, pad=None):
@@ -79,39 +78,6 @@ def _verify_pairs(K, R, t, pairs, matches, keypoints_of, threshold_px, pad=None)
                            jnp.asarray(R[jj], jnp.float32), jnp.asarray(t[jj], jnp.float32), a, b, v))
         out.extend(ok[k, :len(m)] for k, m in enumerate(ms))
     return out
-
-
-def _segment_database(ds, names: list[str], keypoints_of, config: MapConfig, progress: bool) -> dict:
-    """Database masks once per image (Algorithm 1, lines 7-8): segment, relabel compactly, apply
-    the small-mask reassignment (gamma), and keep what the online stage needs: the instance id
-    under every keypoint, the mask sizes and the categories. A database image whose masks
-    cannot be made is an error naming the file (never a silent all-static image)."""
-    import jax
-    import jax.numpy as jnp
-    from tqdm import tqdm
-
-
-    segmenter = make_segmenter(config.segmenter)
-    sizes_fn = jax.jit(mask_sizes, static_argnums=1)
-    ids_fn = jax.jit(keypoint_instances)
-    small_fn = jax.jit(reassign_small_by_size)
-    kp_ids, pixels, raw, cats = [], [], [], []
-    for name in tqdm(names, desc=f"masks db ({config.segmenter})", unit="img", disable=not progress):
-        try:
-            inst, cat = segment_compact(segmenter, ds, "db", name, ds.read_rgb("db", name), NUM_INSTANCES)
-        except SegmentationError as e:
-            raise MapError(f"database masks of {name}: {e}") from None
-        kp = keypoints_of(name)
-        pad = np.zeros((max(config.max_keypoints, len(kp)), 2), np.float32)   # static size: one compilation
-        pad[:len(kp)] = kp
-        px = sizes_fn(jnp.asarray(inst, jnp.int32), NUM_INSTANCES)
-        ids, _ = ids_fn(jnp.asarray(inst, jnp.int32), jnp.asarray(pad), jnp.asarray(np.arange(len(pad)) < len(kp)))
-        kp_ids.append(np.asarray(ids)[:len(kp)].astype(np.uint8))
-        pixels.append(np.asarray(px, np.int32))
-        raw.append(cat.astype(np.int8))
-        cats.append(np.asarray(small_fn(px, jnp.asarray(cat), config.gamma)).astype(np.int8))
-    return dict(kp_instance=np.concatenate(kp_ids) if kp_ids else np.zeros(0, np.uint8),
-                mask_pixels=np.stack(pixels), mask_category_raw=np.stack(raw), mask_category=np.stack(cats))
 
 
 def _world_points(K: np.ndarray, R: np.ndarray, t: np.ndarray, u: np.ndarray, v: np.ndarray,
@@ -244,7 +210,8 @@ def _extend_source(ds, source, real: np.ndarray, feats: dict, gdesc: np.ndarray,
     db, K = ds["db"], ds.intrinsics.K
     new = np.nonzero(~real)[0]
     t0 = time.perf_counter()
-    masks = _segment_database(ds, [db.names[i] for i in new], lambda n: feats[n].keypoints, config, progress)
+    masks = segment_database(ds, [db.names[i] for i in new], lambda n: feats[n].keypoints, config, progress,
+                             maskless_images(db, config.segmenter))
     timings["segmentation"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     xyz = [_keypoint_xyz(feats[db.names[i]].keypoints, ds.read_depth("db", db.names[i]), K, db.R[i], db.t[i])
@@ -264,7 +231,8 @@ def _full_map(ds, real: np.ndarray, feats: dict, gdesc: np.ndarray, config: MapC
     db, K = ds["db"], ds.intrinsics.K
     W, H = ds.intrinsics.width, ds.intrinsics.height
     t0 = time.perf_counter()
-    db_masks = _segment_database(ds, db.names, lambda n: feats[n].keypoints, config, progress)
+    db_masks = segment_database(ds, db.names, lambda n: feats[n].keypoints, config, progress,
+                                maskless_images(db, config.segmenter))
     timings["segmentation"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()

@@ -16,8 +16,8 @@ from dinloc_jax.rendering.texturing import project_colours
 @lru_cache(maxsize=None)
 def _texture_kernel(tolerance_m: float):
 
-    return jax.jit(jax.vmap(lambda c, d, K, R, t, im, dp, K_db, R_db, t_db: project_colours(
-        c, d, K, R, t, im, dp, K_db, R_db, t_db, tolerance_m), in_axes=(0, 0, None, 0, 0, 0, 0, None, 0, 0)))
+    return jax.jit(lambda c, d, K, R, t, im, dp, K_db, R_db, t_db: project_colours(
+        c, d, K, R, t, im, dp, K_db, R_db, t_db, tolerance_m))
 
 
 def nearest_views(R_db: np.ndarray, t_db: np.ndarray, R: np.ndarray, t: np.ndarray, n: int,
@@ -73,11 +73,18 @@ def texture_renders(images: np.ndarray, depth: np.ndarray, K_render: np.ndarray,
     """Projective texturing (`dinloc_jax.rendering.texturing`) of m renders images (m, h, w, C) float,
     depth (m, h, w) m at poses R (m, 3, 3), t (m, 3): `views(R_i, t_i)` gives the database images
     to take values from, (images (n, H, W, C) float in [0, 1] or uint8, depths (n, H, W) m, R (n, 3, 3), t (n, 3)).
-    Returns the textured images (m, h, w, C) float32 and which pixels took a database value (m, h, w)."""
-    src = [views(R_i, t_i) for R_i, t_i in zip(R, t)]
+    Returns the textured images (m, h, w, C) float32 and which pixels took a database value (m, h, w).
+    One kernel call per render (one compilation per image size, whatever m; faster on a CPU than a
+    vmap over the renders)."""
+    kernel = _texture_kernel(float(tolerance_m))
     f32 = lambda a: jnp.asarray(np.asarray(a), jnp.float32)     # noqa: E731
-    out, seen = _texture_kernel(float(tolerance_m))(
-        f32(images), f32(depth), f32(K_render), f32(R), f32(t), jnp.asarray(np.stack([s[0] for s in src])),
-        f32(np.stack([s[1] for s in src])), f32(K_db), f32(np.stack([s[2] for s in src])),
-        f32(np.stack([s[3] for s in src])))
-    return np.asarray(out), np.asarray(seen)
+    K_r, K_d = f32(K_render), f32(K_db)
+    out, seen = [], []
+    for i, (R_i, t_i) in enumerate(zip(R, t)):
+        src_images, src_depths, src_R, src_t = views(R_i, t_i)
+        o, s = kernel(f32(images[i]), f32(depth[i]), K_r, f32(R_i), f32(t_i), jnp.asarray(src_images),
+                      f32(src_depths), K_d, f32(src_R), f32(src_t))
+        out.append(np.asarray(o)), seen.append(np.asarray(s))
+    if not out:
+        return np.zeros((0, *np.shape(images)[1:]), np.float32), np.zeros((0, *np.shape(depth)[1:]), bool)
+    return np.stack(out), np.stack(seen)
