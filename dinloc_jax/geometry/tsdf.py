@@ -30,45 +30,29 @@ def empty_volume(lower: np.ndarray, upper: np.ndarray, voxel_size: float) -> Vol
                   np.zeros(dims, np.float32), np.zeros((*dims, 3), np.float32))
 
 
-BOX_ROUND = 16      # voxels: a batch's box edge is rounded up to a multiple of this (fewer compilations)
+BOX_SIZES = (16, 32, 64, 128, 256, 512, 1024)    # voxels: a box edge is rounded up to one of these (few compilations)
 
 
 @partial(jax.jit, static_argnames=("box",))
-def _integrate_boxes(tsdf_sum, weight, color_sum, origin, voxel_size, box, starts, K, R, t, depth, rgb, trunc):
-    """Fuse a batch of images (B, h, w) into the volume (X, Y, Z) with a scan over images; image b
-    updates only the box of `box` voxels at starts[b] (B, 3), which holds every voxel it can update
-    (`_frustum_boxes`), so the sums equal a fusion over the whole volume."""
-    h, w = depth.shape[1:]
-    local = jnp.stack(jnp.meshgrid(*(jnp.arange(n, dtype=jnp.int32) for n in box), indexing="ij"), -1)
-
-    def step(carry, image):
-        ts, wt, cs = carry
-        Ri, ti, di, ci, st = image
-        idx = local + st
-        px, py, pz = (origin[k] + (idx[..., k].astype(jnp.float32) + 0.5) * voxel_size for k in range(3))
-        x = Ri[0, 0] * px + Ri[0, 1] * py + Ri[0, 2] * pz + ti[0]
-        y = Ri[1, 0] * px + Ri[1, 1] * py + Ri[1, 2] * pz + ti[1]
-        z = Ri[2, 0] * px + Ri[2, 1] * py + Ri[2, 2] * pz + ti[2]
-        zs = jnp.where(z > 1e-3, z, 1.0)
-        u = jnp.round(K[0, 0] * x / zs + K[0, 2]).astype(jnp.int32)
-        v = jnp.round(K[1, 1] * y / zs + K[1, 2]).astype(jnp.int32)
-        inside = (z > 1e-3) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
-        pix = jnp.where(inside, v * w + u, 0)
-        d = di.reshape(-1)[pix]
-        sdf = d - z
-        ok = inside & (d > 0) & (sdf > -trunc)
-        okf = ok.astype(jnp.float32)
-        val = jnp.clip(sdf / trunc, -1.0, 1.0)
-        at3, at4 = (st[0], st[1], st[2]), (st[0], st[1], st[2], 0)
-        ts = jax.lax.dynamic_update_slice(ts, jax.lax.dynamic_slice(ts, at3, box) + okf * val, at3)
-        wt = jax.lax.dynamic_update_slice(wt, jax.lax.dynamic_slice(wt, at3, box) + okf, at3)
-        cs = jax.lax.dynamic_update_slice(
-            cs, jax.lax.dynamic_slice(cs, at4, (*box, 3)) + okf[..., None] * ci.reshape(-1, 3)[pix], at4)
-        return (ts, wt, cs), None
-
-    (tsdf_sum, weight, color_sum), _ = jax.lax.scan(step, (tsdf_sum, weight, color_sum),
-                                                    (R, t, depth, rgb, starts))
-    return tsdf_sum, weight, color_sum
+def _box_update(origin, voxel_size, box, start, K, R, t, depth, rgb, trunc):
+    """One image's additions to the voxels of the box of `box` voxels at `start` (3,): (tsdf (box),
+    weight (box), colour (*box, 3)), zero where the image says nothing (`_frustum_boxes` makes the
+    box hold every voxel it can update). depth (h, w) m, rgb (h, w, 3) in [0, 1]."""
+    h, w = depth.shape
+    idx = jnp.stack(jnp.meshgrid(*(jnp.arange(n, dtype=jnp.int32) for n in box), indexing="ij"), -1) + start
+    px, py, pz = (origin[k] + (idx[..., k].astype(jnp.float32) + 0.5) * voxel_size for k in range(3))
+    x = R[0, 0] * px + R[0, 1] * py + R[0, 2] * pz + t[0]
+    y = R[1, 0] * px + R[1, 1] * py + R[1, 2] * pz + t[1]
+    z = R[2, 0] * px + R[2, 1] * py + R[2, 2] * pz + t[2]
+    zs = jnp.where(z > 1e-3, z, 1.0)
+    u = jnp.round(K[0, 0] * x / zs + K[0, 2]).astype(jnp.int32)
+    v = jnp.round(K[1, 1] * y / zs + K[1, 2]).astype(jnp.int32)
+    inside = (z > 1e-3) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    pix = jnp.where(inside, v * w + u, 0)
+    d = depth.reshape(-1)[pix]
+    sdf = d - z
+    okf = (inside & (d > 0) & (sdf > -trunc)).astype(jnp.float32)
+    return okf * jnp.clip(sdf / trunc, -1.0, 1.0), okf, okf[..., None] * rgb.reshape(-1, 3)[pix]
 
 
 def _frustum_boxes(K: np.ndarray, R: np.ndarray, t: np.ndarray, depth: np.ndarray, trunc: float,
@@ -100,22 +84,31 @@ def _frustum_boxes(K: np.ndarray, R: np.ndarray, t: np.ndarray, depth: np.ndarra
 def integrate(volume: Volume, K: np.ndarray, R: np.ndarray, t: np.ndarray, depth: np.ndarray, rgb: np.ndarray,
               trunc: float | None = None) -> Volume:
     """Fuse images: K (3, 3), R (B, 3, 3), t (B, 3) world-to-camera, depth (B, h, w) m (0 =
-    none), rgb (B, h, w, 3) uint8. trunc defaults to 3 voxels. Returns the updated volume. Each
-    image visits only the box of voxels its frustum reaches (`_frustum_boxes`; the batch's largest,
-    rounded up), not the whole grid: the same sums, several times faster in a building."""
+    none), rgb (B, h, w, 3) uint8. trunc defaults to 3 voxels. Returns the updated volume (the
+    input's arrays are not changed). Image by image, in order, each visits only the box of voxels
+    its frustum reaches (`_frustum_boxes`, edges rounded up to BOX_SIZES), not the whole grid, and
+    its additions are summed into the volume in NumPy: the sums of a whole-grid fusion, float32
+    addition for addition, several times faster in a building."""
     trunc = 3 * volume.voxel_size if trunc is None else trunc
-    dims = tuple(int(d) for d in volume.weight.shape)
+    dims = np.asarray(volume.weight.shape)
     lo, hi = _frustum_boxes(K, R, t, np.asarray(depth), trunc, np.asarray(volume.origin, np.float64),
-                            float(volume.voxel_size), dims)
-    size = (hi - lo).max(0)
-    box = tuple(int(min(d, max(BOX_ROUND, -(-int(n) // BOX_ROUND) * BOX_ROUND))) for n, d in zip(size, dims))
-    starts = np.minimum(lo, np.asarray(dims) - np.asarray(box)).astype(np.int32)
-    out = _integrate_boxes(jnp.asarray(volume.tsdf_sum), jnp.asarray(volume.weight), jnp.asarray(volume.color_sum),
-                           jnp.asarray(volume.origin), jnp.float32(volume.voxel_size), box, jnp.asarray(starts),
-                           jnp.asarray(K, jnp.float32), jnp.asarray(R, jnp.float32), jnp.asarray(t, jnp.float32),
-                           jnp.asarray(depth, jnp.float32), jnp.asarray(rgb, jnp.float32) / 255.0,
-                           jnp.float32(trunc))
-    ts, wt, cs = (np.asarray(a) for a in out)
+                            float(volume.voxel_size), tuple(int(d) for d in dims))
+    ts, wt, cs = (np.array(a, np.float32) for a in (volume.tsdf_sum, volume.weight, volume.color_sum))
+    origin, voxel, K32 = jnp.asarray(volume.origin), jnp.float32(volume.voxel_size), jnp.asarray(K, jnp.float32)
+    colours = np.asarray(jnp.asarray(rgb, jnp.float32) / 255.0)
+    for b in range(len(R)):
+        if np.any(hi[b] <= lo[b]):
+            continue                                        # no valid depth: nothing to add
+        box = tuple(int(min(d, next((e for e in BOX_SIZES if e >= n), d))) for n, d in zip(hi[b] - lo[b], dims))
+        start = np.minimum(lo[b], dims - np.asarray(box))
+        add_t, add_w, add_c = _box_update(origin, voxel, box, jnp.asarray(start, jnp.int32), K32,
+                                          jnp.asarray(R[b], jnp.float32), jnp.asarray(t[b], jnp.float32),
+                                          jnp.asarray(depth[b], jnp.float32), jnp.asarray(colours[b]),
+                                          jnp.float32(trunc))
+        at = tuple(slice(int(s), int(s) + n) for s, n in zip(start, box))
+        ts[at] += np.asarray(add_t)
+        wt[at] += np.asarray(add_w)
+        cs[at] += np.asarray(add_c)
     return Volume(volume.origin, volume.voxel_size, ts, wt, cs)
 
 

@@ -28,6 +28,10 @@ def segment_database(ds, names: list[str], keypoints_of, config: MapConfig, prog
     small_fn = jax.jit(reassign_small_by_size)
     kp_ids, pixels, raw, cats = [], [], [], []
     blank = None
+    shape = (ds.intrinsics.height, ds.intrinsics.width, 3)
+    # the oracle reads its masks, not the photo: a stand-in of the photo's shape (no PNG decoded)
+    photo = (lambda name: ds.read_rgb("db", name)) if getattr(segmenter, "reads_pixels", True) \
+        else (lambda name: np.broadcast_to(np.zeros((), np.uint8), shape))
     for name in tqdm(names, desc=f"masks db ({config.segmenter})", unit="img", disable=not progress):
         kp = keypoints_of(name)
         if name in empty:
@@ -41,7 +45,7 @@ def segment_database(ds, names: list[str], keypoints_of, config: MapConfig, prog
             pixels.append(blank[0]), raw.append(blank[1]), cats.append(blank[2])
             continue
         try:
-            inst, cat = segment_compact(segmenter, ds, "db", name, ds.read_rgb("db", name), NUM_INSTANCES)
+            inst, cat = segment_compact(segmenter, ds, "db", name, photo(name), NUM_INSTANCES)
         except SegmentationError as e:
             raise MapError(f"database masks of {name}: {e}") from None
         pad = np.zeros((max(config.max_keypoints, len(kp)), 2), np.float32)   # static size: one compilation

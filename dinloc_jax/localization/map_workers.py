@@ -10,7 +10,7 @@ import numpy as np
 
 from dinloc_jax import distributed
 from dinloc_jax.data.dataset import load
-from dinloc_jax.features.local import Extractor, FeatureCache
+from dinloc_jax.features.local import Extractor, FeatureCache, match_many
 from dinloc_jax.features.retrieval import GlobalDescriptor
 from dinloc_jax.geometry.tsdf import Volume, integrate
 from dinloc_jax.localization.map_store import (  # noqa: F401
@@ -40,11 +40,21 @@ def _fuse_shard(state: tuple, job: tuple) -> tuple[np.ndarray, np.ndarray, np.nd
     R, t, names = job
     vol = Volume(origin, voxel, np.zeros(dims, np.float32), np.zeros(dims, np.float32),
                  np.zeros((*dims, 3), np.float32))
-    for b in range(0, len(R), TSDF_BATCH):
-        sl = slice(b, b + TSDF_BATCH)
-        depths = np.stack([ds.read_depth("db", n)[::s, ::s] for n in names[sl]])
-        rgbs = np.stack([ds.read_rgb("db", n)[::s, ::s] for n in names[sl]])
-        vol = integrate(vol, K_s, R[sl], t[sl], depths, rgbs)
+    def read(b: int) -> tuple[np.ndarray, np.ndarray]:
+        batch = names[b:b + TSDF_BATCH]
+        return (np.stack([ds.read_depth("db", n)[::s, ::s] for n in batch]),
+                np.stack([ds.read_rgb("db", n)[::s, ::s] for n in batch]))
+
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(max_workers=1) as reader:       # the next batch is read while this one fuses
+        starts = list(range(0, len(R), TSDF_BATCH))
+        ahead = reader.submit(read, starts[0]) if starts else None
+        for k, b in enumerate(starts):
+            depths, rgbs = ahead.result()
+            if k + 1 < len(starts):
+                ahead = reader.submit(read, starts[k + 1])
+            vol = integrate(vol, K_s, R[b:b + TSDF_BATCH], t[b:b + TSDF_BATCH], depths, rgbs)
     return vol.tsdf_sum, vol.weight, vol.color_sum
 
 
@@ -72,7 +82,23 @@ def _matcher(features: str, max_keypoints: int, feats: dict, size: tuple[int, in
 
 def _match_chunk(state, pairs: list[tuple[str, str]]) -> list:
     extractor, feats, size = state
-    return [extractor.match(feats[a], feats[b], size) for a, b in pairs]
+    return match_pairs(extractor, feats, pairs, size)
+
+
+def match_pairs(extractor: Extractor, feats: dict, pairs: list[tuple[str, str]], size: tuple[int, int],
+                done=None) -> list:
+    """Matches (M, 2) int32 of each name pair (a, b), in order; consecutive pairs with the same a run
+    as one batch (`match_many`: one product for the mutual-nearest-neighbour backends, ~3x faster than
+    pair by pair on a CPU, the same matches). `done(n)`, optional, is told of each batch's n pairs."""
+    import itertools
+
+    out = []
+    for a, group in itertools.groupby(pairs, key=lambda p: p[0]):
+        others = [feats[b] for _, b in group]
+        out.extend(match_many(extractor, feats[a], others, size))
+        if done is not None:
+            done(len(others))
+    return out
 
 
 def _chunks(items: list, size: int) -> list[list]:

@@ -45,6 +45,7 @@ from dinloc_jax.localization.map_workers import (
     _matcher,
     _prefill_caches_on_ray,
     _tsdf_worker,
+    match_pairs,
 )
 from dinloc_jax.locks import run_lock
 
@@ -246,8 +247,9 @@ def _full_map(ds, real: np.ndarray, feats: dict, gdesc: np.ndarray, config: MapC
             workers=workers, address=ray_address, desc="match db pairs", unit="pair", progress=progress,
             weights=[len(j) for j in jobs]) for m in chunk]
     else:
-        matches = [extractor.match(feats[db.names[i]], feats[db.names[j]], (W, H))
-                   for i, j in tqdm(pairs, desc="match db pairs", unit="pair", disable=not progress)]
+        with tqdm(total=len(pairs), desc="match db pairs", unit="pair", disable=not progress) as bar:
+            matches = match_pairs(extractor, feats, [(db.names[i], db.names[j]) for i, j in pairs], (W, H),
+                                  bar.update)
     timings["pair_matching"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()

@@ -33,6 +33,7 @@ class Segmenter(Protocol):
 class OracleSegmenter:
     """The dataset's own instance masks (ground truth of the generator)."""
     name = "oracle"
+    reads_pixels = False       # the photo passed in is used for its shape only
 
     def __call__(self, dataset, split, name, rgb):
         if dataset is None:
