@@ -113,6 +113,31 @@ def test_batched_mnn_equals_one_image_calls(mode, seed):
 
 
 @pytest.mark.shared_data
+@pytest.mark.parametrize("backend", ["xfeat+mnn", "sift+mnn"])
+def test_map_pair_matching_in_batches_equals_pair_by_pair(backend, seed):
+    """`map_workers.match_pairs` (pairs sharing a first image matched as one batch) gives every
+    pair the matches `Extractor.match` gives it alone, in the pairs' order; an image without
+    features and a lone pair included."""
+    from dinloc_jax.localization.map_workers import match_pairs
+
+    rng = np.random.default_rng(seed)
+    shared = rng.normal(size=(300, 64)).astype(np.float32)
+    feats = {}
+    for i, n in enumerate((300, 0, 120, 512, 3, 250)):
+        d = np.concatenate([shared[:n // 2] + 0.1 * rng.normal(size=(n // 2, 64)), rng.normal(size=(n - n // 2, 64))])
+        d = (d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)).astype(np.float32)
+        feats[f"im{i}"] = Features(rng.uniform(0, 600, (n, 2)).astype(np.float32), d, np.ones(n, np.float32))
+    extractor = Extractor(backend)
+    pairs = [("im0", "im1"), ("im0", "im2"), ("im0", "im3"), ("im1", "im5"), ("im2", "im3"), ("im2", "im4"),
+             ("im4", "im5")]
+    told = []
+    got = match_pairs(extractor, feats, pairs, (640, 480), told.append)
+    assert len(got) == len(pairs) and sum(told) == len(pairs)
+    for (a, b), m in zip(pairs, got):
+        assert np.array_equal(m, extractor.match(feats[a], feats[b], (640, 480))), (a, b)
+    assert sum(len(m) for m in got) > 100
+
+
 def test_sift_honours_max_keypoints():
     ex = Extractor("sift+mnn", max_keypoints=300)
     for rgb_path, *_ in tum_frames()[:3]:
