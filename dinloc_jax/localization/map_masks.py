@@ -36,8 +36,7 @@ def segment_database(ds, names: list[str], keypoints_of, config: MapConfig, prog
         kp = keypoints_of(name)
         if name in empty:
             if blank is None:       # every pixel background: sizes and categories of an all-zero map
-                inst, cat = compact_categories(np.zeros((ds.intrinsics.height, ds.intrinsics.width), np.int32), {},
-                                               {}, NUM_INSTANCES)
+                inst, cat = compact_categories(np.zeros(shape[:2], np.int32), {}, {}, NUM_INSTANCES)
                 px = sizes_fn(jnp.asarray(inst, jnp.int32), NUM_INSTANCES)
                 blank = (np.asarray(px, np.int32), cat.astype(np.int8),
                          np.asarray(small_fn(px, jnp.asarray(cat), config.gamma)).astype(np.int8))

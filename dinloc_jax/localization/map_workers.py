@@ -4,6 +4,7 @@ feature extraction and description of database chunks, pair matching, TSDF fusio
 
 from __future__ import annotations
 
+import itertools
 from pathlib import Path
 
 import numpy as np
@@ -40,21 +41,11 @@ def _fuse_shard(state: tuple, job: tuple) -> tuple[np.ndarray, np.ndarray, np.nd
     R, t, names = job
     vol = Volume(origin, voxel, np.zeros(dims, np.float32), np.zeros(dims, np.float32),
                  np.zeros((*dims, 3), np.float32))
-    def read(b: int) -> tuple[np.ndarray, np.ndarray]:
-        batch = names[b:b + TSDF_BATCH]
-        return (np.stack([ds.read_depth("db", n)[::s, ::s] for n in batch]),
-                np.stack([ds.read_rgb("db", n)[::s, ::s] for n in batch]))
-
-    from concurrent.futures import ThreadPoolExecutor
-
-    with ThreadPoolExecutor(max_workers=1) as reader:       # the next batch is read while this one fuses
-        starts = list(range(0, len(R), TSDF_BATCH))
-        ahead = reader.submit(read, starts[0]) if starts else None
-        for k, b in enumerate(starts):
-            depths, rgbs = ahead.result()
-            if k + 1 < len(starts):
-                ahead = reader.submit(read, starts[k + 1])
-            vol = integrate(vol, K_s, R[b:b + TSDF_BATCH], t[b:b + TSDF_BATCH], depths, rgbs)
+    for b in range(0, len(R), TSDF_BATCH):
+        sl = slice(b, b + TSDF_BATCH)
+        depths = np.stack([ds.read_depth("db", n)[::s, ::s] for n in names[sl]])
+        rgbs = np.stack([ds.read_rgb("db", n)[::s, ::s] for n in names[sl]])
+        vol = integrate(vol, K_s, R[sl], t[sl], depths, rgbs)
     return vol.tsdf_sum, vol.weight, vol.color_sum
 
 
@@ -90,8 +81,6 @@ def match_pairs(extractor: Extractor, feats: dict, pairs: list[tuple[str, str]],
     """Matches (M, 2) int32 of each name pair (a, b), in order; consecutive pairs with the same a run
     as one batch (`match_many`: one product for the mutual-nearest-neighbour backends, ~3x faster than
     pair by pair on a CPU, the same matches). `done(n)`, optional, is told of each batch's n pairs."""
-    import itertools
-
     out = []
     for a, group in itertools.groupby(pairs, key=lambda p: p[0]):
         others = [feats[b] for _, b in group]

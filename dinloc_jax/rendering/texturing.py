@@ -79,7 +79,7 @@ def _bilinear_from(images: Array, view: Array, u: Float[Array, "N"], v: Float[Ar
     """Bilinear samples (N, C) in `dtype` of images[view[k]] (images (n, H, W, C), any dtype) at
     (u[k], v[k]) (pixel centres at integers), clamped to the image like `refine._bilinear`; the taps
     are gathered from the flattened stack (one index per tap)."""
-    n, Hd, Wd, channels = images.shape
+    _, Hd, Wd, channels = images.shape
     u, v = jnp.clip(u, 0, Wd - 1.001), jnp.clip(v, 0, Hd - 1.001)
     u0, v0 = jnp.floor(u).astype(jnp.int32), jnp.floor(v).astype(jnp.int32)
     a, b = (u - u0)[:, None], (v - v0)[:, None]
