@@ -38,6 +38,8 @@ LOCALIZE_OPTIONS = (
                                  "true view: measures what better retrieval could reach; needs query depth)"),
     ("--retrieval-vlad-weight", "retrieval_vlad_weight", "learned retrieval: weight of the VLAD similarity of the "
                                                          "local features added to the head's (0: the head alone)"),
+    ("--rerank", "retrieval_rerank", "retrieve this many (> --k) and keep the --k with the most local-feature "
+                                     "matches on a 3D point (0: off)"),
     ("--seed", "seed", "seed of the RANSAC keys"),
     ("--pool", "pool", "add a PnP candidate from the matches of all k retrieved images pooled (hloc's problem)"),
     ("--covisible", "covisible", "add a PnP candidate for each cluster of retrieved images that share at least N "

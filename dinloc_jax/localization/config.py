@@ -33,6 +33,8 @@ class LocalizeConfig:
     #                                  descriptor; "learned": through the head (an error when there is none);
     #                                  "oracle": the k that see most of the true view (a measurement: needs the
     #                                  dataset's query depth and poses)
+    retrieval_rerank: int = 0        # > k: the top this-many by similarity re-ranked by their mutual-nearest-neighbour
+    #                                  matches on a 3D point (retrieval_rerank), the k with most kept (0: off)
     retrieval_vlad_weight: float = 1.0  # learned retrieval ranks by head similarity + this x the VLAD similarity
     #                                  of the local features (`features.local_vlad`; 0: the head alone)
     candidates: int = 10             # poses verified by rendering (l)
@@ -86,6 +88,9 @@ class LocalizeConfig:
                              "in [0, 1]")
         if self.retrieval not in RETRIEVALS:
             raise ValueError(f"retrieval {self.retrieval!r}: choose one of {', '.join(RETRIEVALS)}")
+        if self.retrieval_rerank < 0:
+            raise ValueError(f"retrieval_rerank {self.retrieval_rerank}: must be >= 0 (shortlist re-ranked by "
+                             "matches; 0: off)")
         if not self.retrieval_vlad_weight >= 0:
             raise ValueError(f"retrieval_vlad_weight {self.retrieval_vlad_weight}: must be >= 0")
         if self.covisible < 0:

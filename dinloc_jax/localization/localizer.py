@@ -29,6 +29,7 @@ from dinloc_jax.localization.config import LocalizeConfig
 from dinloc_jax.localization.mapping import Map, cache_dir, load_map
 from dinloc_jax.localization.records import Candidate, QueryRecord
 from dinloc_jax.localization.refinement_step import refine_selected
+from dinloc_jax.localization.retrieval_rerank import rerank_by_matches
 from dinloc_jax.localization.retrieval_training import head_if_any, load_retrieval_head, vlad_if_any
 from dinloc_jax.localization.roll_search import front_by_roll, unroll_localization
 from dinloc_jax.localization.shortlist_pruning import load_pruner, pruned_shortlist
@@ -256,13 +257,20 @@ class Localizer:
         if retrieved is None and cfg.retrieval == "oracle":
             raise stages.StageFailure("no_ground_truth", "retrieval 'oracle' needs the query's true pose and depth: "
                                                          "run it through the dataset loop (`localize`)")
+        matches = None
         if retrieved is None:
             keep = ~qm.dynamic if var.masks_in_retrieval else None
-            retrieved = stages.retrieve(self.describe, rgb, keep, self.database_desc, cfg.retrieval_k,
+            retrieved = stages.retrieve(self.describe, rgb, keep, self.database_desc,
+                                        max(cfg.retrieval_k, cfg.retrieval_rerank),
                                         local=self.local_part(feat, keep), database_norm=self.database_norm)
+            if cfg.retrieval_rerank > cfg.retrieval_k:
+                retrieved, matches, _ = rerank_by_matches(
+                    self.extractor, feat, retrieved, [self.db_features(int(i)) for i in retrieved.indices],
+                    [self.map.has_point(int(i)) for i in retrieved.indices], cfg.retrieval_k, self.size)
         tick("retrieval")
         raw = stages.match_2d3d(self.extractor, feat, retrieved, [self.db_features(int(i)) for i in retrieved.indices],
-                                self.map, image_size=self.size, max_correspondences=cfg.max_correspondences)
+                                self.map, image_size=self.size, max_correspondences=cfg.max_correspondences,
+                                matches=matches)
         tick("matching")
         return QueryFront(rgb, qm, feat, retrieved, raw)
 

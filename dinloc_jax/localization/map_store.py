@@ -70,6 +70,10 @@ class Map:
         fallback = np.where(track[:, None] >= 0, self.track_xyz[np.maximum(track, 0)], np.nan)
         return np.where(np.isfinite(xyz), xyz, fallback)
 
+    def has_point(self, i: int) -> np.ndarray:
+        """(P_i,) bool: database image i's keypoints with a 3D point (`keypoint_points` finite)."""
+        return np.isfinite(self.keypoint_points(i)).all(1)
+
     def keypoint_dynamic(self, i: int) -> np.ndarray:
         """(P_i,) bool: database image i's keypoints on a mask of the dynamic category."""
         from dinloc_jax.masks.criteria import DYNAMIC

@@ -194,13 +194,15 @@ def retrieve(describer, rgb: np.ndarray, keep: np.ndarray | None, database_desc:
 
 
 def match_2d3d(extractor, query: Features, retrieved: Retrieved, db_features: list[Features], map_, *,
-               image_size: tuple[int, int], max_correspondences: int) -> RawMatches:
+               image_size: tuple[int, int], max_correspondences: int,
+               matches: list[np.ndarray] | None = None) -> RawMatches:
     """The query's matches with all k retrieved images (line 19; one batched call) and, for each
     matched database keypoint, its 3D point (its own depth, else its track's point), instance id
-    and track length: the mask-independent half of `correspondences_2d3d`."""
+    and track length: the mask-independent half of `correspondences_2d3d`. `matches`: the k
+    images' (M_i, 2) matches when already computed (`retrieval_rerank`), else matched here."""
     N = max_correspondences
     k = len(retrieved.indices)
-    all_matches = match_many(extractor, query, db_features, image_size)
+    all_matches = match_many(extractor, query, db_features, image_size) if matches is None else matches
     count = np.array([min(len(m), N) for m in all_matches], np.int64)
     m_pad = _bucket(int(count.max(initial=1)), N)                    # few shapes to compile
     uv = np.zeros((k, m_pad, 2), np.float32)
