@@ -40,6 +40,8 @@ LOCALIZE_OPTIONS = (
                                                          "local features added to the head's (0: the head alone)"),
     ("--rerank", "retrieval_rerank", "retrieve this many (> --k) and keep the --k with the most local-feature "
                                      "matches on a 3D point (0: off)"),
+    ("--rerank-keypoints", "retrieval_rerank_keypoints", "with --rerank: matches counted on this many strongest "
+                                                         "keypoints of each image (0: all)"),
     ("--seed", "seed", "seed of the RANSAC keys"),
     ("--pool", "pool", "add a PnP candidate from the matches of all k retrieved images pooled (hloc's problem)"),
     ("--covisible", "covisible", "add a PnP candidate for each cluster of retrieved images that share at least N "

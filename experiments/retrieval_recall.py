@@ -20,7 +20,6 @@ from tqdm import tqdm
 
 from dinloc_jax.data.dataset import load
 from dinloc_jax.evaluation.statistics import bootstrap_ci
-from dinloc_jax.features.local import match_many
 from dinloc_jax.features.retrieval import cosine_similarity
 from dinloc_jax.localization import stages
 from dinloc_jax.localization.config import LocalizeConfig
@@ -28,27 +27,32 @@ from dinloc_jax.localization.localizer import Localizer
 from dinloc_jax.localization.mapping import load_map
 from dinloc_jax.localization.pipeline import DatasetQueries
 from dinloc_jax.localization.retrieval_oracle import RetrievalOracle
-from dinloc_jax.localization.retrieval_rerank import order_by_counts, usable_match_counts
+from dinloc_jax.localization.retrieval_rerank import rerank_by_matches
 from dinloc_jax.localization.retrieval_training import load_retrieval_head
+from dinloc_jax.localization.stage_types import Retrieved
 
 
-def reranked_order(loc: Localizer, features, order: np.ndarray, shortlist: int) -> np.ndarray:
+def reranked_order(loc: Localizer, features, order: np.ndarray, shortlist: int, keypoints: int) -> np.ndarray:
     """`order` (N,) with its first `shortlist` images re-ranked by usable matches with `features`
-    (the query's keypoints; `retrieval_rerank`), the rest after them as they were."""
+    (the query's keypoints; `retrieval_rerank`, counted on `keypoints` per image, 0: all), the
+    rest after them as they were."""
     top = order[:shortlist]
-    matches = match_many(loc.extractor, features, [loc.db_features(int(i)) for i in top], loc.size)
-    counts = usable_match_counts(matches, [loc.map.has_point(int(i)) for i in top])
-    return np.concatenate([top[order_by_counts(counts, len(top))], order[shortlist:]])
+    kept, _, _ = rerank_by_matches(loc.extractor, features, Retrieved(top, np.zeros(len(top), np.float32)),
+                                   [loc.db_features(int(i)) for i in top], [loc.map.has_point(int(i)) for i in top],
+                                   len(top), loc.size, keypoints=keypoints or None)
+    return np.concatenate([kept.indices, order[shortlist:]])
 
 
 def split_recall(loc: Localizer, dataset_root: Path, split: str, ks: list[int], min_overlap: float,
-                 limit: int | None = None, head=None, rerank: tuple[int, ...] = ()) -> dict:
+                 limit: int | None = None, head=None, rerank: tuple[int, ...] = (),
+                 rerank_keypoints: tuple[int, ...] = (0,)) -> dict:
     """{"queries", "any": hits (Q,), HOW: {k: hits (Q,)}, HOW_first_rank: (Q,) rank of the first
     image over min_overlap (-1 none)} for one split; HOW is "unmasked" and "masked" (the global
     descriptor), "learned unmasked" / "learned masked" through `head` (a RetrievalHead) when given, and
     "learned+vlad ..." with the VLAD similarity of the local features added when the map has one, and
-    "learned+vlad masked rerank L" for each L of `rerank`: its top L re-ranked by local matches with
-    the query's keypoints off dynamic masks (`retrieval_rerank`)."""
+    "learned+vlad masked rerank L @n" for each L of `rerank` and n of `rerank_keypoints`: its top L
+    re-ranked by local matches of the n strongest keypoints (0: all), the query's off dynamic masks
+    (`retrieval_rerank`)."""
     ds = load(dataset_root, splits=(split, "db"), check_files=False)
     names = ds[split].names[:limit] if limit else ds[split].names
     oracle = RetrievalOracle(ds, split, loc.db_names)
@@ -56,7 +60,8 @@ def split_recall(loc: Localizer, dataset_root: Path, split: str, ks: list[int], 
     hows = ["unmasked", "masked"] + (["learned unmasked", "learned masked"] if head is not None else [])
     vlad = loc.vlad if head is not None else None
     if vlad is not None:
-        hows += ["learned+vlad unmasked", "learned+vlad masked"] + [f"learned+vlad masked rerank {n}" for n in rerank]
+        hows += ["learned+vlad unmasked", "learned+vlad masked"] + [f"learned+vlad masked rerank {n} @{m}"
+                                                                    for n in rerank for m in rerank_keypoints]
     ranks = {h: [] for h in hows}
     db_learned = head.apply(loc.map.global_desc) if head is not None else None
     any_hit = []
@@ -83,7 +88,8 @@ def split_recall(loc: Localizer, dataset_root: Path, split: str, ks: list[int], 
                 orders = {label: order}
                 if label == "learned+vlad masked" and rerank:
                     static = stages.query_keypoints(features, qm, loc.map.config.max_keypoints)
-                    orders.update({f"{label} rerank {n}": reranked_order(loc, static, order, n) for n in rerank})
+                    orders.update({f"{label} rerank {n} @{m}": reranked_order(loc, static, order, n, m)
+                                   for n in rerank for m in rerank_keypoints})
                 for name_, o in orders.items():
                     hit_at = np.flatnonzero(good[o])
                     ranks[name_].append(int(hit_at[0]) if len(hit_at) else -1)
@@ -119,14 +125,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--min-overlap", type=float, default=0.3)
     p.add_argument("--limit", type=int, default=None)
     p.add_argument("--rerank", type=int, nargs="*", default=[],
-                   help="shortlist lengths re-ranked by local matches (rows 'learned+vlad masked rerank L')")
+                   help="shortlist lengths re-ranked by local matches (rows 'learned+vlad masked rerank L @n')")
+    p.add_argument("--rerank-keypoints", type=int, nargs="+", default=[0],
+                   help="strongest keypoints an image the re-ranking counts on (0: all)")
     p.add_argument("--no-learned", action="store_true", help="only the global descriptor (a map without a head)")
     p.add_argument("--out", type=Path, required=True)
     a = p.parse_args(argv)
     map_ = load_map(a.map)
     loc = Localizer(map_, LocalizeConfig(variant="d-inloc", retrieval="global" if a.no_learned else "learned"))
     head = None if a.no_learned else load_retrieval_head(map_)
-    results = {s: split_recall(loc, a.dataset, s, a.ks, a.min_overlap, a.limit, head, tuple(a.rerank))
+    results = {s: split_recall(loc, a.dataset, s, a.ks, a.min_overlap, a.limit, head, tuple(a.rerank),
+                            tuple(a.rerank_keypoints))
                for s in a.splits}
     text = format_table(results, a.ks)
     a.out.mkdir(parents=True, exist_ok=True)

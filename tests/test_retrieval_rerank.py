@@ -61,6 +61,33 @@ def test_rerank_keeps_the_images_with_most_usable_matches(seed):
     assert sum(want_counts) > 100                        # the planted overlaps are found
 
 
+def test_rerank_on_the_strongest_keypoints(seed):
+    """`keypoints=n`: counts over the n highest-scored keypoints of the query and of each image
+    (reference: float64 matching of those subsets); no matches handed on (they are partial)."""
+    rng = np.random.default_rng(seed)
+    q, feats, points = _shortlist(rng, [300, 90, 250, 400, 180], rng.integers(20, 250, 5))
+    q = Features(q.keypoints, q.descriptors, rng.random(len(q)).astype(np.float32))
+    feats = [Features(f.keypoints, f.descriptors, rng.random(len(f)).astype(np.float32)) for f in feats]
+    shortlist = Retrieved(np.arange(5, dtype=np.int64), np.linspace(1, 0.5, 5).astype(np.float32))
+    n = 128
+    kept, matches, counts = rerank_by_matches(Extractor("xfeat+mnn"), q, shortlist, feats, points, 3, (640, 480),
+                                              keypoints=n)
+    top = lambda f: np.sort(np.argsort(-f.scores)[:n])                                         # noqa: E731
+    qi = top(q)
+    want = []
+    for f, p in zip(feats, points):
+        di = top(f)
+        m = _reference_mnn(q.descriptors[qi], f.descriptors[di])
+        want.append(int(p[di][m[:, 1]].sum()))
+    assert counts.tolist() == want and matches is None
+    assert kept.indices.tolist() == sorted(range(5), key=lambda i: (-want[i], i))[:3]
+    _, whole, _ = rerank_by_matches(Extractor("xfeat+mnn"), q, shortlist, feats, points, 3, (640, 480),
+                                    keypoints=10_000)          # more than any image has: all, matches handed on
+    assert whole is not None and len(whole) == 3
+    with pytest.raises(ValueError, match="keypoints 0"):
+        rerank_by_matches(Extractor("xfeat+mnn"), q, shortlist, feats, points, 3, (640, 480), keypoints=0)
+
+
 def test_rerank_edge_cases(seed):
     rng = np.random.default_rng(seed)
     q, feats, points = _shortlist(rng, [200, 200, 200], [150, 80, 10])
@@ -97,7 +124,7 @@ def test_localizer_reranks_its_shortlist(tiny_dataset, tiny_map):
     name = ds["query_static"].names[0]
     rgb = ds.read_rgb("query_static", name)
     plain = Localizer(tiny_map, LocalizeConfig(retrieval_k=12))
-    loc = Localizer(tiny_map, LocalizeConfig(retrieval_k=4, retrieval_rerank=12))
+    loc = Localizer(tiny_map, LocalizeConfig(retrieval_k=4, retrieval_rerank=12, retrieval_rerank_keypoints=0))
     shortlist = plain.front(rgb).retrieved
     front = loc.front(rgb)
     feats = [loc.db_features(int(i)) for i in shortlist.indices]
@@ -108,3 +135,5 @@ def test_localizer_reranks_its_shortlist(tiny_dataset, tiny_map):
                        loc.size)
     assert front.raw.count.tolist() == [min(len(m), loc.config.max_correspondences) for m in again]
     assert loc.localize(rgb).localized
+    coarse = Localizer(tiny_map, LocalizeConfig(retrieval_k=4, retrieval_rerank=12))      # 512 keypoints an image
+    assert set(coarse.front(rgb).retrieved.indices.tolist()) <= set(shortlist.indices.tolist())

@@ -35,6 +35,7 @@ class LocalizeConfig:
     #                                  dataset's query depth and poses)
     retrieval_rerank: int = 0        # > k: the top this-many by similarity re-ranked by their mutual-nearest-neighbour
     #                                  matches on a 3D point (retrieval_rerank), the k with most kept (0: off)
+    retrieval_rerank_keypoints: int = 512  # ... counted on this many strongest keypoints of each image (0: all)
     retrieval_vlad_weight: float = 1.0  # learned retrieval ranks by head similarity + this x the VLAD similarity
     #                                  of the local features (`features.local_vlad`; 0: the head alone)
     candidates: int = 10             # poses verified by rendering (l)
@@ -88,9 +89,9 @@ class LocalizeConfig:
                              "in [0, 1]")
         if self.retrieval not in RETRIEVALS:
             raise ValueError(f"retrieval {self.retrieval!r}: choose one of {', '.join(RETRIEVALS)}")
-        if self.retrieval_rerank < 0:
-            raise ValueError(f"retrieval_rerank {self.retrieval_rerank}: must be >= 0 (shortlist re-ranked by "
-                             "matches; 0: off)")
+        if self.retrieval_rerank < 0 or self.retrieval_rerank_keypoints < 0:
+            raise ValueError(f"retrieval_rerank {self.retrieval_rerank}, retrieval_rerank_keypoints "
+                             f"{self.retrieval_rerank_keypoints}: must be >= 0 (0: off / all keypoints)")
         if not self.retrieval_vlad_weight >= 0:
             raise ValueError(f"retrieval_vlad_weight {self.retrieval_vlad_weight}: must be >= 0")
         if self.covisible < 0:

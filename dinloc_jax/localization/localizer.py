@@ -266,7 +266,8 @@ class Localizer:
             if cfg.retrieval_rerank > cfg.retrieval_k:
                 retrieved, matches, _ = rerank_by_matches(
                     self.extractor, feat, retrieved, [self.db_features(int(i)) for i in retrieved.indices],
-                    [self.map.has_point(int(i)) for i in retrieved.indices], cfg.retrieval_k, self.size)
+                    [self.map.has_point(int(i)) for i in retrieved.indices], cfg.retrieval_k, self.size,
+                    keypoints=cfg.retrieval_rerank_keypoints or None)
         tick("retrieval")
         raw = stages.match_2d3d(self.extractor, feat, retrieved, [self.db_features(int(i)) for i in retrieved.indices],
                                 self.map, image_size=self.size, max_correspondences=cfg.max_correspondences,
