@@ -124,7 +124,7 @@ def test_localizer_reranks_its_shortlist(tiny_dataset, tiny_map):
     name = ds["query_static"].names[0]
     rgb = ds.read_rgb("query_static", name)
     plain = Localizer(tiny_map, LocalizeConfig(retrieval_k=12))
-    loc = Localizer(tiny_map, LocalizeConfig(retrieval_k=4, retrieval_rerank=12, retrieval_rerank_keypoints=0))
+    loc = Localizer(tiny_map, LocalizeConfig(retrieval_k=4, retrieval_rerank=12))
     shortlist = plain.front(rgb).retrieved
     front = loc.front(rgb)
     feats = [loc.db_features(int(i)) for i in shortlist.indices]
@@ -135,5 +135,5 @@ def test_localizer_reranks_its_shortlist(tiny_dataset, tiny_map):
                        loc.size)
     assert front.raw.count.tolist() == [min(len(m), loc.config.max_correspondences) for m in again]
     assert loc.localize(rgb).localized
-    coarse = Localizer(tiny_map, LocalizeConfig(retrieval_k=4, retrieval_rerank=12))      # 512 keypoints an image
+    coarse = Localizer(tiny_map, LocalizeConfig(retrieval_k=4, retrieval_rerank=12, retrieval_rerank_keypoints=512))
     assert set(coarse.front(rgb).retrieved.indices.tolist()) <= set(shortlist.indices.tolist())

@@ -35,7 +35,8 @@ class LocalizeConfig:
     #                                  dataset's query depth and poses)
     retrieval_rerank: int = 0        # > k: the top this-many by similarity re-ranked by their mutual-nearest-neighbour
     #                                  matches on a 3D point (retrieval_rerank), the k with most kept (0: off)
-    retrieval_rerank_keypoints: int = 512  # ... counted on this many strongest keypoints of each image (0: all)
+    retrieval_rerank_keypoints: int = 0  # ... counted on this many strongest keypoints of each image (0: all; fewer
+    #                                  measured worse than no re-ranking: docs/results/candidates.md, session 13)
     retrieval_vlad_weight: float = 1.0  # learned retrieval ranks by head similarity + this x the VLAD similarity
     #                                  of the local features (`features.local_vlad`; 0: the head alone)
     candidates: int = 10             # poses verified by rendering (l)
