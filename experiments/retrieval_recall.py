@@ -27,20 +27,22 @@ from dinloc_jax.localization.localizer import Localizer
 from dinloc_jax.localization.mapping import load_map
 from dinloc_jax.localization.pipeline import DatasetQueries
 from dinloc_jax.localization.retrieval_oracle import RetrievalOracle
-from dinloc_jax.localization.retrieval_rerank import rerank_by_matches
+from dinloc_jax.localization.retrieval_rerank import order_by_counts, rerank_by_matches
 from dinloc_jax.localization.retrieval_training import load_retrieval_head
 from dinloc_jax.localization.stage_types import Retrieved
 
 
-def reranked_order(loc: Localizer, features, order: np.ndarray, shortlist: int, keypoints: int) -> np.ndarray:
-    """`order` (N,) with its first `shortlist` images re-ranked by usable matches with `features`
-    (the query's keypoints; `retrieval_rerank`, counted on `keypoints` per image, 0: all), the
-    rest after them as they were."""
-    top = order[:shortlist]
-    kept, _, _ = rerank_by_matches(loc.extractor, features, Retrieved(top, np.zeros(len(top), np.float32)),
-                                   [loc.db_features(int(i)) for i in top], [loc.map.has_point(int(i)) for i in top],
-                                   len(top), loc.size, keypoints=keypoints or None)
-    return np.concatenate([kept.indices, order[shortlist:]])
+def reranked_orders(loc: Localizer, features, order: np.ndarray, shortlists: tuple[int, ...], keypoints: int
+                    ) -> dict[int, np.ndarray]:
+    """{L: `order` (N,) with its first L images re-ranked by usable matches with `features` (the
+    query's keypoints; `retrieval_rerank`, counted on `keypoints` per image, 0: all), the rest after
+    them as they were} for each L of `shortlists`: an image's count does not depend on L, so the
+    longest shortlist is matched once."""
+    top = order[:max(shortlists)]
+    _, _, counts = rerank_by_matches(loc.extractor, features, Retrieved(top, np.zeros(len(top), np.float32)),
+                                     [loc.db_features(int(i)) for i in top], [loc.map.has_point(int(i)) for i in top],
+                                     len(top), loc.size, keypoints=keypoints or None)
+    return {n: np.concatenate([top[:n][order_by_counts(counts[:n], n)], order[n:]]) for n in shortlists}
 
 
 def split_recall(loc: Localizer, dataset_root: Path, split: str, ks: list[int], min_overlap: float,
@@ -88,8 +90,9 @@ def split_recall(loc: Localizer, dataset_root: Path, split: str, ks: list[int], 
                 orders = {label: order}
                 if label == "learned+vlad masked" and rerank:
                     static = stages.query_keypoints(features, qm, loc.map.config.max_keypoints)
-                    orders.update({f"{label} rerank {n} @{m}": reranked_order(loc, static, order, n, m)
-                                   for n in rerank for m in rerank_keypoints})
+                    for m in rerank_keypoints:
+                        orders.update({f"{label} rerank {n} @{m}": o
+                                       for n, o in reranked_orders(loc, static, order, rerank, m).items()})
                 for name_, o in orders.items():
                     hit_at = np.flatnonzero(good[o])
                     ranks[name_].append(int(hit_at[0]) if len(hit_at) else -1)

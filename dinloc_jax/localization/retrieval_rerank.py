@@ -61,5 +61,5 @@ def rerank_by_matches(extractor, query: Features, shortlist: Retrieved, db_featu
     counts = usable_match_counts(matches, [h[idx] for h, (_, idx) in zip(has_point, picked)])
     keep = order_by_counts(counts, k)
     kept = Retrieved(np.asarray(shortlist.indices)[keep], np.asarray(shortlist.similarity)[keep])
-    whole = len(q) == len(query) and all(len(f) == len(g) for (f, _), g in zip(picked, db_features))
+    whole = keypoints is None or keypoints >= max([len(query)] + [len(f) for f in db_features])
     return kept, ([matches[int(i)] for i in keep] if whole else None), counts
