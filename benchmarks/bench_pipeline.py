@@ -8,6 +8,7 @@ refinement, no verification: `evaluation.hloc_recipe`).
     python benchmarks/bench_pipeline.py [--map out/small_map --data out/small] [--split query_dynamic]
                                         [--variant d-inloc] [--queries 12] [--k 10] [--candidates 10]
                                         [--correct 0] [--retrieval-vlad-weight 1]
+                                        [--retrieval-colour-weight 2]
 
 Without a map at --map (run `make demo` first for the `small` numbers), it generates `tiny`
 and builds its map in a temporary folder (~2 minutes).
@@ -59,6 +60,8 @@ def main():
     ap.add_argument("--correct", type=int, default=0, help="candidates corrected by guided matching (--correct)")
     ap.add_argument("--retrieval-vlad-weight", type=float, default=LocalizeConfig().retrieval_vlad_weight,
                     help="weight of the local features' VLAD in learned retrieval (0: the head alone)")
+    ap.add_argument("--retrieval-colour-weight", type=float, default=LocalizeConfig().retrieval_colour_weight,
+                    help="weight of the colour layouts in learned retrieval (0: none)")
     args = ap.parse_args()
     try:
         map_ = load_map(args.map)
@@ -73,7 +76,8 @@ def main():
         map_ = build_map(data, tmp / "tiny_map")
     ds = load(data, splits=(args.split,), check_files=False)
     cfg = LocalizeConfig(variant=args.variant, retrieval_k=args.k, candidates=args.candidates, correct=args.correct,
-                         retrieval_vlad_weight=args.retrieval_vlad_weight)
+                         retrieval_vlad_weight=args.retrieval_vlad_weight,
+                         retrieval_colour_weight=args.retrieval_colour_weight)
     queries = DatasetQueries(Localizer(map_, cfg), ds, args.split)
     loc = queries.loc
     names = ds[args.split].names[: args.queries + 1]
@@ -98,7 +102,7 @@ def main():
     total_mean = float(np.mean(totals))
     table = Table(title=f"{args.variant} on {data.name}/{args.split}: {len(totals)} queries, "
                         f"k={cfg.retrieval_k} retrieved, l={cfg.candidates} candidates, {cfg.correct} corrected, "
-                        f"VLAD weight {cfg.retrieval_vlad_weight}")
+                        f"VLAD weight {cfg.retrieval_vlad_weight}, colour weight {cfg.retrieval_colour_weight}")
     for col in ("stage", "median s/query", "mean s/query", "share of mean"):
         table.add_column(col, justify="right")
     for s in STAGES:

@@ -38,6 +38,8 @@ LOCALIZE_OPTIONS = (
                                  "true view: measures what better retrieval could reach; needs query depth)"),
     ("--retrieval-vlad-weight", "retrieval_vlad_weight", "learned retrieval: weight of the VLAD similarity of the "
                                                          "local features added to the head's (0: the head alone)"),
+    ("--retrieval-colour-weight", "retrieval_colour_weight", "learned retrieval: weight of the colour-layout "
+                                                             "similarity added (0: none)"),
     ("--rerank", "retrieval_rerank", "retrieve this many (> --k) and keep the --k with the most local-feature "
                                      "matches on a 3D point (0: off)"),
     ("--rerank-keypoints", "retrieval_rerank_keypoints", "with --rerank: matches counted on this many strongest "

@@ -6,14 +6,16 @@ from __future__ import annotations
 
 
 def cmd_train_retrieval(args) -> int:
+    from dinloc_jax.features.colour_histogram import ColourConfig
     from dinloc_jax.features.local_vlad import VladConfig
     from dinloc_jax.features.retrieval_head import WhiteningConfig
-    from dinloc_jax.localization.retrieval_training import HEAD_FILE, VLAD_FILE, train_retrieval
+    from dinloc_jax.localization.retrieval_training import COLOUR_FILE, HEAD_FILE, VLAD_FILE, train_retrieval
 
     config = WhiteningConfig(positive_overlap=args.positive_overlap, negative_overlap=args.negative_overlap,
                              shrinkage=args.shrinkage, dim=args.dim)
     vlad = VladConfig(words=args.vlad_words) if args.vlad_words > 0 else None
-    info = train_retrieval(args.map, config, vlad=vlad)
+    colour = ColourConfig(args.colour_bins, args.colour_grid) if args.colour_bins > 0 else None
+    info = train_retrieval(args.map, config, vlad=vlad, colour=colour)
     print(f"{args.map}/{HEAD_FILE}: {info['dim']}-D head from {info['images']} images, {info['positive_pairs']} "
           f"matching and {info['negative_pairs']} non-matching pairs; view overlaps {info['overlap_seconds']:.1f} s, "
           f"training {info['train_seconds']:.1f} s")
@@ -21,11 +23,17 @@ def cmd_train_retrieval(args) -> int:
         v = info["vlad"]
         print(f"{args.map}/{VLAD_FILE}: {v['words']}-word VLAD codebook ({v['dim']}-D) from {v['descriptors']} "
               f"database descriptors, {v['seconds']:.1f} s")
+    if "colour" in info:
+        c = info["colour"]
+        print(f"{args.map}/{COLOUR_FILE}: colour layouts ({c['grid']} x {c['grid']} cells, {c['bins']} levels a "
+              f"channel, {c['dim']}-D), {c['seconds']:.1f} s")
     return 0
 
 
 def train_retrieval_parser(sub) -> None:
-    """`dinloc train-retrieval MAP [--dim D] [--shrinkage S] [--positive-overlap P] [--negative-overlap N]`."""
+    """`dinloc train-retrieval MAP [--dim D] [--shrinkage S] [--positive-overlap P] [--negative-overlap N]
+    [--vlad-words W] [--colour-bins B] [--colour-grid G]`."""
+    from dinloc_jax.features.colour_histogram import ColourConfig
     from dinloc_jax.features.local_vlad import VladConfig
     from dinloc_jax.features.retrieval_head import WhiteningConfig
 
@@ -42,4 +50,7 @@ def train_retrieval_parser(sub) -> None:
                     help="... and do not match below this share")
     tr.add_argument("--vlad-words", type=int, default=VladConfig().words,
                     help="codewords of the local features' VLAD learned beside the head (0: none)")
+    tr.add_argument("--colour-bins", type=int, default=ColourConfig().bins,
+                    help="levels a channel of the database images' colour layouts (a divisor of 256; 0: none)")
+    tr.add_argument("--colour-grid", type=int, default=ColourConfig().grid, help="cells a side of the colour layouts")
     tr.set_defaults(func=cmd_train_retrieval)

@@ -57,6 +57,7 @@ LOCALIZE = {
                                                                     "selection_tolerance": 0.01}, True),
     "inloc, the shipped ranker (as inloc++)": ({"ranker": "shipped"}, False),
     "inloc, global retrieval (the default before session 6)": ({"retrieval": "global"}, False),
+    "inloc, no colour layout in retrieval (the default before session 14)": ({"retrieval_colour_weight": 0.0}, False),
     "inloc --refine, dsift features, tolerance 0.01, global retrieval (--preset real)": (
         {"refine_features": "dsift", "selection_tolerance": 0.01, "retrieval": "global"}, True),
     "inloc --correct 3, global retrieval": ({"correct": 3, "retrieval": "global"}, False),

@@ -21,6 +21,7 @@ from tqdm import tqdm
 from dinloc_jax.data.dataset import load
 from dinloc_jax.evaluation.statistics import bootstrap_ci
 from dinloc_jax.features.retrieval import cosine_similarity
+from dinloc_jax.features.similarity_ranking import exact_weighted_similarity
 from dinloc_jax.localization import stages
 from dinloc_jax.localization.config import LocalizeConfig
 from dinloc_jax.localization.localizer import Localizer
@@ -51,7 +52,8 @@ def split_recall(loc: Localizer, dataset_root: Path, split: str, ks: list[int], 
     """{"queries", "any": hits (Q,), HOW: {k: hits (Q,)}, HOW_first_rank: (Q,) rank of the first
     image over min_overlap (-1 none)} for one split; HOW is "unmasked" and "masked" (the global
     descriptor), "learned unmasked" / "learned masked" through `head` (a RetrievalHead) when given, and
-    "learned+vlad ..." with the VLAD similarity of the local features added when the map has one, and
+    "learned+vlad ..." with the VLAD similarity of the local features added when the map has one,
+    "learned+vlad+colour ..." with the colour layouts' too (weight `retrieval_colour_weight`), and
     "learned+vlad masked rerank L @n" for each L of `rerank` and n of `rerank_keypoints`: its top L
     re-ranked by local matches of the n strongest keypoints (0: all), the query's off dynamic masks
     (`retrieval_rerank`)."""
@@ -61,9 +63,12 @@ def split_recall(loc: Localizer, dataset_root: Path, split: str, ks: list[int], 
     queries = DatasetQueries(loc, ds, split)
     hows = ["unmasked", "masked"] + (["learned unmasked", "learned masked"] if head is not None else [])
     vlad = loc.vlad if head is not None else None
+    colour = vlad is not None and loc.colour is not None
     if vlad is not None:
         hows += ["learned+vlad unmasked", "learned+vlad masked"] + [f"learned+vlad masked rerank {n} @{m}"
                                                                     for n in rerank for m in rerank_keypoints]
+    if colour:
+        hows += ["learned+vlad+colour unmasked", "learned+vlad+colour masked"]
     ranks = {h: [] for h in hows}
     db_learned = head.apply(loc.map.global_desc) if head is not None else None
     any_hit = []
@@ -82,10 +87,14 @@ def split_recall(loc: Localizer, dataset_root: Path, split: str, ks: list[int], 
                 pairs.append((f"learned {how}", head.apply(g), db_learned))
             if vlad is not None:
                 pairs.append((f"learned+vlad {how}", head.apply(g), db_learned))
+            if colour:
+                pairs.append((f"learned+vlad+colour {how}", head.apply(g), db_learned))
             for label, q, db in pairs:
                 sim = cosine_similarity(q[None], db)[0]
                 if label.startswith("learned+vlad"):
                     sim = sim + loc.local_similarity(features, keep)
+                if label.startswith("learned+vlad+colour"):
+                    sim = sim + exact_weighted_similarity([loc.colour_part(rgb, keep)])
                 order = np.lexsort((np.arange(len(sim)), -sim))
                 orders = {label: order}
                 if label == "learned+vlad masked" and rerank:

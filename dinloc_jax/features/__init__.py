@@ -1,6 +1,6 @@
 """Image features (the torch side of the shell): local features and their matching (XFeat, ALIKED,
 LightGlue, SIFT), the on-disk feature cache, the EfficientNet-Lite0 encoder in JAX and the global
-descriptor of retrieval.
+descriptor of retrieval and the colour layout beside it.
 
 Every public name of the submodules is available here (imported on first use)."""
 
@@ -10,6 +10,7 @@ _SUBMODULES = (
     "local",
     "efficientnet",
     "retrieval",
+    "colour_histogram",
 )
 _EXPORTS = {
     "BACKENDS": "dinloc_jax.features.local",
@@ -34,10 +35,16 @@ _EXPORTS = {
     "cosine_similarity": "dinloc_jax.features.retrieval",
     "top_k": "dinloc_jax.features.retrieval",
     "recall_at_k": "dinloc_jax.features.retrieval",
+    "ColourConfig": "dinloc_jax.features.colour_histogram",
+    "ColourError": "dinloc_jax.features.colour_histogram",
+    "colour_histogram": "dinloc_jax.features.colour_histogram",
+    "colour_histograms": "dinloc_jax.features.colour_histogram",
 }
 __all__ = [
     "BACKENDS",
     "BlockSpec",
+    "ColourConfig",
+    "ColourError",
     "ConvSpec",
     "Extractor",
     "FeatureCache",
@@ -47,6 +54,8 @@ __all__ = [
     "Lite0Spec",
     "ROW_BLOCK",
     "batched_mutual_nearest_neighbours",
+    "colour_histogram",
+    "colour_histograms",
     "cosine_similarity",
     "describe_split",
     "encode",

@@ -39,6 +39,9 @@ class LocalizeConfig:
     #                                  measured worse than no re-ranking: docs/results/candidates.md, session 13)
     retrieval_vlad_weight: float = 1.0  # learned retrieval ranks by head similarity + this x the VLAD similarity
     #                                  of the local features (`features.local_vlad`; 0: the head alone)
+    retrieval_colour_weight: float = 2.0  # ... + this x the similarity of the colour layouts
+    #                                  (`features.colour_histogram`; 0: none; chosen on medium seed 0,
+    #                                  docs/results/candidates.md, session 14)
     candidates: int = 10             # poses verified by rendering (l)
     prune: str | None = None         # a ranker checkpoint without render cues (`dinloc train-ranker --before-render`)
     #                                  choosing the l rendered among all PnP candidates (None: the most inliers)
@@ -95,6 +98,8 @@ class LocalizeConfig:
                              f"{self.retrieval_rerank_keypoints}: must be >= 0 (0: off / all keypoints)")
         if not self.retrieval_vlad_weight >= 0:
             raise ValueError(f"retrieval_vlad_weight {self.retrieval_vlad_weight}: must be >= 0")
+        if not self.retrieval_colour_weight >= 0:
+            raise ValueError(f"retrieval_colour_weight {self.retrieval_colour_weight}: must be >= 0")
         if self.covisible < 0:
             raise ValueError(f"covisible {self.covisible}: must be >= 0 (shared tracks joining two images; 0: off)")
         if self.correct < 0 or self.correct_rounds < 1 or self.correct_views < 1 or not self.correct_radius_px > 0:

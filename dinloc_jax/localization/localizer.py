@@ -19,6 +19,7 @@ import jax
 import numpy as np
 
 from dinloc_jax.data.dataset import load
+from dinloc_jax.features.colour_histogram import colour_histogram
 from dinloc_jax.features.local import Extractor, FeatureCache, Features
 from dinloc_jax.features.retrieval import GlobalDescriptor
 from dinloc_jax.features.similarity_ranking import SimilarityPart, exact_weighted_similarity, max_row_norm
@@ -30,7 +31,7 @@ from dinloc_jax.localization.mapping import Map, cache_dir, load_map
 from dinloc_jax.localization.records import Candidate, QueryRecord
 from dinloc_jax.localization.refinement_step import refine_selected
 from dinloc_jax.localization.retrieval_rerank import rerank_by_matches
-from dinloc_jax.localization.retrieval_training import head_if_any, load_retrieval_head, vlad_if_any
+from dinloc_jax.localization.retrieval_training import colour_if_any, head_if_any, load_retrieval_head, vlad_if_any
 from dinloc_jax.localization.roll_search import front_by_roll, unroll_localization
 from dinloc_jax.localization.shortlist_pruning import load_pruner, pruned_shortlist
 from dinloc_jax.localization.verification_cues import candidate_cues
@@ -159,6 +160,8 @@ class Localizer:
                      else None)       # (codebook, database VLADs (N, k D)) or None
         self.database_norm = max_row_norm(self.database_desc)
         self.vlad_norm = max_row_norm(self.vlad[1]) if self.vlad is not None else None
+        colour = colour_if_any(self.map) if self.retrieval_head is not None and config.retrieval_colour_weight else None
+        self.colour = None if colour is None else (*colour, max_row_norm(colour[1]))   # (config, layouts, norm)
         self.segmenter = segmenter if segmenter is not None else make_segmenter(config.segmenter)
         self.renderer = ColoredMeshRenderer(self.map.mesh_vertices, self.map.mesh_faces, self.map.mesh_colors)
         self.scorer = scorer if scorer is not None else make_scorer(config.scorer_name, config.scorer_checkpoint)
@@ -204,6 +207,15 @@ class Localizer:
             uv = np.round(features.keypoints).astype(np.int64)
             desc = desc[keep[uv[:, 1].clip(0, h - 1), uv[:, 0].clip(0, w - 1)]]
         return SimilarityPart(book.describe(desc), database, self.config.retrieval_vlad_weight, self.vlad_norm)
+
+    def colour_part(self, rgb: np.ndarray, keep: np.ndarray | None) -> SimilarityPart | None:
+        """The colour term of learned retrieval: the photo's colour layout (`features.colour_histogram`)
+        on `keep` (H, W) bool pixels, the database's and `config.retrieval_colour_weight`; None when
+        retrieval uses no colour (global retrieval, a map without layouts, weight 0)."""
+        if self.colour is None:
+            return None
+        config, database, norm = self.colour
+        return SimilarityPart(colour_histogram(rgb, keep, config), database, self.config.retrieval_colour_weight, norm)
 
     def local_similarity(self, features: Features, keep: np.ndarray | None) -> np.ndarray | None:
         """(N,) float64: `config.retrieval_vlad_weight` x the cosine similarity of the query's VLAD
@@ -262,7 +274,8 @@ class Localizer:
             keep = ~qm.dynamic if var.masks_in_retrieval else None
             retrieved = stages.retrieve(self.describe, rgb, keep, self.database_desc,
                                         max(cfg.retrieval_k, cfg.retrieval_rerank),
-                                        local=self.local_part(feat, keep), database_norm=self.database_norm)
+                                        local=self.local_part(feat, keep), colour=self.colour_part(rgb, keep),
+                                        database_norm=self.database_norm)
             if cfg.retrieval_rerank > cfg.retrieval_k:
                 retrieved, matches, _ = rerank_by_matches(
                     self.extractor, feat, retrieved, [self.db_features(int(i)) for i in retrieved.indices],

@@ -141,11 +141,12 @@ def _records(map_, ds, split: str, config: LocalizeConfig, todo: list[tuple[int,
 def _same_settings(old: dict, new: dict) -> bool:
     """Whether an earlier run's settings file `old` is `new`'s: a setting the earlier version did not
     have counts as equal when `new` has it at the value the earlier run behaved as: its default, or
-    for the VLAD weight of learned retrieval, 0 (learned retrieval had no VLAD before the weight)."""
+    for the VLAD and colour weights of learned retrieval, 0 (learned retrieval had neither before its weight)."""
     defaults = {"config": {f.name: f.default for f in fields(LocalizeConfig)},
                 "variant": {f.name: f.default for f in fields(Variant)}}
     if isinstance(new.get("config"), dict) and new["config"].get("retrieval") in ("learned", "auto"):
         defaults["config"]["retrieval_vlad_weight"] = 0.0
+        defaults["config"]["retrieval_colour_weight"] = 0.0
     if not isinstance(old, dict) or set(old) != set(new):
         return False
     for key, value in new.items():

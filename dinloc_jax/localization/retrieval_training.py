@@ -6,7 +6,9 @@ its pose, says which other database images see the same surface (`database_overl
 is written to `MAP/retrieval.npz` (mean, projection) with `MAP/retrieval.json` (its settings,
 pair counts, seconds); `load_retrieval_head` reads it back. Beside it, the VLAD codebook of the
 map's local features (`features.local_vlad`) and the database images' VLADs go to
-`MAP/retrieval_vlad.npz` (`load_vlad`): learned retrieval ranks by the sum of both similarities.
+`MAP/retrieval_vlad.npz` (`load_vlad`), and the database images' colour layouts
+(`features.colour_histogram`) to `MAP/retrieval_colour.npz` (`load_colour`): learned retrieval ranks
+by the weighted sum of the three similarities.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from dinloc_jax.data.dataset import load
+from dinloc_jax.features.colour_histogram import ColourConfig, ColourError, colour_histogram
 from dinloc_jax.features.local import FeatureCache
 from dinloc_jax.features.local_vlad import VladCodebook, VladConfig, VladError, learn_codebook
 from dinloc_jax.features.retrieval_head import RetrievalHead, RetrievalHeadError, WhiteningConfig, learn_whitening
@@ -28,6 +31,7 @@ from dinloc_jax.geometry.overlap import sample_points, view_overlap
 from dinloc_jax.localization.map_store import Map, MapError, cache_dir, load_map
 
 HEAD_FILE, HEAD_INFO, VLAD_FILE = "retrieval.npz", "retrieval.json", "retrieval_vlad.npz"
+COLOUR_FILE = "retrieval_colour.npz"
 OVERLAP_STRIDE_PX = 32        # each image's depth sampled every 32 px to lift its view (20 x 15 at 640 x 480)
 DEPTH_STRIDE_PX = 4           # the other images' depth kept every 4 px for the visibility test
 
@@ -50,10 +54,11 @@ def database_overlaps(dataset, names: list[str], R: np.ndarray, t: np.ndarray, p
 
 
 def train_retrieval(map_root: str | Path, config: WhiteningConfig = WhiteningConfig(), progress: bool = True,
-                    vlad: VladConfig | None = VladConfig()) -> dict:
+                    vlad: VladConfig | None = VladConfig(), colour: ColourConfig | None = ColourConfig()) -> dict:
     """Learns the retrieval head of the map at `map_root` from its database images and, unless
-    `vlad` is None, the VLAD codebook of its local features (`train_vlad`); writes both (atomically)
-    beside the map and returns the info written to retrieval.json."""
+    `vlad` is None, the VLAD codebook of its local features (`train_vlad`), unless `colour` is None
+    the database colour layouts (`describe_colour`); writes each (atomically) beside the map and
+    returns the info written to retrieval.json."""
     root = Path(map_root)
     map_ = load_map(root)
     ds = load(map_.info["dataset"], splits=("db",), check_files=False)
@@ -74,8 +79,11 @@ def train_retrieval(map_root: str | Path, config: WhiteningConfig = WhiteningCon
             "images": len(names), "overlap_seconds": round(t1 - t0, 2),
             "train_seconds": round(time.perf_counter() - t1, 2)}
     (root / VLAD_FILE).unlink(missing_ok=True)        # a codebook of an older head must not outlive it
+    (root / COLOUR_FILE).unlink(missing_ok=True)
     if vlad is not None:
         info["vlad"] = train_vlad(map_, vlad, progress)
+    if colour is not None:
+        info["colour"] = describe_colour(map_, colour, progress)
     tmp = root / (HEAD_FILE + ".tmp.npz")
     np.savez(tmp, mean=head.mean, projection=head.projection)
     os.replace(tmp, root / HEAD_FILE)
@@ -91,7 +99,7 @@ def retrieval_training_seconds(map_root: str | Path) -> float | None:
     except (OSError, ValueError):
         return None
     return round(info.get("overlap_seconds", 0.0) + info.get("train_seconds", 0.0)
-                 + info.get("vlad", {}).get("seconds", 0.0), 1)
+                 + info.get("vlad", {}).get("seconds", 0.0) + info.get("colour", {}).get("seconds", 0.0), 1)
 
 
 def database_descriptors(map_: Map, progress: bool = False) -> tuple[np.ndarray, np.ndarray]:
@@ -146,19 +154,57 @@ def load_vlad(map_: Map) -> tuple[VladCodebook, np.ndarray] | None:
     """The map's VLAD codebook and database VLADs (N, k D) float32 (`train_vlad`), or None when the
     map has none (built before VLAD retrieval: `dinloc train-retrieval MAP` adds it). A `MapError`
     when the file cannot be read or does not fit the map."""
-    path = Path(map_.root) / VLAD_FILE
+    def read(f):
+        book = VladCodebook(np.asarray(f["centres"], np.float32), float(f["power"]))
+        return book, np.asarray(f["database"], np.float32), book.dim
+
+    return _read_database_file(map_, VLAD_FILE, read, "VLADs", VladError)
+
+
+def describe_colour(map_: Map, config: ColourConfig = ColourConfig(), progress: bool = False) -> dict:
+    """The colour layout (`features.colour_histogram`) of every database image of the map, written
+    to `MAP/retrieval_colour.npz` (bins, grid, database (N, dim) float16); returns {"bins", "grid",
+    "dim", "seconds"}."""
+    from tqdm import tqdm
+
+    t0 = time.perf_counter()
+    ds = load(map_.info["dataset"], splits=("db",), check_files=False)
+    database = np.stack([colour_histogram(ds.read_rgb("db", str(n)), None, config)
+                         for n in tqdm(map_.db_names, desc="colour layouts", unit="img", disable=not progress)])
+    tmp = Path(map_.root) / (COLOUR_FILE + ".tmp.npz")
+    np.savez(tmp, bins=np.int64(config.bins), grid=np.int64(config.grid), database=database.astype(np.float16))
+    os.replace(tmp, Path(map_.root) / COLOUR_FILE)
+    return {"bins": config.bins, "grid": config.grid, "dim": config.dim,
+            "seconds": round(time.perf_counter() - t0, 2)}
+
+
+def load_colour(map_: Map) -> tuple[ColourConfig, np.ndarray] | None:
+    """The map's colour settings and database layouts (N, dim) float32 (`describe_colour`), or None
+    when the map has none (built before the colour cue: `dinloc train-retrieval MAP` adds it). A
+    `MapError` when the file cannot be read or does not fit the map."""
+    def read(f):
+        config = ColourConfig(int(f["bins"]), int(f["grid"]))
+        return config, np.asarray(f["database"], np.float32), config.dim
+
+    return _read_database_file(map_, COLOUR_FILE, read, "colour layouts", ColourError)
+
+
+def _read_database_file(map_: Map, name: str, read, what: str, error: type[Exception]) -> tuple | None:
+    """(settings, database (N, dim) float32) from `read(npz)` -> (settings, database, dim) of
+    `MAP/name`, or None when the map has no such file; a `MapError` naming the file and saying how
+    to remake it when it cannot be read (`error`: the settings' own) or does not fit the map."""
+    path = Path(map_.root) / name
     if not path.exists():
         return None
     try:
         with np.load(path) as f:
-            book = VladCodebook(np.asarray(f["centres"], np.float32), float(f["power"]))
-            database = np.asarray(f["database"], np.float32)
-    except (OSError, ValueError, KeyError, EOFError, VladError) as e:
+            settings, database, dim = read(f)
+    except (OSError, ValueError, KeyError, EOFError, error) as e:
         raise MapError(f"{path}: cannot be read ({e}); run `dinloc train-retrieval {map_.root}` again") from None
-    if database.shape != (len(map_.db_names), book.dim):
-        raise MapError(f"{path}: VLADs {database.shape} do not fit the map's {len(map_.db_names)} images of "
-                       f"{book.dim}-D; run `dinloc train-retrieval {map_.root}` again")
-    return book, database
+    if database.shape != (len(map_.db_names), dim):
+        raise MapError(f"{path}: {what} {database.shape} do not fit the map's {len(map_.db_names)} images of "
+                       f"{dim}-D; run `dinloc train-retrieval {map_.root}` again")
+    return settings, database
 
 
 def _write_json(path: Path, data: dict) -> None:
@@ -213,4 +259,15 @@ def vlad_if_any(map_: Map) -> tuple[VladCodebook, np.ndarray] | None:
         warnings.warn(f"{map_.root}: the map's retrieval head has no VLAD of the local features beside it "
                       f"(trained before the VLAD cue): retrieving by the head alone; `dinloc train-retrieval "
                       f"{map_.root}` adds it", stacklevel=2)
+    return found
+
+
+def colour_if_any(map_: Map) -> tuple[ColourConfig, np.ndarray] | None:
+    """`load_colour` for learned retrieval, with a warning when the map has none (trained before the
+    colour cue): retrieval then goes without it, as it did then."""
+    found = load_colour(map_)
+    if found is None:
+        warnings.warn(f"{map_.root}: the map's retrieval head has no colour layouts beside it (trained before "
+                      f"the colour cue): retrieving without them; `dinloc train-retrieval {map_.root}` adds them",
+                      stacklevel=2)
     return found

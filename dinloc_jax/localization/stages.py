@@ -23,7 +23,7 @@ import numpy as np
 from dinloc_jax.data.dataset import DatasetError
 from dinloc_jax.features.local import Features, match_many
 from dinloc_jax.features.retrieval import cosine_similarity
-from dinloc_jax.features.similarity_ranking import SimilarityPart, top_k_weighted
+from dinloc_jax.features.similarity_ranking import SimilarityPart, exact_weighted_similarity, top_k_weighted
 from dinloc_jax.geometry import ransac as pnp
 
 # The stages' typed values and the later steps live in their own modules; `stages` is the one
@@ -176,19 +176,23 @@ def query_keypoints(features: Features, query_masks: QueryMasks | None, pad_to: 
 
 def retrieve(describer, rgb: np.ndarray, keep: np.ndarray | None, database_desc: np.ndarray, k: int,
              local_similarity: np.ndarray | None = None, *, local: SimilarityPart | None = None,
-             database_norm: float | None = None) -> Retrieved:
+             colour: SimilarityPart | None = None, database_norm: float | None = None) -> Retrieved:
     """Top-k database images by the global descriptor (line 16); `keep` (H, W) bool leaves the
     other pixels out of the query's descriptor (None: the whole image). The VLAD cue of learned
     retrieval, optional, is added to the descriptor's cosine similarity before ranking: `local`, a
     `SimilarityPart` (query VLAD, database VLADs, weight), or `local_similarity` (N,) precomputed;
-    the similarities returned are the sums. `database_norm`: the largest row norm of
-    `database_desc` (None: computed). Ties by index; the same on any CPU (`top_k_weighted`)."""
+    the similarities returned are the sums; `colour`, the colour-layout cue's `SimilarityPart`, is
+    added the same way. `database_norm`: the largest row norm of `database_desc` (None: computed).
+    Ties by index; the same on any CPU (`top_k_weighted`)."""
     g = describer(rgb, keep)
     parts = [SimilarityPart(g, database_desc, 1.0, database_norm)]
+    extra = [colour] if colour is not None else []
     if local_similarity is None:
-        idx, sim = top_k_weighted(parts + ([local] if local is not None else []), k)
+        idx, sim = top_k_weighted(parts + ([local] if local is not None else []) + extra, k)
         return Retrieved(idx, sim.astype(np.float32))
     sim = cosine_similarity(g[None], database_desc)[0] + np.asarray(local_similarity, np.float64)
+    if extra:
+        sim = sim + exact_weighted_similarity(extra)
     idx = np.argsort(-sim, kind="stable")[:k]
     return Retrieved(idx, sim[idx].astype(np.float32))
 
