@@ -469,3 +469,8 @@ def test_a_run_resumes_across_a_new_setting_at_its_default():
     assert _same_settings(old, head_only)
     global_old = {**old, "config": {**old["config"], "retrieval": "global"}}
     assert _same_settings(global_old, {**new, "config": asdict(LocalizeConfig(variant="d-inloc", retrieval="global"))})
+    before_colour = json.loads(json.dumps(new))
+    del before_colour["config"]["retrieval_colour_weight"]        # a learned run from before the colour cue
+    assert not _same_settings(before_colour, new)
+    no_colour = {**new, "config": asdict(LocalizeConfig(variant="d-inloc", retrieval_colour_weight=0.0))}
+    assert _same_settings(before_colour, no_colour)
