@@ -6,7 +6,7 @@ from __future__ import annotations
 
 
 def cmd_train_retrieval(args) -> int:
-    from dinloc_jax.features.colour_histogram import ColourConfig
+    from dinloc_jax.features.colour_layout import ColourConfig
     from dinloc_jax.features.local_vlad import VladConfig
     from dinloc_jax.features.retrieval_head import WhiteningConfig
     from dinloc_jax.localization.retrieval_training import COLOUR_FILE, HEAD_FILE, VLAD_FILE, train_retrieval
@@ -33,7 +33,7 @@ def cmd_train_retrieval(args) -> int:
 def train_retrieval_parser(sub) -> None:
     """`dinloc train-retrieval MAP [--dim D] [--shrinkage S] [--positive-overlap P] [--negative-overlap N]
     [--vlad-words W] [--colour-bins B] [--colour-grid G]`."""
-    from dinloc_jax.features.colour_histogram import ColourConfig
+    from dinloc_jax.features.colour_layout import ColourConfig
     from dinloc_jax.features.local_vlad import VladConfig
     from dinloc_jax.features.retrieval_head import WhiteningConfig
 

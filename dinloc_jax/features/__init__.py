@@ -10,7 +10,7 @@ _SUBMODULES = (
     "local",
     "efficientnet",
     "retrieval",
-    "colour_histogram",
+    "colour_layout",
 )
 _EXPORTS = {
     "BACKENDS": "dinloc_jax.features.local",
@@ -35,10 +35,10 @@ _EXPORTS = {
     "cosine_similarity": "dinloc_jax.features.retrieval",
     "top_k": "dinloc_jax.features.retrieval",
     "recall_at_k": "dinloc_jax.features.retrieval",
-    "ColourConfig": "dinloc_jax.features.colour_histogram",
-    "ColourError": "dinloc_jax.features.colour_histogram",
-    "colour_histogram": "dinloc_jax.features.colour_histogram",
-    "colour_histograms": "dinloc_jax.features.colour_histogram",
+    "ColourConfig": "dinloc_jax.features.colour_layout",
+    "ColourError": "dinloc_jax.features.colour_layout",
+    "colour_histogram": "dinloc_jax.features.colour_layout",
+    "colour_histograms": "dinloc_jax.features.colour_layout",
 }
 __all__ = [
     "BACKENDS",

@@ -40,7 +40,7 @@ class LocalizeConfig:
     retrieval_vlad_weight: float = 1.0  # learned retrieval ranks by head similarity + this x the VLAD similarity
     #                                  of the local features (`features.local_vlad`; 0: the head alone)
     retrieval_colour_weight: float = 2.0  # ... + this x the similarity of the colour layouts
-    #                                  (`features.colour_histogram`; 0: none; chosen on medium seed 0,
+    #                                  (`features.colour_layout`; 0: none; chosen on medium seed 0,
     #                                  docs/results/candidates.md, session 14)
     candidates: int = 10             # poses verified by rendering (l)
     prune: str | None = None         # a ranker checkpoint without render cues (`dinloc train-ranker --before-render`)

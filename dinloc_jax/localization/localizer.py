@@ -19,7 +19,7 @@ import jax
 import numpy as np
 
 from dinloc_jax.data.dataset import load
-from dinloc_jax.features.colour_histogram import colour_histogram
+from dinloc_jax.features.colour_layout import colour_histogram
 from dinloc_jax.features.local import Extractor, FeatureCache, Features
 from dinloc_jax.features.retrieval import GlobalDescriptor
 from dinloc_jax.features.similarity_ranking import SimilarityPart, exact_weighted_similarity, max_row_norm
@@ -209,7 +209,7 @@ class Localizer:
         return SimilarityPart(book.describe(desc), database, self.config.retrieval_vlad_weight, self.vlad_norm)
 
     def colour_part(self, rgb: np.ndarray, keep: np.ndarray | None) -> SimilarityPart | None:
-        """The colour term of learned retrieval: the photo's colour layout (`features.colour_histogram`)
+        """The colour term of learned retrieval: the photo's colour layout (`features.colour_layout`)
         on `keep` (H, W) bool pixels, the database's and `config.retrieval_colour_weight`; None when
         retrieval uses no colour (global retrieval, a map without layouts, weight 0)."""
         if self.colour is None:

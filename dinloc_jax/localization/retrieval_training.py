@@ -7,7 +7,7 @@ is written to `MAP/retrieval.npz` (mean, projection) with `MAP/retrieval.json` (
 pair counts, seconds); `load_retrieval_head` reads it back. Beside it, the VLAD codebook of the
 map's local features (`features.local_vlad`) and the database images' VLADs go to
 `MAP/retrieval_vlad.npz` (`load_vlad`), and the database images' colour layouts
-(`features.colour_histogram`) to `MAP/retrieval_colour.npz` (`load_colour`): learned retrieval ranks
+(`features.colour_layout`) to `MAP/retrieval_colour.npz` (`load_colour`): learned retrieval ranks
 by the weighted sum of the three similarities.
 """
 
@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from dinloc_jax.data.dataset import load
-from dinloc_jax.features.colour_histogram import ColourConfig, ColourError, colour_histogram
+from dinloc_jax.features.colour_layout import ColourConfig, ColourError, colour_histogram
 from dinloc_jax.features.local import FeatureCache
 from dinloc_jax.features.local_vlad import VladCodebook, VladConfig, VladError, learn_codebook
 from dinloc_jax.features.retrieval_head import RetrievalHead, RetrievalHeadError, WhiteningConfig, learn_whitening
@@ -162,7 +162,7 @@ def load_vlad(map_: Map) -> tuple[VladCodebook, np.ndarray] | None:
 
 
 def describe_colour(map_: Map, config: ColourConfig = ColourConfig(), progress: bool = False) -> dict:
-    """The colour layout (`features.colour_histogram`) of every database image of the map, written
+    """The colour layout (`features.colour_layout`) of every database image of the map, written
     to `MAP/retrieval_colour.npz` (bins, grid, database (N, dim) float16); returns {"bins", "grid",
     "dim", "seconds"}."""
     from tqdm import tqdm

@@ -1,4 +1,4 @@
-"""The colour-layout retrieval cue (features.colour_histogram, retrieval_training.describe_colour /
+"""The colour-layout retrieval cue (features.colour_layout, retrieval_training.describe_colour /
 load_colour, the Localizer's colour term): histograms against a float64 `np.histogramdd`
 reference on random images and masks, cells of sizes the grid does not divide, the Bhattacharyya
 identity, edge cases (no kept pixel, a cell with none, bad inputs and settings), and the map's
@@ -11,7 +11,7 @@ import shutil
 import numpy as np
 import pytest
 
-from dinloc_jax.features.colour_histogram import ColourConfig, ColourError, colour_histogram, colour_histograms
+from dinloc_jax.features.colour_layout import ColourConfig, ColourError, colour_histogram, colour_histograms
 
 
 def _reference(rgb, keep, bins, grid):
