@@ -82,19 +82,15 @@ def split_recall(loc: Localizer, dataset_root: Path, split: str, ks: list[int], 
             if "instances" in {p.name for p in ds[split].root.iterdir()} else None
         for how, keep in (("unmasked", None), ("masked", None if qm is None else ~qm.dynamic)):
             g = loc.describer(rgb, keep)
-            pairs = [(how, g, loc.map.global_desc)]
+            sims = {how: cosine_similarity(g[None], loc.map.global_desc)[0]}      # each term computed once
             if head is not None:
-                pairs.append((f"learned {how}", head.apply(g), db_learned))
+                sims[f"learned {how}"] = cosine_similarity(head.apply(g)[None], db_learned)[0]
             if vlad is not None:
-                pairs.append((f"learned+vlad {how}", head.apply(g), db_learned))
+                sims[f"learned+vlad {how}"] = sims[f"learned {how}"] + loc.local_similarity(features, keep)
             if colour:
-                pairs.append((f"learned+vlad+colour {how}", head.apply(g), db_learned))
-            for label, q, db in pairs:
-                sim = cosine_similarity(q[None], db)[0]
-                if label.startswith("learned+vlad"):
-                    sim = sim + loc.local_similarity(features, keep)
-                if label.startswith("learned+vlad+colour"):
-                    sim = sim + exact_weighted_similarity([loc.colour_part(rgb, keep)])
+                sims[f"learned+vlad+colour {how}"] = (sims[f"learned+vlad {how}"]
+                                                      + exact_weighted_similarity([loc.colour_part(rgb, keep)]))
+            for label, sim in sims.items():
                 order = np.lexsort((np.arange(len(sim)), -sim))
                 orders = {label: order}
                 if label == "learned+vlad masked" and rerank:

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from dinloc_jax.data.dataset import load
-from dinloc_jax.features.colour_layout import ColourConfig, ColourError, colour_histogram
+from dinloc_jax.features.colour_layout import ColourConfig, ColourError, colour_histograms
 from dinloc_jax.features.local import FeatureCache
 from dinloc_jax.features.local_vlad import VladCodebook, VladConfig, VladError, learn_codebook
 from dinloc_jax.features.retrieval_head import RetrievalHead, RetrievalHeadError, WhiteningConfig, learn_whitening
@@ -169,8 +169,8 @@ def describe_colour(map_: Map, config: ColourConfig = ColourConfig(), progress: 
 
     t0 = time.perf_counter()
     ds = load(map_.info["dataset"], splits=("db",), check_files=False)
-    database = np.stack([colour_histogram(ds.read_rgb("db", str(n)), None, config)
-                         for n in tqdm(map_.db_names, desc="colour layouts", unit="img", disable=not progress)])
+    database = colour_histograms((ds.read_rgb("db", str(n)) for n in tqdm(map_.db_names, desc="colour layouts",
+                                                                         unit="img", disable=not progress)), config)
     tmp = Path(map_.root) / (COLOUR_FILE + ".tmp.npz")
     np.savez(tmp, bins=np.int64(config.bins), grid=np.int64(config.grid), database=database.astype(np.float16))
     os.replace(tmp, Path(map_.root) / COLOUR_FILE)

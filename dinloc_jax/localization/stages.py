@@ -185,14 +185,13 @@ def retrieve(describer, rgb: np.ndarray, keep: np.ndarray | None, database_desc:
     added the same way. `database_norm`: the largest row norm of `database_desc` (None: computed).
     Ties by index; the same on any CPU (`top_k_weighted`)."""
     g = describer(rgb, keep)
-    parts = [SimilarityPart(g, database_desc, 1.0, database_norm)]
-    extra = [colour] if colour is not None else []
     if local_similarity is None:
-        idx, sim = top_k_weighted(parts + ([local] if local is not None else []) + extra, k)
+        parts = [SimilarityPart(g, database_desc, 1.0, database_norm), local, colour]
+        idx, sim = top_k_weighted([p for p in parts if p is not None], k)
         return Retrieved(idx, sim.astype(np.float32))
     sim = cosine_similarity(g[None], database_desc)[0] + np.asarray(local_similarity, np.float64)
-    if extra:
-        sim = sim + exact_weighted_similarity(extra)
+    if colour is not None:
+        sim = sim + exact_weighted_similarity([colour])
     idx = np.argsort(-sim, kind="stable")[:k]
     return Retrieved(idx, sim[idx].astype(np.float32))
 
