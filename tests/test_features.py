@@ -95,7 +95,7 @@ def test_batched_mnn_equals_one_image_calls(mode, seed):
     a = np.abs(rng.normal(size=(400, 32))).astype(np.float32)
     a /= np.linalg.norm(a, axis=1, keepdims=True)
     dbs = []
-    for n in (350, 0, 120, 512, 3):            # different sizes, one empty image
+    for n in (350, 0, 120, 512, 3, 1):         # different sizes, one empty image, one of a single keypoint
         b = np.abs(np.concatenate([a[:n // 2] + 0.05 * rng.normal(size=(n // 2, 32)),
                                    rng.normal(size=(n - n // 2, 32))])).astype(np.float32)
         dbs.append(b / np.maximum(np.linalg.norm(b, axis=1, keepdims=True), 1e-12))
@@ -104,9 +104,6 @@ def test_batched_mnn_equals_one_image_calls(mode, seed):
     assert len(batched) == len(dbs)
     for b, got in zip(dbs, batched):
         assert np.array_equal(got, mutual_nearest_neighbours(a, b, **kw)), len(b)
-    for row_block in (1, 7, 1000):                  # blocks of the product: one row, a ragged last block, one block
-        again = batched_mutual_nearest_neighbours(a, dbs, row_block=row_block, **kw)
-        assert all(np.array_equal(x, y) for x, y in zip(batched, again)), row_block
     assert sum(len(m) for m in batched) > 50
     assert [m.shape for m in batched_mutual_nearest_neighbours(a[:0], dbs)] == [(0, 2)] * len(dbs)
     assert batched_mutual_nearest_neighbours(a, []) == []

@@ -164,7 +164,7 @@ class Extractor:
 def match_many(extractor: "Extractor", query: Features, others: list[Features], image_size: tuple[int, int]
                ) -> list[np.ndarray]:
     """Matches of `query` against each of `others` (the k retrieved database images): (M_i, 2)
-    int32 index pairs per image. Mutual-nearest-neighbour backends run as one batched product;
+    int32 index pairs per image. Mutual-nearest-neighbour backends: `batched_mutual_nearest_neighbours`;
     LightGlue backends one call per image."""
     if extractor.matcher is not None:
         return [extractor.match(query, b, image_size) for b in others]
@@ -172,65 +172,51 @@ def match_many(extractor: "Extractor", query: Features, others: list[Features], 
                                              **extractor.mnn_options)
 
 
-ROW_BLOCK = 128   # query rows a product block: (128, k Nmax) float32 is ~10 MB at k = 10, Nmax = 2048
-
-
 def batched_mutual_nearest_neighbours(da: np.ndarray, dbs: list[np.ndarray], min_similarity: float = 0.0,
-                                      max_ratio: float = 1.0, row_block: int = ROW_BLOCK) -> list[np.ndarray]:
-    """`mutual_nearest_neighbours(da, db)` for every db in `dbs` at once; returns k arrays (M_i, 2)
-    int32 equal to the one-image function's. The (Na, D) x (D, k Nmax) product (torch) runs in
-    blocks of `row_block` query rows, each reduced (NumPy's SIMD argmax: the best database keypoint
-    of every query keypoint and image) while it is still in cache, so the ~140 MB similarity
-    matrix is never written to memory; the reverse check runs only for the candidates that pass
-    the similarity (and ratio) test: their database rows against all query keypoints."""
+                                      max_ratio: float = 1.0) -> list[np.ndarray]:
+    """`mutual_nearest_neighbours(da, db)` for every db in `dbs` (the k retrieved images); returns
+    k arrays (M_i, 2) int32 equal to the one-image function's. Per image one (Na, D) x (D, Nb)
+    product (torch) into a buffer reused across the images (16 MB at 2048 x 2048), reduced by
+    NumPy's SIMD argmax (the best database keypoint of every query keypoint); the reverse check
+    runs only for the candidates that pass the similarity (and ratio) test: their database rows
+    against all query keypoints. One product an image ran 1.1-1.4x faster than one product over
+    all k images in row blocks, and as fast as kornia's `match_mnn` (`benchmarks/bench_matching.py`)."""
     import torch
 
-    k = len(dbs)
     sizes = [len(d) for d in dbs]
-    if k == 0:
+    if not dbs:
         return []
     if len(da) == 0 or max(sizes) == 0:
         return [np.zeros((0, 2), np.int32) for _ in dbs]
-    na, n_max, dim = len(da), max(sizes), da.shape[1]
-    pad = np.zeros((k, n_max, dim), np.float32)
-    for i, d in enumerate(dbs):
-        pad[i, :len(d)] = d
-    ta, tb = torch.from_numpy(np.ascontiguousarray(da, np.float32)), torch.from_numpy(pad)
-    tb_t = tb.reshape(k * n_max, dim).T
-    rows_n = min(row_block, na)
-    block = np.empty((rows_n, k, n_max), np.float32)
-    block_t = torch.from_numpy(block).reshape(rows_n, k * n_max)
-    best_b = np.empty((na, k), np.int64)
-    best = np.empty((na, k), np.float32)
-    second = np.empty((na, k), np.float32) if max_ratio < 1.0 else None
-    images = np.arange(k)[None]
-    for r0 in range(0, na, rows_n):
-        m = min(na, r0 + rows_n) - r0
-        torch.matmul(ta[r0:r0 + m], tb_t, out=block_t[:m])
-        sim = block[:m]
-        for i, n in enumerate(sizes):
-            if n < n_max:
-                sim[:, i, n:] = -np.inf                           # padding never wins
-        rows = np.arange(m)[:, None]
-        best_b[r0:r0 + m] = b = sim.argmax(2)
-        best[r0:r0 + m] = sim[rows, images, b]
-        if second is not None:
-            sim[rows, images, b] = -np.inf
-            second[r0:r0 + m] = sim.max(2)
-    passes = best >= min_similarity
-    if second is not None:
-        d1 = np.sqrt(np.maximum(2.0 - 2.0 * best, 0.0)).astype(np.float32)
-        d2 = np.sqrt(np.maximum(2.0 - 2.0 * second, 0.0)).astype(np.float32)
-        passes &= (d1 < np.float32(max_ratio) * d2) | ~(np.asarray(sizes) >= 2)[None]
+    na = len(da)
+    ta = torch.from_numpy(np.ascontiguousarray(da, np.float32))
+    buffer = np.empty(na * max(sizes), np.float32)
+    rows = np.arange(na)
     out = []
-    for i in range(k):
-        qi = np.nonzero(passes[:, i])[0]
-        if sizes[i] == 0 or len(qi) == 0:
+    for d in dbs:
+        n = len(d)
+        if n == 0:
             out.append(np.zeros((0, 2), np.int32))
             continue
-        bj = best_b[qi, i]
+        tb = torch.from_numpy(np.ascontiguousarray(d, np.float32))
+        sim = buffer[:na * n].reshape(na, n)
+        torch.matmul(ta, tb.T, out=torch.from_numpy(sim))
+        best_b = sim.argmax(1)
+        best = sim[rows, best_b]
+        passes = best >= min_similarity
+        if max_ratio < 1.0 and n >= 2:
+            sim[rows, best_b] = -np.inf
+            second = sim.max(1)
+            d1 = np.sqrt(np.maximum(2.0 - 2.0 * best, 0.0)).astype(np.float32)
+            d2 = np.sqrt(np.maximum(2.0 - 2.0 * second, 0.0)).astype(np.float32)
+            passes &= d1 < np.float32(max_ratio) * d2
+        qi = np.nonzero(passes)[0]
+        if len(qi) == 0:
+            out.append(np.zeros((0, 2), np.int32))
+            continue
+        bj = best_b[qi]
         cols, inv = np.unique(bj, return_inverse=True)
-        best_a = (tb[i, torch.from_numpy(cols)] @ ta.T).max(1).indices.numpy()   # rows, as the one-image MNN
+        best_a = (tb[torch.from_numpy(cols)] @ ta.T).max(1).indices.numpy()   # rows, as the one-image MNN
         ok = best_a[inv] == qi
         out.append(np.stack([qi[ok], bj[ok]], 1).astype(np.int32))
     return out

@@ -232,11 +232,17 @@ def ransac_from_hypotheses(hyp: PnPHypotheses, uv: Float[Array, "N 2"], X: Float
                                num_samples)
 
 
+# P3P on (H, 3, 3) samples under its own jit: its trace does not depend on the number of
+# correspondences, so a problem padded to another size re-traces only the sampling and scoring
+# around it (the first query of a new padding bucket: 2.2-3.6 s -> less than half of it)
+_p3p_many = jax.jit(jax.vmap(p3p))
+
+
 def _draw_hypotheses(key, num, order, n_s, rays, X, preemptive_points) -> PnPHypotheses:
     """`num` minimal samples solved at once and the random subset (valid points) that ranks them."""
     k_sample, k_sub = jax.random.split(key)
     triples = order[_distinct_triples(k_sample, n_s, num)]
-    Rs, ts, oks = jax.vmap(p3p)(rays[triples], X[triples])
+    Rs, ts, oks = _p3p_many(rays[triples], X[triples])
     P = min(preemptive_points, X.shape[0])
     sub = order[jnp.minimum((jax.random.uniform(k_sub, (P,)) * n_s).astype(jnp.int32), n_s - 1)]
     return PnPHypotheses(Rs.reshape(-1, 3, 3), ts.reshape(-1, 3), oks.reshape(-1), sub)
