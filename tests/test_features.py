@@ -109,6 +109,23 @@ def test_batched_mnn_equals_one_image_calls(mode, seed):
     assert batched_mutual_nearest_neighbours(a, []) == []
 
 
+def test_mnn_repeated_descriptors_match_once(seed):
+    """Exact ties (a descriptor repeated in the query, a column with two maximal rows): each
+    database keypoint is matched once, to the first of the tied rows, in both functions."""
+    from dinloc_jax.features.local import batched_mutual_nearest_neighbours
+
+    rng = np.random.default_rng(seed)
+    b = rng.normal(size=(60, 16)).astype(np.float32)
+    b /= np.linalg.norm(b, axis=1, keepdims=True)
+    a = np.concatenate([b[:20], b[:20], rng.normal(size=(5, 16)).astype(np.float32)])   # rows i and i + 20 tie
+    a[40:] /= np.linalg.norm(a[40:], axis=1, keepdims=True)
+    one = mutual_nearest_neighbours(a, b)
+    assert np.array_equal(batched_mutual_nearest_neighbours(a, [b])[0], one)
+    assert len(np.unique(one[:, 1])) == len(one)                 # a database keypoint at most once
+    assert {(i, i) for i in range(20)} <= {tuple(p) for p in one.tolist()}
+    assert not set(range(20, 40)) & set(one[:, 0].tolist())      # the repeats lose the tie
+
+
 @pytest.mark.shared_data
 @pytest.mark.parametrize("backend", ["xfeat+mnn", "sift+mnn"])
 def test_map_pair_matching_in_batches_equals_pair_by_pair(backend, seed):

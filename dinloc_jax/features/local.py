@@ -177,10 +177,9 @@ def batched_mutual_nearest_neighbours(da: np.ndarray, dbs: list[np.ndarray], min
     """`mutual_nearest_neighbours(da, db)` for every db in `dbs` (the k retrieved images); returns
     k arrays (M_i, 2) int32 equal to the one-image function's. Per image one (Na, D) x (D, Nb)
     product (torch) into a buffer reused across the images (16 MB at 2048 x 2048), reduced by
-    NumPy's SIMD argmax (the best database keypoint of every query keypoint); the reverse check
-    runs only for the candidates that pass the similarity (and ratio) test: their database rows
-    against all query keypoints. One product an image ran 1.1-1.4x faster than one product over
-    all k images in row blocks, and as fast as kornia's `match_mnn` (`benchmarks/bench_matching.py`)."""
+    NumPy's SIMD row argmax and column max (`_mutual_from_similarity`). One product an image ran
+    1.25-1.5x faster than one padded product over all k images in row blocks, and 1.0-1.6x
+    kornia's `match_mnn` (`benchmarks/bench_matching.py`)."""
     import torch
 
     sizes = [len(d) for d in dbs]
@@ -191,34 +190,14 @@ def batched_mutual_nearest_neighbours(da: np.ndarray, dbs: list[np.ndarray], min
     na = len(da)
     ta = torch.from_numpy(np.ascontiguousarray(da, np.float32))
     buffer = np.empty(na * max(sizes), np.float32)
-    rows = np.arange(na)
     out = []
     for d in dbs:
-        n = len(d)
-        if n == 0:
+        if len(d) == 0:
             out.append(np.zeros((0, 2), np.int32))
             continue
-        tb = torch.from_numpy(np.ascontiguousarray(d, np.float32))
-        sim = buffer[:na * n].reshape(na, n)
-        torch.matmul(ta, tb.T, out=torch.from_numpy(sim))
-        best_b = sim.argmax(1)
-        best = sim[rows, best_b]
-        passes = best >= min_similarity
-        if max_ratio < 1.0 and n >= 2:
-            sim[rows, best_b] = -np.inf
-            second = sim.max(1)
-            d1 = np.sqrt(np.maximum(2.0 - 2.0 * best, 0.0)).astype(np.float32)
-            d2 = np.sqrt(np.maximum(2.0 - 2.0 * second, 0.0)).astype(np.float32)
-            passes &= d1 < np.float32(max_ratio) * d2
-        qi = np.nonzero(passes)[0]
-        if len(qi) == 0:
-            out.append(np.zeros((0, 2), np.int32))
-            continue
-        bj = best_b[qi]
-        cols, inv = np.unique(bj, return_inverse=True)
-        best_a = (tb[torch.from_numpy(cols)] @ ta.T).max(1).indices.numpy()   # rows, as the one-image MNN
-        ok = best_a[inv] == qi
-        out.append(np.stack([qi[ok], bj[ok]], 1).astype(np.int32))
+        sim = buffer[:na * len(d)].reshape(na, len(d))
+        torch.matmul(ta, torch.from_numpy(np.ascontiguousarray(d, np.float32)).T, out=torch.from_numpy(sim))
+        out.append(_mutual_from_similarity(sim, min_similarity, max_ratio))
     return out
 
 
@@ -226,23 +205,40 @@ def mutual_nearest_neighbours(da: np.ndarray, db: np.ndarray, min_similarity: fl
                               max_ratio: float = 1.0) -> np.ndarray:
     """Mutual nearest neighbours by dot product of (Na, D) and (Nb, D) unit descriptors;
     returns (M, 2) int32 index pairs with similarity >= min_similarity and, when max_ratio < 1,
-    Lowe's ratio test: distance to the nearest < max_ratio x distance to the second nearest in b."""
+    Lowe's ratio test: distance to the nearest < max_ratio x distance to the second nearest in b
+    (`_mutual_from_similarity`)."""
     import torch
 
     if len(da) == 0 or len(db) == 0:
         return np.zeros((0, 2), np.int32)
-    ta, tb = torch.from_numpy(da), torch.from_numpy(db)
-    sim = ta @ tb.T
-    best_b = sim.max(1).indices
-    best_a = (tb @ ta.T).max(1).indices       # row reductions: a column argmax is 3-4x slower on CPU
-    ia = torch.arange(len(da))
-    ok = (best_a[best_b] == ia) & (sim[ia, best_b] >= min_similarity)
-    if max_ratio < 1.0 and len(db) >= 2:
-        top2 = sim.topk(2, dim=1).values
-        dist = (2.0 - 2.0 * top2).clamp(min=0.0).sqrt()             # unit vectors: |a-b|^2 = 2 - 2 a.b
-        ok &= dist[:, 0] < max_ratio * dist[:, 1]
-    return torch.stack([ia[ok], best_b[ok]], 1).numpy().astype(np.int32)
+    sim = (torch.from_numpy(np.ascontiguousarray(da, np.float32))
+           @ torch.from_numpy(np.ascontiguousarray(db, np.float32)).T).numpy()
+    return _mutual_from_similarity(sim, min_similarity, max_ratio)
 
+
+def _mutual_from_similarity(sim: np.ndarray, min_similarity: float, max_ratio: float) -> np.ndarray:
+    """(M, 2) int32 pairs (i, j) of the (Na, Nb) float32 similarities `sim` (overwritten with the
+    ratio test) where j is row i's largest similarity (its first) and sim[i, j] is column j's
+    largest too, with sim[i, j] >= min_similarity and, when max_ratio < 1 and Nb >= 2, Lowe's ratio
+    on the distances of unit vectors (where several such rows tie at the column's maximum, e.g. a
+    repeated descriptor, the first). One pass for each direction: a row argmax and a column max (NumPy's SIMD
+    reductions; a column argmax is 30x slower), no second product."""
+    rows = np.arange(sim.shape[0])
+    column_max = sim.max(0)
+    best_b = sim.argmax(1)
+    best = sim[rows, best_b]
+    passes = (best >= min_similarity) & (best == column_max[best_b])
+    if max_ratio < 1.0 and sim.shape[1] >= 2:
+        sim[rows, best_b] = -np.inf
+        second = sim.max(1)
+        d1 = np.sqrt(np.maximum(2.0 - 2.0 * best, 0.0)).astype(np.float32)
+        d2 = np.sqrt(np.maximum(2.0 - 2.0 * second, 0.0)).astype(np.float32)
+        passes &= d1 < np.float32(max_ratio) * d2
+    qi = np.nonzero(passes)[0]
+    bj = best_b[qi]
+    _, first = np.unique(bj, return_index=True)             # one row a column: the first
+    keep = np.sort(first)
+    return np.stack([qi[keep], bj[keep]], 1).astype(np.int32)
 
 class FeatureCache:
     """HDF5 store of features per image, `<dir>/features-<backend>.h5`, group `<split>/<name>`.
