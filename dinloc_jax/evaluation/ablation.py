@@ -64,10 +64,6 @@ class AblationError(ValueError):
     """Bad grid or inputs (the message names the argument or file)."""
 
 
-
-
-
-
 # ----------------------------------------------------------------------------------------- grid
 def parse_grid(items: list[str] | None) -> dict[str, tuple]:
     """['gamma=100,400', 'pnp_threshold_px=4,8'] -> {field: values}; None or [] -> DEFAULT_GRID."""
@@ -96,14 +92,6 @@ def grid_settings(grid: dict[str, tuple], base: LocalizeConfig) -> list[Localize
     """Every combination of the grid's values on top of `base` (row-major in GRID_FIELDS order)."""
     fields = [f for f in GRID_FIELDS if f in grid]
     return [replace(base, **dict(zip(fields, combo))) for combo in itertools.product(*(grid[f] for f in fields))]
-
-
-
-
-
-
-
-
 
 
 # --------------------------------------------------------------------------------- the batch
@@ -329,13 +317,5 @@ def _run_ablation(map_root, dataset_root, split: str, out: Path, grid: dict, bas
     plot_heatmaps(rows, grid, base, out)
     write_text_atomic(out / "timings.json", json.dumps(seconds, indent=1))
     return AblationOutput(settings, rows, names, results, seconds)
-
-
-
-
-
-
-
-
 
 

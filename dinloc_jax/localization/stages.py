@@ -122,10 +122,6 @@ def _pnp_kernel(threshold_px: float, num_hypotheses: int, confidence: float):
         confidence=confidence), in_axes=(0, 0, 0, 0, None)))
 
 
-
-
-
-
 # ------------------------------------------------------------------------------------ stages
 def read_query(dataset, split: str, name: str, size: tuple[int, int]) -> np.ndarray:
     """The query photo (H, W, 3) uint8; size = (W, H) the map's. Fails with `unreadable_image`
@@ -299,29 +295,5 @@ def shortlist(poses: PoseCandidates, l: int) -> np.ndarray:
     retrieval order)."""
     order = np.argsort(-np.where(poses.success, poses.num_inliers, -1), kind="stable")
     return np.array([int(j) for j in order if poses.success[j]][:l], np.int64)
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
 
 

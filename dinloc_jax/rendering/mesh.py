@@ -61,7 +61,6 @@ def camera_rays(K, poses, width: int, height: int, offsets):
     return mi.Ray3f(o, mi.Vector3f(d[0] / norm, d[1] / norm, d[2] / norm)), norm
 
 
-
 class ColoredMeshRenderer:
     """vertices (V, 3) m, faces (F, 3), colours (V, 3) uint8 sRGB."""
 

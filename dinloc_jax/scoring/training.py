@@ -62,32 +62,6 @@ RANK_MARGIN = 0.05                # target gap below which two candidates are no
 RANK_TEMPERATURE = 0.05
 
 
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
 def pairwise_ranking_loss(pred, target, valid, margin: float = RANK_MARGIN, temperature: float = RANK_TEMPERATURE):
     """Ranking loss of one query's candidates, pred / target / valid (P,): over the ordered pairs
     (i, j) of valid candidates with target_j - target_i > margin, the mean of
