@@ -177,9 +177,9 @@ def batched_mutual_nearest_neighbours(da: np.ndarray, dbs: list[np.ndarray], min
     """`mutual_nearest_neighbours(da, db)` for every db in `dbs` (the k retrieved images); returns
     k arrays (M_i, 2) int32 equal to the one-image function's. Per image one (Na, D) x (D, Nb)
     product (torch) into a buffer reused across the images (16 MB at 2048 x 2048), reduced by
-    NumPy's SIMD row argmax and column max (`_mutual_from_similarity`). One product an image ran
-    1.25-1.5x faster than one padded product over all k images in row blocks, and 1.0-1.6x
-    kornia's `match_mnn` (`benchmarks/bench_matching.py`)."""
+    NumPy's SIMD row argmax and column max (`_mutual_from_similarity`): 1.8-2.4x faster than one
+    padded product over all k images in row blocks plus a reverse product, 1.3-1.9x kornia's
+    `match_mnn` (`benchmarks/bench_matching.py`)."""
     import torch
 
     sizes = [len(d) for d in dbs]
@@ -221,8 +221,8 @@ def _mutual_from_similarity(sim: np.ndarray, min_similarity: float, max_ratio: f
     ratio test) where j is row i's largest similarity (its first) and sim[i, j] is column j's
     largest too, with sim[i, j] >= min_similarity and, when max_ratio < 1 and Nb >= 2, Lowe's ratio
     on the distances of unit vectors (where several such rows tie at the column's maximum, e.g. a
-    repeated descriptor, the first). One pass for each direction: a row argmax and a column max (NumPy's SIMD
-    reductions; a column argmax is 30x slower), no second product."""
+    repeated descriptor, the first). One pass for each direction: a row argmax and a column max
+    (NumPy's SIMD reductions; a column argmax is 30x slower), no second product."""
     rows = np.arange(sim.shape[0])
     column_max = sim.max(0)
     best_b = sim.argmax(1)
