@@ -6,9 +6,10 @@ checked equal to the one-image reference (`mutual_nearest_neighbours`) before it
     python benchmarks/bench_matching.py [--k 10] [--dim 64] [--sizes 2048x2048 1024x1024 2048x1200]
                                         [--repeats 9] [--seed 0]
 
-Beside the peer, the design this library used until session 15 of round 5: one (Na, D) x (D, k Nmax) product over
-all k images, padded, in blocks of 128 query rows. The rows alternate within each repeat (quiet
-machine or not, each repeat sees the same load). Descriptors: fresh random unit vectors (seed
+Beside the peer, the design this library used until session 15 of round 5: one (Na, D) x
+(D, k Nmax) product over all k images, padded, in blocks of 128 query rows, and a second product
+for the reverse check. The rows alternate within each repeat (quiet machine or not, each repeat
+sees the same load). Descriptors: fresh random unit vectors (seed
 printed); the cost depends on the sizes, not the values.
 """
 

@@ -234,7 +234,7 @@ def ransac_from_hypotheses(hyp: PnPHypotheses, uv: Float[Array, "N 2"], X: Float
 
 # P3P on (H, 3, 3) samples under its own jit: its trace does not depend on the number of
 # correspondences, so a problem padded to another size re-traces only the sampling and scoring
-# around it (the first query of a new padding bucket: 2.2-3.6 s -> less than half of it)
+# around it (the first problem of a new padding bucket: 2.2-2.7 s -> 1.75 s alone, ~1 s in the pipeline)
 _p3p_many = jax.jit(jax.vmap(p3p))
 
 

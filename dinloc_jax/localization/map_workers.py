@@ -79,8 +79,8 @@ def _match_chunk(state, pairs: list[tuple[str, str]]) -> list:
 def match_pairs(extractor: Extractor, feats: dict, pairs: list[tuple[str, str]], size: tuple[int, int],
                 done=None) -> list:
     """Matches (M, 2) int32 of each name pair (a, b), in order; consecutive pairs with the same a run
-    as one batch (`match_many`: one product for the mutual-nearest-neighbour backends, ~3x faster than
-    pair by pair on a CPU, the same matches). `done(n)`, optional, is told of each batch's n pairs."""
+    as one batch (`match_many`: `batched_mutual_nearest_neighbours` for the mutual-nearest-neighbour
+    backends, the same matches as pair by pair). `done(n)`, optional, is told of each batch's n pairs."""
     out = []
     for a, group in itertools.groupby(pairs, key=lambda p: p[0]):
         others = [feats[b] for _, b in group]
