@@ -167,6 +167,34 @@ def test_ransac_vmap_equals_single_calls(seed):
         assert int(batched.num_inliers[i]) == int(r.num_inliers)
 
 
+@pytest.mark.slow
+def test_pipeline_kernels_equal_one_jit_of_the_fixed_path(seed):
+    """`stages.pnp_hypotheses_kernel` (sampling per padding N, P3P compiled once for all N) then
+    `pnp_finish_kernel` give bit for bit what one jit of the vmapped fixed path gives, for padded
+    batches with invalid rows, an all-invalid problem and a padding below three points."""
+    from dinloc_jax.localization import stages
+
+    rng = np.random.default_rng(seed)
+    K = jnp.asarray(K_SMALL, jnp.float32)
+    one_jit = jax.jit(jax.vmap(lambda k, a, b, c: ransac_pnp(k, a, b, c, K, num_hypotheses=64, adaptive=False)))
+    for n in (2, 300):
+        probs = [make_problem(rng, N=n) for _ in range(3)]
+        obs = jnp.asarray(np.stack([p[0] for p in probs]), jnp.float32)
+        X = jnp.asarray(np.stack([p[1] for p in probs]), jnp.float32)
+        valid = rng.random((3, n)) > 0.3
+        valid[2] = False
+        valid = jnp.asarray(valid)
+        keys = jax.random.split(jax.random.PRNGKey(int(rng.integers(1 << 31))), 3)
+        hyp = stages.pnp_hypotheses_kernel(keys, obs, X, valid, K, num_hypotheses=64)
+        split = stages.pnp_finish_kernel(hyp, obs, X, valid, K, jnp.float32(8.0))
+        whole = one_jit(keys, obs, X, valid)
+        for name, a, b in zip(split._fields, split, whole):
+            assert np.array_equal(np.asarray(a), np.asarray(b)), (n, name)
+        assert not bool(split.success[2])
+        if n > 3:
+            assert bool(np.asarray(split.success[:2]).all()), n
+
+
 @pytest.mark.parametrize("case", ["too_few", "all_outliers", "collinear", "behind", "nan"])
 def test_ransac_edge_cases(case, seed):
     rng = np.random.default_rng(seed)

@@ -188,6 +188,15 @@ class PnPHypotheses(NamedTuple):
     subset: Int[Array, "P"]
 
 
+class PnPSamples(NamedTuple):
+    """Minimal samples before P3P: rays (S, 3, 3) (unit-depth camera rays of each sample's three
+    points), points (S, 3, 3) (their world points, m) and the indices (P,) of the ranking subset."""
+
+    rays: Float[Array, "S 3 3"]
+    points: Float[Array, "S 3 3"]
+    subset: Int[Array, "P"]
+
+
 def _sampling_frame(uv, valid, K):
     """Valid points first (stable order), the count sampled from (>= 3), the camera rays (N, 3)."""
     N = uv.shape[0]
@@ -201,15 +210,32 @@ def pnp_hypotheses(key: jax.Array, uv: Float[Array, "N 2"], X: Float[Array, "N 3
                    K: Float[Array, "3 3"], *, num_hypotheses: int = 512, preemptive_points: int = 128
                    ) -> PnPHypotheses:
     """`num_hypotheses` minimal samples of the valid points, solved by P3P (inputs as
-    `ransac_pnp`); deterministic given the key, independent of the padding N."""
+    `ransac_pnp`); deterministic given the key, independent of the padding N. Exactly
+    `hypotheses_from_samples(pnp_samples(...))` for N >= 3."""
     dt, uv, X, K, valid = _prepare(uv, X, valid, K)
     N = uv.shape[0]
     if N < 3:  # static shape: nothing to sample
         H, P = 4 * num_hypotheses, min(preemptive_points, N)
         return PnPHypotheses(jnp.broadcast_to(jnp.eye(3, dtype=dt), (H, 3, 3)), jnp.zeros((H, 3), dt),
                              jnp.zeros(H, bool), jnp.zeros(P, jnp.int32))
+    return hypotheses_from_samples(pnp_samples(key, uv, X, valid, K, num_hypotheses=num_hypotheses,
+                                               preemptive_points=preemptive_points))
+
+
+def pnp_samples(key: jax.Array, uv: Float[Array, "N 2"], X: Float[Array, "N 3"], valid: Bool[Array, "N"],
+                K: Float[Array, "3 3"], *, num_hypotheses: int = 512, preemptive_points: int = 128) -> PnPSamples:
+    """The half of `pnp_hypotheses` that depends on the padding N (>= 3): the minimal samples'
+    rays and points and the ranking subset. Jit it apart from `hypotheses_from_samples`, whose
+    compiled P3P then serves every N (the pipeline's `stages.pnp_hypotheses_kernel`)."""
+    dt, uv, X, K, valid = _prepare(uv, X, valid, K)
     order, n_s, rays = _sampling_frame(uv, valid, K)
-    return _draw_hypotheses(key, num_hypotheses, order, n_s, rays, X, preemptive_points)
+    return _draw_samples(key, num_hypotheses, order, n_s, rays, X, preemptive_points)
+
+
+def hypotheses_from_samples(samples: PnPSamples) -> PnPHypotheses:
+    """P3P on every minimal sample (`PnPSamples`, S samples): H = 4 S poses; independent of N."""
+    Rs, ts, oks = _p3p_many(samples.rays, samples.points)
+    return PnPHypotheses(Rs.reshape(-1, 3, 3), ts.reshape(-1, 3), oks.reshape(-1), samples.subset)
 
 
 def ransac_from_hypotheses(hyp: PnPHypotheses, uv: Float[Array, "N 2"], X: Float[Array, "N 3"],
@@ -234,18 +260,24 @@ def ransac_from_hypotheses(hyp: PnPHypotheses, uv: Float[Array, "N 2"], X: Float
 
 # P3P on (H, 3, 3) samples under its own jit: its trace does not depend on the number of
 # correspondences, so a problem padded to another size re-traces only the sampling and scoring
-# around it (the first problem of a new padding bucket: 2.2-2.7 s -> 1.75 s alone, ~1 s in the pipeline)
+# around it (Python tracing; XLA still compiles P3P into each enclosing kernel, which is why the
+# pipeline compiles it apart: `pnp_samples` / `hypotheses_from_samples`, `stages.pnp_hypotheses_kernel`)
 _p3p_many = jax.jit(jax.vmap(p3p))
+
+
+def _draw_samples(key, num, order, n_s, rays, X, preemptive_points) -> PnPSamples:
+    """`num` minimal samples of the `n_s` valid points (first in `order`) and the random subset
+    (valid points) that ranks their poses."""
+    k_sample, k_sub = jax.random.split(key)
+    triples = order[_distinct_triples(k_sample, n_s, num)]
+    P = min(preemptive_points, X.shape[0])
+    sub = order[jnp.minimum((jax.random.uniform(k_sub, (P,)) * n_s).astype(jnp.int32), n_s - 1)]
+    return PnPSamples(rays[triples], X[triples], sub)
 
 
 def _draw_hypotheses(key, num, order, n_s, rays, X, preemptive_points) -> PnPHypotheses:
     """`num` minimal samples solved at once and the random subset (valid points) that ranks them."""
-    k_sample, k_sub = jax.random.split(key)
-    triples = order[_distinct_triples(k_sample, n_s, num)]
-    Rs, ts, oks = _p3p_many(rays[triples], X[triples])
-    P = min(preemptive_points, X.shape[0])
-    sub = order[jnp.minimum((jax.random.uniform(k_sub, (P,)) * n_s).astype(jnp.int32), n_s - 1)]
-    return PnPHypotheses(Rs.reshape(-1, 3, 3), ts.reshape(-1, 3), oks.reshape(-1), sub)
+    return hypotheses_from_samples(_draw_samples(key, num, order, n_s, rays, X, preemptive_points))
 
 
 def _rank_hypotheses(hyp: PnPHypotheses, X, uv, valid, K, thr2, preemptive_keep):
@@ -298,15 +330,17 @@ def _local_optimisation(R, t, best_cost, K, X, uv, valid, n_valid, thr2, lo_roun
     """LO on the RANSAC winner (Gauss-Newton on its inliers, kept when the MSAC cost does not
     grow) and the final inliers / success flags."""
     dt = uv.dtype
-    for _ in range(lo_rounds):
+
+    def lo_round(_, carry):              # a loop, not unrolled: traced and compiled once
+        R, t, best_cost = carry
         r2, front = _squared_reprojection(R, t, K, X, uv)
         inl = valid & front & (r2 < thr2)
         R_new, t_new = _gauss_newton(R, t, K, X, uv, inl.astype(dt), lo_steps)
         c_new = _msac_cost(R_new, t_new, K, X, uv, valid, thr2)
         better = jnp.isfinite(c_new) & (c_new <= best_cost) & jnp.all(jnp.isfinite(R_new))
-        R = jnp.where(better, R_new, R)
-        t = jnp.where(better, t_new, t)
-        best_cost = jnp.where(better, c_new, best_cost)
+        return jnp.where(better, R_new, R), jnp.where(better, t_new, t), jnp.where(better, c_new, best_cost)
+
+    R, t, best_cost = jax.lax.fori_loop(0, lo_rounds, lo_round, (R, t, jnp.asarray(best_cost, dt)))
 
     r2, front = _squared_reprojection(R, t, K, X, uv)
     inliers = valid & front & (r2 < thr2)

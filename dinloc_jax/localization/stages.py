@@ -103,14 +103,33 @@ def _pnp_hypotheses(keys, uv, X, valid, K, num_hypotheses):
         keys, uv, X, valid)
 
 
+def _pnp_samples(keys, uv, X, valid, K, num_hypotheses):
+    return jax.vmap(lambda k, a, b, c: pnp.pnp_samples(k, a, b, c, K, num_hypotheses=num_hypotheses))(
+        keys, uv, X, valid)
+
+
 def _pnp_finish(hyp, uv, X, valid, K, threshold_px):
     return jax.vmap(lambda h, a, b, c: pnp.ransac_from_hypotheses(h, a, b, c, K, threshold_px=threshold_px))(
         hyp, uv, X, valid)
 
 
-# The fixed-sample PnP of the pipeline as two kernels (samples solved once, then finished for a
+_pnp_hypotheses_small = jax.jit(_pnp_hypotheses, static_argnames=("num_hypotheses",))
+_pnp_samples_kernel = jax.jit(_pnp_samples, static_argnames=("num_hypotheses",))
+_p3p_kernel = jax.jit(jax.vmap(pnp.hypotheses_from_samples))
+
+
+def pnp_hypotheses_kernel(keys: jax.Array, uv: jax.Array, X: jax.Array, valid: jax.Array, K: jax.Array, *,
+                          num_hypotheses: int) -> pnp.PnPHypotheses:
+    """`pnp_hypotheses` of B problems (keys (B,), uv (B, N, 2), X (B, N, 3), valid (B, N), K (3, 3)) as
+    two kernels: the sampling, compiled for each padding N, and P3P, compiled once for all N (the
+    larger part: ~4.6 of ~7 s of XLA compilation a new N on a 2-core CPU without the cache)."""
+    if uv.shape[1] < 3:
+        return _pnp_hypotheses_small(keys, uv, X, valid, K, num_hypotheses=num_hypotheses)
+    return _p3p_kernel(_pnp_samples_kernel(keys, uv, X, valid, K, num_hypotheses=num_hypotheses))
+
+
+# The fixed-sample PnP of the pipeline as kernels (samples solved once, then finished for a
 # threshold), so an ablation over thresholds runs the very same compiled code.
-pnp_hypotheses_kernel = jax.jit(_pnp_hypotheses, static_argnames=("num_hypotheses",))
 pnp_finish_kernel = jax.jit(_pnp_finish)
 
 
