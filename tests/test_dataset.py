@@ -49,3 +49,24 @@ def test_unreadable_image_names_file(copy):
 def test_missing_folder():
     with pytest.raises(dsm.DatasetError, match="does not exist"):
         dsm.load("/nonexistent/dataset")
+
+
+@pytest.mark.parametrize("dtype", ["uint8", "uint16", "int32", "int64", "uint32"])
+def test_instance_ids_equal_numpy_unique(dtype, seed):
+    """The bincount route and its fall-backs (negative ids, ids >= 2^20, empty, non-integer) give
+    np.unique's values and dtype."""
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+    hi = {"uint8": 255, "uint16": 65535}.get(dtype, 1 << 21)
+    images = [rng.integers(0, min(hi, 40), (37, 53)), rng.integers(0, hi, (37, 53)), np.zeros((5, 4)),
+              np.zeros((0, 3)), np.full((3, 3), 9)]
+    if dtype.startswith("int"):
+        images.append(rng.integers(-5, 5, (37, 53)))
+    for image in images:
+        a = image.astype(dtype)
+        got = dsm.instance_ids(a)
+        np.testing.assert_array_equal(got, np.unique(a))
+        assert got.dtype == np.unique(a).dtype
+    floats = rng.uniform(0, 3, (4, 4)).round()
+    np.testing.assert_array_equal(dsm.instance_ids(floats), np.unique(floats))

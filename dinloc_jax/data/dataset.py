@@ -90,10 +90,21 @@ class Dataset:
             raise DatasetError(f"{root / (name + '.png')}: size {ids.shape[1]} x {ids.shape[0]}, the dataset's "
                                f"intrinsics say {self.intrinsics.width} x {self.intrinsics.height}")
         table = _read_instance_table(root / f"{name}.json")
-        unknown = set(np.unique(ids).tolist()) - set(table) - {0}
+        unknown = set(instance_ids(ids).tolist()) - set(table) - {0}
         if unknown:
             raise DatasetError(f"{root / (name + '.png')}: instance ids {sorted(unknown)} missing from its .json")
         return ids, table
+
+
+def instance_ids(instances: np.ndarray) -> np.ndarray:
+    """The distinct values of an integer instance image (H, W), ascending, in its dtype: exactly
+    `np.unique(instances)`, by a bincount where the ids are non-negative and below 2^20 (~10x
+    faster than np.unique's sort on a 672 x 378 image), by np.unique otherwise."""
+    a = np.asarray(instances)
+    if a.size and np.issubdtype(a.dtype, np.integer) and a.dtype.itemsize <= 4:
+        if int(a.min()) >= 0 and int(a.max()) < 1 << 20:
+            return np.flatnonzero(np.bincount(a.ravel().astype(np.intp, copy=False))).astype(a.dtype)
+    return np.unique(a)
 
 
 def _read_instance_table(path: Path) -> dict[int, str]:

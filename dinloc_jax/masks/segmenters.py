@@ -11,7 +11,7 @@ from typing import Protocol
 
 import numpy as np
 
-from dinloc_jax.data.dataset import DatasetError
+from dinloc_jax.data.dataset import DatasetError, instance_ids
 from dinloc_jax.masks.criteria import DYNAMIC, STATIC, UNKNOWN
 from dinloc_jax.masks.yolo import YoloSegmenter, checkpoint_path
 
@@ -77,7 +77,7 @@ def compact_categories(instances: np.ndarray, table: dict[int, str], class_to_ca
     """Relabels instance ids to 0..m-1 (0 = background) and returns (instances (H, W) int32,
     category (num_instances,) int32). Classes missing from the table get `default`; ids
     beyond `num_instances` - 1 (more instances than the kernels' static size) become background."""
-    ids = np.unique(instances)
+    ids = instance_ids(instances)
     ids = ids[ids != 0]
     lut = np.zeros(int(instances.max(initial=0)) + 1, np.int32)
     lut[ids] = np.arange(1, len(ids) + 1)
