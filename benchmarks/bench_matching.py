@@ -19,6 +19,7 @@ import argparse
 import time
 
 import numpy as np
+from machine import describe
 from rich.console import Console
 from rich.table import Table
 
@@ -96,7 +97,7 @@ def main():
     ap.add_argument("--seed", type=int, default=None)
     args = ap.parse_args()
     seed = int(np.random.SeedSequence().entropy % 2**31) if args.seed is None else args.seed
-    print(f"seed {seed}")
+    print(f"seed {seed}; {describe()}")
     rng = np.random.default_rng(seed)
     table = Table(title=f"matching a query against k={args.k} images ({args.dim}-D unit descriptors), "
                         f"median of {args.repeats}, seconds")

@@ -23,6 +23,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from machine import describe
 from rich.console import Console
 from rich.table import Table
 from tqdm import tqdm
@@ -110,6 +111,7 @@ def main():
         table.add_row(s, f"{np.median(v):.3f}", f"{v.mean():.3f}", f"{100 * v.mean() / total_mean:.1f}%")
     table.add_row("total", f"{np.median(totals):.3f}", f"{total_mean:.3f}", "100%")
     console = Console(width=160)
+    console.print(describe())
     console.print(table)
     if cv_pnp:
         ours, cv = np.median(np.asarray(cv_pnp), axis=0)
