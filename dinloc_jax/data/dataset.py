@@ -98,7 +98,7 @@ class Dataset:
 
 def instance_ids(instances: np.ndarray) -> np.ndarray:
     """The distinct values of an integer instance image (H, W), ascending, in its dtype: exactly
-    `np.unique(instances)`, by a bincount where the ids are non-negative and below 2^20 (~10x
+    `np.unique(instances)`, by a bincount where the ids are non-negative and below 2^20 (~4x
     faster than np.unique's sort on a 672 x 378 image), by np.unique otherwise."""
     a = np.asarray(instances)
     if a.size and np.issubdtype(a.dtype, np.integer) and a.dtype.itemsize <= 4:
