@@ -23,10 +23,8 @@ if [ ! -x "$VENV/bin/python" ]; then
   "$PYTHON" -m venv "$VENV"
 fi
 "$VENV/bin/python" -m pip install -q --upgrade pip
-# --no-compile: no byte-compiling of all 2.8 GB of site-packages at install (~80 s of one core on a
-# 2-core machine); Python compiles what is imported, once, on first use.
-"$VENV/bin/python" -m pip install -q --no-compile -r requirements.txt
-"$VENV/bin/python" -m pip install -q --no-compile --no-deps -r requirements-nodeps.txt
+"$VENV/bin/python" -m pip install -q -r requirements.txt
+"$VENV/bin/python" -m pip install -q --no-deps -r requirements-nodeps.txt
 "$VENV/bin/python" -m pip install -q --no-deps --no-build-isolation -e .
 # Optional extras: DINLOC_EXTRAS="yolo" adds the YOLOv5s-seg segmenter (GPL-3.0; CI installs it).
 for extra in ${DINLOC_EXTRAS:-}; do
