@@ -166,7 +166,7 @@ def ransac_pnp(key: jax.Array, uv: Float[Array, "N 2"], X: Float[Array, "N 3"], 
     order, n_s, rays = _sampling_frame(uv, valid, K)
 
     def sample_round(k, num):
-        hyp = _draw_hypotheses(k, num, order, n_s, rays, X, preemptive_points)
+        hyp = hypotheses_from_samples(_draw_samples(k, num, order, n_s, rays, X, preemptive_points))
         return _rank_hypotheses(hyp, X, uv, valid, K, thr2, preemptive_keep)
 
     R, t, best_cost, num_samples = _adaptive_rounds(sample_round, key, uv, X, valid, K, n_valid, thr2, dt,
@@ -212,9 +212,9 @@ def pnp_hypotheses(key: jax.Array, uv: Float[Array, "N 2"], X: Float[Array, "N 3
     """`num_hypotheses` minimal samples of the valid points, solved by P3P (inputs as
     `ransac_pnp`); deterministic given the key, independent of the padding N. Exactly
     `hypotheses_from_samples(pnp_samples(...))` for N >= 3."""
-    dt, uv, X, K, valid = _prepare(uv, X, valid, K)
     N = uv.shape[0]
     if N < 3:  # static shape: nothing to sample
+        dt = _prepare(uv, X, valid, K)[0]
         H, P = 4 * num_hypotheses, min(preemptive_points, N)
         return PnPHypotheses(jnp.broadcast_to(jnp.eye(3, dtype=dt), (H, 3, 3)), jnp.zeros((H, 3), dt),
                              jnp.zeros(H, bool), jnp.zeros(P, jnp.int32))
@@ -273,11 +273,6 @@ def _draw_samples(key, num, order, n_s, rays, X, preemptive_points) -> PnPSample
     P = min(preemptive_points, X.shape[0])
     sub = order[jnp.minimum((jax.random.uniform(k_sub, (P,)) * n_s).astype(jnp.int32), n_s - 1)]
     return PnPSamples(rays[triples], X[triples], sub)
-
-
-def _draw_hypotheses(key, num, order, n_s, rays, X, preemptive_points) -> PnPHypotheses:
-    """`num` minimal samples solved at once and the random subset (valid points) that ranks them."""
-    return hypotheses_from_samples(_draw_samples(key, num, order, n_s, rays, X, preemptive_points))
 
 
 def _rank_hypotheses(hyp: PnPHypotheses, X, uv, valid, K, thr2, preemptive_keep):

@@ -113,7 +113,7 @@ def _pnp_finish(hyp, uv, X, valid, K, threshold_px):
         hyp, uv, X, valid)
 
 
-_pnp_hypotheses_small = jax.jit(_pnp_hypotheses, static_argnames=("num_hypotheses",))
+_pnp_hypotheses_small = jax.jit(_pnp_hypotheses, static_argnames=("num_hypotheses",))   # padding < 3: no samples
 _pnp_samples_kernel = jax.jit(_pnp_samples, static_argnames=("num_hypotheses",))
 _p3p_kernel = jax.jit(jax.vmap(pnp.hypotheses_from_samples))
 
