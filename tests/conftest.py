@@ -36,22 +36,47 @@ def pytest_collection_modifyitems(config, items):
             item.add_marker(skip)
 
 
+def _built_once(tmp_path_factory, name: str, build, copy: bool) -> Path:
+    """`build(out)` run once per test run. Under pytest-xdist (`make test` runs two workers) the
+    first worker that needs it builds it in the run's shared temp folder while the others wait on a
+    lock; with `copy` each worker then uses its own copy (localize writes feature caches into a map
+    folder, and two processes must not write one HDF5 file)."""
+    import fcntl
+    import os
+    import shutil
+
+    if "PYTEST_XDIST_WORKER" not in os.environ:
+        out = tmp_path_factory.mktemp(name) / name
+        build(out)
+        return out
+    shared = tmp_path_factory.getbasetemp().parent / name
+    with open(f"{shared}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)                  # released when the file closes
+        if not (shared.parent / f"{name}.done").exists():
+            shutil.rmtree(shared, ignore_errors=True)
+            build(shared)
+            (shared.parent / f"{name}.done").touch()
+    if not copy:
+        return shared
+    own = tmp_path_factory.mktemp(name) / name
+    shutil.copytree(shared, own)
+    return own
+
+
 @pytest.fixture(scope="session")
 def tiny_dataset(tmp_path_factory) -> Path:
+    """Read-only for the tests; its path is the same in every worker (maps record it)."""
     from render.generate import generate
 
-    out = tmp_path_factory.mktemp("data") / "tiny"
-    generate("tiny", 0, out, progress=False)
-    return out
+    return _built_once(tmp_path_factory, "tiny", lambda out: generate("tiny", 0, out, progress=False), copy=False)
 
 
 @pytest.fixture(scope="session")
 def tiny_map(tiny_dataset, tmp_path_factory) -> Path:
     from dinloc_jax.localization.mapping import build_map
 
-    out = tmp_path_factory.mktemp("map") / "tiny_map"
-    build_map(tiny_dataset, out, progress=False)
-    return out
+    return _built_once(tmp_path_factory, "tiny_map", lambda out: build_map(tiny_dataset, out, progress=False),
+                       copy=True)
 
 
 @pytest.fixture
