@@ -6,16 +6,25 @@ host) for the duration of a run. A second run on the same output stops at once w
 naming the lock and the first run's process id. A lock left by a process that no longer exists
 (killed, machine restarted) is stale and is taken over: it is first renamed to a name of this
 process's own, so two runs that find the same stale lock cannot both take it.
+
+`shared_file(path, mode)` opens a cache file (HDF5) that several processes read and write at once
+(two `dinloc localize` runs on one map, Ray workers beside their driver): they wait on an OS lock of
+`<path>.flock`, shared between readers, exclusive for a writer, instead of failing on HDF5's own
+lock.
 """
 
 from __future__ import annotations
 
 import contextlib
+import errno
+import fcntl
 import json
 import os
 import socket
+import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 
 class LockError(RuntimeError):
@@ -97,3 +106,51 @@ def write_text_atomic(path: str | Path, text: str) -> None:
     tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
     tmp.write_text(text)
     os.replace(tmp, path)
+
+
+class FileBusyError(OSError):
+    """An HDF5 file stayed locked by a process outside this library's locking (an `h5py` session,
+    an older version) for longer than the wait."""
+
+
+@contextlib.contextmanager
+def _os_lock(path: Path, shared: bool) -> Iterator[None]:
+    """Holds flock on `<path>.flock` (blocking). A folder where the lock cannot be created (read-only
+    media) is read without one."""
+    try:
+        fd = os.open(path.with_name(path.name + ".flock"), os.O_RDWR | os.O_CREAT, 0o644)
+    except OSError:
+        if not shared:
+            raise
+        yield
+        return
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH if shared else fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)                                  # releases the lock
+
+
+@contextlib.contextmanager
+def shared_file(path: str | Path, mode: str = "r", wait_s: float = 60.0) -> Iterator[Any]:
+    """An `h5py.File(path, mode)` opened under the file's inter-process lock (shared for mode "r",
+    exclusive otherwise). Raises `FileBusyError` (naming the file) when a process that does not take
+    the lock keeps it open past `wait_s` seconds; any other OSError (a damaged file) passes through."""
+    import h5py
+
+    path = Path(path)
+    with _os_lock(path, shared=mode == "r"):
+        deadline = time.monotonic() + wait_s
+        while True:
+            try:
+                f = h5py.File(path, mode)
+                break
+            except OSError as e:
+                if e.errno not in (errno.EAGAIN, errno.EWOULDBLOCK) or time.monotonic() > deadline:
+                    if e.errno in (errno.EAGAIN, errno.EWOULDBLOCK):
+                        raise FileBusyError(e.errno, f"{path}: held open by another process for over {wait_s:.0f} "
+                                                     "s (close it and rerun)") from None
+                    raise
+                time.sleep(0.05)
+        with f:
+            yield f

@@ -16,8 +16,9 @@ import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
-import h5py
 import numpy as np
+
+from dinloc_jax.locks import FileBusyError, shared_file
 
 BACKENDS = ("xfeat+mnn", "xfeat+lighterglue", "aliked+lightglue", "sift+mnn")
 
@@ -243,7 +244,8 @@ def _mutual_from_similarity(sim: np.ndarray, min_similarity: float, max_ratio: f
 class FeatureCache:
     """HDF5 store of features per image, `<dir>/features-<backend>.h5`, group `<split>/<name>`.
     A file that cannot be read is moved aside (`.corrupt`) and rebuilt; a damaged entry is
-    re-extracted."""
+    re-extracted. Processes read and write it at once through `locks.shared_file` (two localize
+    runs on one map, Ray workers)."""
 
     def __init__(self, directory: str | Path, backend: str, writable: bool = True):
         """`writable` False: only read (a Ray worker beside the process that writes the file)."""
@@ -252,24 +254,28 @@ class FeatureCache:
             return
         self.path.parent.mkdir(parents=True, exist_ok=True)
         try:
-            with h5py.File(self.path, "a"):
+            with shared_file(self.path, "a"):
                 pass
+        except FileBusyError:
+            raise
         except OSError:
             warnings.warn(f"feature cache {self.path} is corrupt; rebuilding it")
             self.path.replace(self.path.with_suffix(".h5.corrupt"))
 
     def get(self, key: str) -> Features | None:
         try:
-            with h5py.File(self.path, "r") as f:
+            with shared_file(self.path, "r") as f:
                 if key not in f:
                     return None
                 g = f[key]
                 return Features(g["keypoints"][()], g["descriptors"][()], g["scores"][()])
+        except FileBusyError:
+            raise
         except (OSError, KeyError):
             return None
 
     def put_many(self, items: dict[str, Features]) -> None:
-        with h5py.File(self.path, "a") as f:
+        with shared_file(self.path, "a") as f:
             for key, feat in items.items():
                 if key in f:
                     del f[key]

@@ -8,10 +8,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import h5py
 import numpy as np
 
 from dinloc_jax.features.local import FeatureError
+from dinloc_jax.locks import FileBusyError, shared_file
 
 
 class GlobalDescriptor:
@@ -81,15 +81,26 @@ def describe_split(describer: GlobalDescriptor, dataset, split: str, names: list
 
     cache_path.parent.mkdir(parents=True, exist_ok=True)
     try:
-        f = h5py.File(cache_path, "a")
+        with shared_file(cache_path, "a") as f:
+            todo = [n for n in names if f"{split}/{n}" not in f]
+    except FileBusyError:
+        raise
     except OSError:
         cache_path.replace(cache_path.with_suffix(".h5.corrupt"))
-        f = h5py.File(cache_path, "a")
-    with f:
-        todo = [n for n in names if f"{split}/{n}" not in f]
-        for name in tqdm(todo, desc=f"retrieval {split}", unit="img", disable=not progress or not todo):
-            f[f"{split}/{name}"] = describer(dataset.read_rgb(split, name))
-        return np.stack([f[f"{split}/{n}"][()] for n in names]) if names else np.zeros((0, 1280), np.float32)
+        todo = list(names)
+    fresh: dict[str, np.ndarray] = {}
+    for i, name in enumerate(tqdm(todo, desc=f"retrieval {split}", unit="img", disable=not progress or not todo)):
+        fresh[name] = describer(dataset.read_rgb(split, name))
+        if len(fresh) == 64 or i == len(todo) - 1:         # written in batches, the lock held only to write
+            with shared_file(cache_path, "a") as f:
+                for n, g in fresh.items():
+                    if f"{split}/{n}" not in f:              # another process may have written it meanwhile
+                        f[f"{split}/{n}"] = g
+            fresh = {}
+    if not names:
+        return np.zeros((0, 1280), np.float32)
+    with shared_file(cache_path, "r") as f:
+        return np.stack([f[f"{split}/{n}"][()] for n in names])
 
 
 def cosine_similarity(query: np.ndarray, database: np.ndarray) -> np.ndarray:

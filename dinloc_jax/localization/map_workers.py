@@ -22,6 +22,7 @@ from dinloc_jax.localization.map_store import (  # noqa: F401
     cache_dir,
     load_map,
 )
+from dinloc_jax.locks import shared_file
 
 TSDF_SHARD_IMAGES = 144      # images fused into one partial volume; fixed, so the sums do not depend on workers
 
@@ -98,8 +99,6 @@ def _prefill_caches_on_ray(ds, names: list[str], config: MapConfig, cdir: Path, 
                            progress: bool) -> None:
     """Features and global descriptors of the database images missing from the caches, computed
     by Ray workers (16 images an item) and written by this process."""
-    import h5py
-
 
     cache = FeatureCache(cdir, config.features)
     jobs = _chunks([n for n in names if cache.get(f"db/{n}") is None], 16)
@@ -110,11 +109,11 @@ def _prefill_caches_on_ray(ds, names: list[str], config: MapConfig, cdir: Path, 
         cache.put_many({f"db/{k}": v for k, v in got.items()})
     gpath = cdir / "global-efficientnet_lite0.h5"
     gpath.parent.mkdir(parents=True, exist_ok=True)
-    with h5py.File(gpath, "a") as f:
+    with shared_file(gpath, "a") as f:
         jobs = _chunks([n for n in names if f"db/{n}" not in f], 16)
     for _, got in distributed.run_pool(_dataset_worker, ("retrieval", *args), _describe_chunk, jobs,
                                        workers=workers, address=address, desc="retrieval db", unit="img",
                                        progress=progress, weights=[len(c) for c in jobs]):
-        with h5py.File(gpath, "a") as f:
+        with shared_file(gpath, "a") as f:
             for k, v in got.items():
                 f[f"db/{k}"] = v
