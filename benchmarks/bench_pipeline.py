@@ -1,5 +1,9 @@
-"""Time per query by stage of Algorithm 1, and each stage's share, after compilation (the first
-query of the run is a warm-up and is not counted). The PnP stage is compared in the same run
+"""Time per query by stage of Algorithm 1, and each stage's share, after compilation: the queries
+are localized twice and the second pass is timed (steady state: every kernel shape the queries
+need compiled once). The first pass's median and mean are printed beside it: they include
+compiling (or loading from the persistent cache) each new shape's kernels, a one-off cost of a
+run. (Before session 17 one warm-up query was run, and the timed queries still compiled the
+padding buckets and candidate counts the first had not needed.) The PnP stage is compared in the same run
 with OpenCV's P3P-RANSAC on the same 2D-3D correspondences, one call per retrieved image (as a
 NumPy/OpenCV pipeline such as hloc or InLoc would run it), and the whole query with hloc's InLoc
 recipe on the same retrieval and matches (pooled correspondences, pycolmap's LO-RANSAC +
@@ -81,11 +85,15 @@ def main():
                          retrieval_colour_weight=args.retrieval_colour_weight)
     queries = DatasetQueries(Localizer(map_, cfg), ds, args.split)
     loc = queries.loc
-    names = ds[args.split].names[: args.queries + 1]
-    queries.localize(0, names[0])                                    # warm-up: compilation
+    names = ds[args.split].names[: args.queries]
+    first = []
+    for k, name in enumerate(tqdm(names, desc="first pass (compiling)", unit="query")):
+        t0 = time.perf_counter()
+        queries.localize(k, name)
+        first.append(time.perf_counter() - t0)
     per_stage = {s: [] for s in STAGES}
     totals, cv_pnp, hloc = [], [], []
-    for k, name in enumerate(tqdm(names[1:], desc="queries", unit="query"), start=1):
+    for k, name in enumerate(tqdm(names, desc="timed pass", unit="query")):
         t0 = time.perf_counter()
         rec = queries.localize(k, name)
         totals.append(time.perf_counter() - t0)
@@ -110,6 +118,7 @@ def main():
         v = np.asarray(per_stage[s])
         table.add_row(s, f"{np.median(v):.3f}", f"{v.mean():.3f}", f"{100 * v.mean() / total_mean:.1f}%")
     table.add_row("total", f"{np.median(totals):.3f}", f"{total_mean:.3f}", "100%")
+    table.add_row("total, first pass (compiling)", f"{np.median(first):.3f}", f"{np.mean(first):.3f}", "")
     console = Console(width=160)
     console.print(describe())
     console.print(table)
