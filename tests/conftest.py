@@ -50,7 +50,8 @@ def _built_once(tmp_path_factory, name: str, build, copy: bool) -> Path:
         build(out)
         return out
     shared = tmp_path_factory.getbasetemp().parent / name
-    with open(f"{shared}.lock", "w") as lock:
+    # not `<name>.lock`: that is the run lock build_map and generate take on their output
+    with open(shared.parent / f".{name}.fixture.flock", "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)                  # released when the file closes
         if not (shared.parent / f"{name}.done").exists():
             shutil.rmtree(shared, ignore_errors=True)
