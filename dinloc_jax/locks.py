@@ -146,11 +146,11 @@ def shared_file(path: str | Path, mode: str = "r", wait_s: float = 60.0) -> Iter
                 f = h5py.File(path, mode)
                 break
             except OSError as e:
-                if e.errno not in (errno.EAGAIN, errno.EWOULDBLOCK) or time.monotonic() > deadline:
-                    if e.errno in (errno.EAGAIN, errno.EWOULDBLOCK):
-                        raise FileBusyError(e.errno, f"{path}: held open by another process for over {wait_s:.0f} "
-                                                     "s (close it and rerun)") from None
+                if e.errno not in (errno.EAGAIN, errno.EWOULDBLOCK):
                     raise
+                if time.monotonic() > deadline:
+                    raise FileBusyError(e.errno, f"{path}: held open by another process for over {wait_s:.0f} s "
+                                                 "(close it and rerun)") from None
                 time.sleep(0.05)
         with f:
             yield f

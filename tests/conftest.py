@@ -40,7 +40,7 @@ def _built_once(tmp_path_factory, name: str, build, copy: bool) -> Path:
     """`build(out)` run once per test run. Under pytest-xdist (`make test` runs two workers) the
     first worker that needs it builds it in the run's shared temp folder while the others wait on a
     lock; with `copy` each worker then uses its own copy (localize writes feature caches into a map
-    folder, and two processes must not write one HDF5 file)."""
+    folder, and some tests read what they wrote there)."""
     import fcntl
     import os
     import shutil

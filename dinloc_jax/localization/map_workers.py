@@ -99,7 +99,6 @@ def _prefill_caches_on_ray(ds, names: list[str], config: MapConfig, cdir: Path, 
                            progress: bool) -> None:
     """Features and global descriptors of the database images missing from the caches, computed
     by Ray workers (16 images an item) and written by this process."""
-
     cache = FeatureCache(cdir, config.features)
     jobs = _chunks([n for n in names if cache.get(f"db/{n}") is None], 16)
     args = (str(ds.root), config.features, config.max_keypoints, config.retrieval_width)
