@@ -1,13 +1,15 @@
 """Time per query by stage of Algorithm 1, and each stage's share, after compilation: the queries
 are localized twice and the second pass is timed (steady state: every kernel shape the queries
-need compiled once). The first pass's median and mean are printed beside it: they include
-compiling (or loading from the persistent cache) each new shape's kernels, a one-off cost of a
-run. (Before session 17 one warm-up query was run, and the timed queries still compiled the
-padding buckets and candidate counts the first had not needed.) The PnP stage is compared in the same run
-with OpenCV's P3P-RANSAC on the same 2D-3D correspondences, one call per retrieved image (as a
-NumPy/OpenCV pipeline such as hloc or InLoc would run it), and the whole query with hloc's InLoc
-recipe on the same retrieval and matches (pooled correspondences, pycolmap's LO-RANSAC +
-refinement, no verification: `evaluation.hloc_recipe`).
+need compiled once, and the retrieved database images' features in memory, as in a long run).
+The first pass's median and mean are printed beside it: they include compiling (or loading from
+the persistent cache) each new shape's kernels and reading each database image's features from
+the map's cache the first time, one-off costs of a run. (Before session 17 one warm-up query was
+run, and the timed queries still compiled the padding buckets and candidate counts the first had
+not needed.) The PnP stage is compared in the same run with OpenCV's P3P-RANSAC on the same 2D-3D
+correspondences, one call per retrieved image (as a NumPy/OpenCV pipeline such as hloc or InLoc
+would run it), and the whole query with hloc's InLoc recipe on the same retrieval and matches
+(pooled correspondences, pycolmap's LO-RANSAC + refinement, no verification:
+`evaluation.hloc_recipe`).
 
     python benchmarks/bench_pipeline.py [--map out/small_map --data out/small] [--split query_dynamic]
                                         [--variant d-inloc] [--queries 12] [--k 10] [--candidates 10]
