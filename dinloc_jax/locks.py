@@ -108,9 +108,10 @@ def write_text_atomic(path: str | Path, text: str) -> None:
     os.replace(tmp, path)
 
 
-class FileBusyError(OSError):
+class FileBusyError(LockError):
     """An HDF5 file stayed locked by a process outside this library's locking (an `h5py` session,
-    an older version) for longer than the wait."""
+    an older version) for longer than the wait. Not an OSError, so that no caller takes it for a
+    damaged file; the command line prints it as one line, as any `LockError`."""
 
 
 @contextlib.contextmanager
@@ -149,8 +150,8 @@ def shared_file(path: str | Path, mode: str = "r", wait_s: float = 60.0) -> Iter
                 if e.errno not in (errno.EAGAIN, errno.EWOULDBLOCK):
                     raise
                 if time.monotonic() > deadline:
-                    raise FileBusyError(e.errno, f"{path}: held open by another process for over {wait_s:.0f} s "
-                                                 "(close it and rerun)") from None
+                    raise FileBusyError(f"{path}: held open by another process for over {wait_s:.0f} s "
+                                        "(close it and rerun)") from None
                 time.sleep(0.05)
         with f:
             yield f

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dinloc_jax.locks import FileBusyError, shared_file
+from dinloc_jax.locks import shared_file
 
 BACKENDS = ("xfeat+mnn", "xfeat+lighterglue", "aliked+lightglue", "sift+mnn")
 
@@ -256,8 +256,6 @@ class FeatureCache:
         try:
             with shared_file(self.path, "a"):
                 pass
-        except FileBusyError:
-            raise
         except OSError:
             warnings.warn(f"feature cache {self.path} is corrupt; rebuilding it")
             self.path.replace(self.path.with_suffix(".h5.corrupt"))
@@ -269,8 +267,6 @@ class FeatureCache:
                     return None
                 g = f[key]
                 return Features(g["keypoints"][()], g["descriptors"][()], g["scores"][()])
-        except FileBusyError:
-            raise
         except (OSError, KeyError):
             return None
 

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from dinloc_jax.features.local import FeatureError
-from dinloc_jax.locks import FileBusyError, shared_file
+from dinloc_jax.locks import shared_file
 
 
 class GlobalDescriptor:
@@ -83,8 +83,6 @@ def describe_split(describer: GlobalDescriptor, dataset, split: str, names: list
     try:
         with shared_file(cache_path, "a") as f:
             todo = [n for n in names if f"{split}/{n}" not in f]
-    except FileBusyError:
-        raise
     except OSError:
         cache_path.replace(cache_path.with_suffix(".h5.corrupt"))
         todo = list(names)
