@@ -79,3 +79,32 @@ def test_miss_causes_and_picked_best_on_known_records(seed):
     assert out["picked_best"]["rate"] == 50.0 and out["picked_best"]["queries"] == 2
     assert out["0.25m_10deg"]["misses"]["selection"] == 1
     assert out["0.25m_10deg"]["ceiling"]["recall"] == 100.0
+    assert out["0.25m_10deg"]["kinds"] == {"selection": {"few matches": 1, "elsewhere": 0, "near miss": 0,
+                                                         "no pose": 0}}     # no matches recorded: few
+
+
+def test_miss_kinds_on_known_records(seed):
+    """Each kind from a record built for it: few matches (by the largest count, whatever the pose),
+    elsewhere (past 2 m or past 45 deg), near miss (inside both), no pose (a failure with matches);
+    the table counts only the missed queries, under their causes."""
+    from dinloc_jax.evaluation.miss_kinds import FEW_MATCHES, MISS_KINDS, format_kinds, kinds_by_cause, miss_kind
+    from dinloc_jax.localization.records import QueryRecord
+
+    rng = np.random.default_rng(seed)
+    many = [int(x) for x in rng.integers(FEW_MATCHES, 500, size=4)]
+    few = QueryRecord("few", matches=[FEW_MATCHES - 1, 3])
+    ok = QueryRecord("ok", matches=many)
+    inf = float("inf")
+    assert miss_kind(few, 0.5, 1.0, 2.0, 45.0) == "few matches"
+    assert miss_kind(None, inf, inf, 2.0, 45.0) == "few matches"
+    assert miss_kind(ok, inf, inf, 2.0, 45.0) == "no pose"
+    assert miss_kind(ok, 2.5, 1.0, 2.0, 45.0) == "elsewhere" == miss_kind(ok, 0.1, 170.0, 2.0, 45.0)
+    assert miss_kind(ok, 1.9, 44.0, 2.0, 45.0) == "near miss"
+    names = ["few", "ok", "hit"]
+    records = {"few": few, "ok": ok, "hit": QueryRecord("hit", matches=many)}
+    table = kinds_by_cause(records, names, np.array([0.5, 3.0, 0.0]), np.array([1.0, 2.0, 0.0]),
+                           np.array([True, True, False]), ["pose", "retrieval", None], 2.0, 45.0)
+    assert table == {"pose": dict(zip(MISS_KINDS, (1, 0, 0, 0))), "retrieval": dict(zip(MISS_KINDS, (0, 1, 0, 0)))}
+    text = format_kinds({"m": table}, ("failed", "retrieval", "pose"), "0.25 m, 10 deg")
+    assert "| m | retrieval | 0 | 1 | 0 | 0 |" in text and "| m | pose | 1 | 0 | 0 | 0 |" in text
+    assert "failed" not in text.split("\n", 2)[2]

@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from dinloc_jax.data.dataset import load
+from dinloc_jax.evaluation.miss_kinds import format_kinds, kinds_by_cause
 from dinloc_jax.evaluation.statistics import PairedComparison, bootstrap_ci, paired_comparison
 from dinloc_jax.geometry.pose import PoseFileError, read_pose_file
 from dinloc_jax.localization.records import read_records
@@ -136,12 +137,12 @@ def miss_analysis(records: dict, names: list[str], pos: np.ndarray, rot: np.ndar
     for d, a in THRESHOLDS:
         good = np.array([bool(np.any(hits_at(cp, cr, d, a))) for cp, cr in candidate_errors], bool)
         miss = ~hits_at(pos, rot, d, a)
+        cause = [None if not m else "failed" if f else "selection" if g else "pose" if n else "retrieval"
+                 for m, f, g, n in zip(miss, failed, good, near)]
         out[threshold_key(d, a)] = {
             "ceiling": {"recall": float(100 * good.mean()) if q else 0.0, "ci95": list(bootstrap_ci(good, seed=seed))},
-            "misses": {"failed": int(np.sum(miss & failed)),
-                       "retrieval": int(np.sum(miss & ~failed & ~good & ~near)),
-                       "pose": int(np.sum(miss & ~failed & ~good & near)),
-                       "selection": int(np.sum(miss & ~failed & good))}}
+            "misses": {c: cause.count(c) for c in MISS_CAUSES},
+            "kinds": kinds_by_cause(records, names, pos, rot, miss, cause, NEAR_M, NEAR_DEG)}
     picked_arr = np.array(picked, bool)
     out["picked_best"] = {"rate": float(100 * picked_arr.mean()) if len(picked_arr) else 0.0,
                           "ci95": list(bootstrap_ci(picked_arr, seed=seed)) if len(picked_arr) else [0.0, 0.0],
@@ -222,6 +223,10 @@ def evaluate(results: list[str | Path], dataset_root: str | Path, split: str, ou
     if analysis:
         text += ("\nOracle-among-candidates ceiling and where the misses were lost:\n\n"
                  + format_analysis(analysis) + "\n")
+        (d, a), first = THRESHOLDS[0], threshold_key(*THRESHOLDS[0])
+        text += (f"\nWhat the misses at ({d:g} m, {a:g} deg) look like (`evaluation.miss_kinds`):\n\n"
+                 + format_kinds({m: v[first]["kinds"] for m, v in analysis.items()}, MISS_CAUSES,
+                                f"{d:g} m, {a:g} deg") + "\n")
     if paired:
         text += "\nPaired comparisons (difference in percentage points, paired bootstrap 95 % CI):\n\n" \
             + format_comparisons(paired) + "\n"

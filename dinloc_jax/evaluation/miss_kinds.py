@@ -1,0 +1,56 @@
+"""What a miss looks like, beside where it was lost (`evaluate.miss_analysis`): for each query
+missed at a threshold, one of
+
+- `few matches`: no retrieved database image gave `FEW_MATCHES` raw matches or more (people in
+  front of the camera, a bare wall, a view from far off: PnP had little to work on);
+- `elsewhere`: the chosen pose is more than 2 m or 45 deg from the truth (`evaluate.NEAR_M`,
+  `NEAR_DEG`): another place was taken for this one, usually one that looks alike;
+- `near miss`: within 2 m and 45 deg of the truth, outside the threshold;
+- `no pose`: the query failed with enough matches (no PnP consensus, no candidate scored).
+
+`FEW_MATCHES` (50) is a round number that describes; the pipeline does not use it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+FEW_MATCHES = 50
+MISS_KINDS = ("few matches", "elsewhere", "near miss", "no pose")
+
+
+def miss_kind(record, pos_m: float, rot_deg: float, near_m: float, near_deg: float) -> str:
+    """The kind (one of MISS_KINDS) of a missed query from its record (a `QueryRecord` or None) and
+    its chosen pose's errors (inf when it has none)."""
+    matches = list(record.matches) if record is not None else []
+    if not matches or max(matches) < FEW_MATCHES:
+        return "few matches"
+    if not (np.isfinite(pos_m) and np.isfinite(rot_deg)):
+        return "no pose"
+    return "elsewhere" if pos_m > near_m or rot_deg > near_deg else "near miss"
+
+
+def kinds_by_cause(records: dict, names: list[str], pos: np.ndarray, rot: np.ndarray, missed: np.ndarray,
+                   causes: list[str | None], near_m: float, near_deg: float) -> dict[str, dict[str, int]]:
+    """{cause: {kind: count}} over the missed queries (`missed` (Q,) bool; `causes` (Q,): each
+    query's cause, `evaluate.MISS_CAUSES`, None for a hit); pos (Q,) m, rot (Q,) deg."""
+    table: dict[str, dict[str, int]] = {}
+    for i, n in enumerate(names):
+        if not missed[i]:
+            continue
+        kind = miss_kind(records.get(n), float(pos[i]), float(rot[i]), near_m, near_deg)
+        row = table.setdefault(str(causes[i]), dict.fromkeys(MISS_KINDS, 0))
+        row[kind] += 1
+    return table
+
+
+def format_kinds(kinds: dict[str, dict[str, dict[str, int]]], causes: tuple[str, ...], threshold: str) -> str:
+    """Markdown table: per method (`kinds`: {method: kinds_by_cause}) and cause, the misses at
+    `threshold` by kind."""
+    lines = [f"| method | lost at {threshold} | " + " | ".join(MISS_KINDS) + " |",
+             "|" + "---|" * (2 + len(MISS_KINDS))]
+    for method, table in kinds.items():
+        for cause in causes:
+            if cause in table:
+                lines.append(f"| {method} | {cause} | " + " | ".join(str(table[cause][k]) for k in MISS_KINDS) + " |")
+    return "\n".join(lines)
