@@ -14,7 +14,8 @@ candidate within the threshold), `pose` (a retrieved image near the truth, but n
 candidate within the threshold) or `selection` (a verified candidate within the threshold, not
 chosen). The selection ceiling: `picked_best`, how often the chosen candidate is the best of the
 l verified ones by true error (rot_deg + 10 pos_m, the learned scorer's target), over the queries
-with candidates.
+with candidates. Beside the causes, what each miss looks like (`miss_kinds`: few matches,
+elsewhere, near miss, no pose).
 """
 
 from __future__ import annotations

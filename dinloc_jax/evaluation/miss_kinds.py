@@ -4,7 +4,7 @@ missed at a threshold, one of
 - `few matches`: no retrieved database image gave `FEW_MATCHES` raw matches or more (people in
   front of the camera, a bare wall, a view from far off: PnP had little to work on);
 - `elsewhere`: the chosen pose is more than 2 m or 45 deg from the truth (`evaluate.NEAR_M`,
-  `NEAR_DEG`): another place was taken for this one, usually one that looks alike;
+  `NEAR_DEG`): another place was taken for this one;
 - `near miss`: within 2 m and 45 deg of the truth, outside the threshold;
 - `no pose`: the query failed with enough matches (no PnP consensus, no candidate scored).
 
