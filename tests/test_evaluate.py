@@ -103,7 +103,7 @@ def test_miss_kinds_on_known_records(seed):
     names = ["few", "ok", "hit"]
     records = {"few": few, "ok": ok, "hit": QueryRecord("hit", matches=many)}
     table = kinds_by_cause(records, names, np.array([0.5, 3.0, 0.0]), np.array([1.0, 2.0, 0.0]),
-                           np.array([True, True, False]), ["pose", "retrieval", None], 2.0, 45.0)
+                           ["pose", "retrieval", None], 2.0, 45.0)
     assert table == {"pose": dict(zip(MISS_KINDS, (1, 0, 0, 0))), "retrieval": dict(zip(MISS_KINDS, (0, 1, 0, 0)))}
     text = format_kinds({"m": table}, ("failed", "retrieval", "pose"), "0.25 m, 10 deg")
     assert "| m | retrieval | 0 | 1 | 0 | 0 |" in text and "| m | pose | 1 | 0 | 0 | 0 |" in text

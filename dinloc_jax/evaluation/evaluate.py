@@ -143,7 +143,7 @@ def miss_analysis(records: dict, names: list[str], pos: np.ndarray, rot: np.ndar
         out[threshold_key(d, a)] = {
             "ceiling": {"recall": float(100 * good.mean()) if q else 0.0, "ci95": list(bootstrap_ci(good, seed=seed))},
             "misses": {c: cause.count(c) for c in MISS_CAUSES},
-            "kinds": kinds_by_cause(records, names, pos, rot, miss, cause, NEAR_M, NEAR_DEG)}
+            "kinds": kinds_by_cause(records, names, pos, rot, cause, NEAR_M, NEAR_DEG)}
     picked_arr = np.array(picked, bool)
     out["picked_best"] = {"rate": float(100 * picked_arr.mean()) if len(picked_arr) else 0.0,
                           "ci95": list(bootstrap_ci(picked_arr, seed=seed)) if len(picked_arr) else [0.0, 0.0],

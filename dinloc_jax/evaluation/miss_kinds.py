@@ -30,17 +30,15 @@ def miss_kind(record, pos_m: float, rot_deg: float, near_m: float, near_deg: flo
     return "elsewhere" if pos_m > near_m or rot_deg > near_deg else "near miss"
 
 
-def kinds_by_cause(records: dict, names: list[str], pos: np.ndarray, rot: np.ndarray, missed: np.ndarray,
-                   causes: list[str | None], near_m: float, near_deg: float) -> dict[str, dict[str, int]]:
-    """{cause: {kind: count}} over the missed queries (`missed` (Q,) bool; `causes` (Q,): each
-    query's cause, `evaluate.MISS_CAUSES`, None for a hit); pos (Q,) m, rot (Q,) deg."""
+def kinds_by_cause(records: dict, names: list[str], pos: np.ndarray, rot: np.ndarray, causes: list[str | None],
+                   near_m: float, near_deg: float) -> dict[str, dict[str, int]]:
+    """{cause: {kind: count}} over the missed queries (`causes` (Q,): each query's cause,
+    `evaluate.MISS_CAUSES`, None for a hit); pos (Q,) m, rot (Q,) deg."""
     table: dict[str, dict[str, int]] = {}
-    for i, n in enumerate(names):
-        if not missed[i]:
-            continue
-        kind = miss_kind(records.get(n), float(pos[i]), float(rot[i]), near_m, near_deg)
-        row = table.setdefault(str(causes[i]), dict.fromkeys(MISS_KINDS, 0))
-        row[kind] += 1
+    for i, (n, cause) in enumerate(zip(names, causes)):
+        if cause is not None:
+            kind = miss_kind(records.get(n), float(pos[i]), float(rot[i]), near_m, near_deg)
+            table.setdefault(cause, dict.fromkeys(MISS_KINDS, 0))[kind] += 1
     return table
 
 
