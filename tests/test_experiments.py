@@ -25,7 +25,7 @@ def test_every_script_is_covered():
                                                            "tum_fr1_desk", "sevenscenes", "retrieval_recall",
                                                            "real_protocol", "hloc_recipe", "shortlist_grid",
                                                            "candidate_steps", "rolled_queries",
-                                                           "sevenscenes_reference",
+                                                           "sevenscenes_reference", "ranker_replay",
                                                            "virtual_views"}   # tested in test_densify.py
 
 
@@ -225,6 +225,34 @@ def test_shortlist_grid_script(tiny_map, tiny_dataset, tmp_path):
         assert c["0.25 m, 10 deg"]["ranker"]["rate"] <= c["0.25 m, 10 deg"]["ceiling"]["rate"]
     assert "| 4 | 2 | ranker |" in (tmp_path / "grid" / "query_static" / "grid.md").read_text()
 
+
+
+def test_ranker_replay_equals_the_live_ranker(tiny_map, tiny_dataset, tmp_path):
+    """A ranker that prefers the fewest PnP inliers, replayed on a default run's records, gives the poses of
+    `localize --ranker` with it (the same candidates: RANSAC keys come from the query index), and differs from
+    the default's own choice somewhere (else the equality would say nothing)."""
+    from dinloc_jax import LocalizeConfig, localize
+    from dinloc_jax.evaluation.evaluate import read_results
+    from dinloc_jax.scoring.ranker import RANKER_FEATURES, save_ranker
+
+    n = len(RANKER_FEATURES)
+    w = np.zeros(n, np.float32)
+    w[list(RANKER_FEATURES).index("inliers")] = -1.0
+    ckpt = save_ranker(tmp_path / "fewest_inliers", {"w": w, "b": np.zeros((), np.float32),
+                                                     "mean": np.zeros(n, np.float32), "std": np.ones(n, np.float32)},
+                       {"dropped_cues": []})
+    base, live = tmp_path / "base" / "r.txt", tmp_path / "live" / "r.txt"
+    for out, ranker in ((base, None), (live, str(ckpt))):
+        localize(tiny_map, tiny_dataset, "query_static", out, LocalizeConfig(variant="inloc", ranker=ranker),
+                 progress=False, limit=3)
+    assert _script("ranker_replay").main([str(base), "--ranker", str(ckpt), "--out", str(tmp_path / "replay")]) == 0
+    replay, want, default = (read_results(p) for p in (tmp_path / "replay" / "r.txt", live, base))
+    assert set(replay) == set(want) == set(default) and replay
+    for name in want:
+        np.testing.assert_allclose(replay[name][0], want[name][0], atol=1e-9)
+        np.testing.assert_allclose(replay[name][1], want[name][1], atol=1e-9)
+    assert any(not np.allclose(replay[n][1], default[n][1]) for n in replay)
+    assert (tmp_path / "replay" / "r.txt.jsonl").is_file()
 
 
 def test_candidate_steps_script(tiny_map, tiny_dataset, tmp_path):
