@@ -21,10 +21,10 @@ from pathlib import Path
 
 import numpy as np
 
-from dinloc_jax.evaluation.evaluate import read_results
+from dinloc_jax.evaluation.evaluate import EvaluateError, read_results
 from dinloc_jax.geometry.pose import Pose, write_pose_file
-from dinloc_jax.localization.records import read_records
-from dinloc_jax.scoring.ranker import TrainedRanker
+from dinloc_jax.localization.records import RecordError, read_records
+from dinloc_jax.scoring.ranker import RankerError, TrainedRanker
 
 
 def replayed_poses(results: Path, ranker: TrainedRanker) -> tuple[dict[str, Pose], int]:
@@ -49,16 +49,22 @@ def main(argv=None) -> int:
     p.add_argument("--ranker", required=True, help="a `dinloc train-ranker` checkpoint, or `shipped`")
     p.add_argument("--out", type=Path, required=True, help="folder for the replayed results files")
     args = p.parse_args(argv)
-    ranker = TrainedRanker.load(args.ranker)
+    try:
+        ranker = TrainedRanker.load(args.ranker)
+    except RankerError as e:
+        p.error(f"--ranker: {e}")
     args.out.mkdir(parents=True, exist_ok=True)
     names = [r.name for r in args.results]
     if len(set(names)) != len(names):
         p.error(f"results files share a name ({names}): they would overwrite each other in {args.out}")
     for res in args.results:
-        for suffix in (".jsonl", ".config.json"):
+        for suffix in ("", ".jsonl", ".config.json"):
             if not res.with_name(res.name + suffix).is_file():
-                p.error(f"{res}: no {res.name + suffix} beside it (records of `dinloc localize`)")
-        poses, changed = replayed_poses(res, ranker)
+                p.error(f"{res}: no {res.name + suffix} (a `dinloc localize` results file with its records)")
+        try:
+            poses, changed = replayed_poses(res, ranker)
+        except (EvaluateError, RecordError, RankerError) as e:
+            p.error(str(e))
         out = args.out / res.name
         write_pose_file(out, poses)
         for suffix in (".jsonl", ".config.json"):
