@@ -2,7 +2,7 @@
 have chosen, written as results files that `dinloc evaluate` pairs with anything (the default's
 choice, the hloc recipe, another ranker) without localizing again.
 
-    python experiments/ranker_replay.py RESULTS... --ranker CKPT|shipped --out OUT [--label NAME]
+    python experiments/ranker_replay.py RESULTS... --ranker CKPT|shipped --out OUT
 
 For every RESULTS file (with its .jsonl records and .config.json) OUT/<name> holds, per query, the
 candidate the ranker ranks first among those whose cues were recorded, and the run's own pose where
