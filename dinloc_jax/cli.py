@@ -67,6 +67,10 @@ LOCALIZE_OPTIONS = (
                        "and --fuse-radius-deg), weighted by PnP inliers"),
     ("--fuse-radius-m", "fuse_radius_m", "with --fuse: camera-centre distance (m) of an agreeing candidate"),
     ("--fuse-radius-deg", "fuse_radius_deg", "with --fuse: rotation (deg) of an agreeing candidate"),
+    ("--refit", "refit", "re-fit the selected pose on its inliers among the matches of all k retrieved images "
+                         "(a few Gauss-Newton rounds, each kept when no fewer matches agree)"),
+    ("--refit-rounds", "refit_rounds", "with --refit: rounds of inliers-then-Gauss-Newton"),
+    ("--refit-steps", "refit_steps", "with --refit: Gauss-Newton steps a round"),
     ("--refine-top", "refine_top", "with --refine: candidates refined, best verified first"),
     ("--refine-texture", "refine_texture", "with --refine: database images whose colours are projected onto the "
                                            "renders (0: the mesh's vertex colours)"),

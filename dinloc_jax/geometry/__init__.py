@@ -1,5 +1,6 @@
 """Pure geometry kernels (JAX / NumPy): the camera model, the one `Pose` type and pose files, the
-epipolar criterion (paper Eq. 2-3), Lambda Twist P3P, batched LO-RANSAC PnP and the TSDF fusion.
+epipolar criterion (paper Eq. 2-3), Lambda Twist P3P, batched LO-RANSAC PnP, the inlier re-fit of a
+pose and the TSDF fusion.
 
 Every public name of the submodules is available here (imported on first use)."""
 
@@ -11,6 +12,7 @@ _SUBMODULES = (
     "epipolar",
     "p3p",
     "ransac",
+    "inlier_refit",
     "overlap",
     "tsdf",
     "view_placement",
@@ -47,6 +49,9 @@ _EXPORTS = {
     "SAMPLE_STRIDE_PX": "dinloc_jax.geometry.overlap",
     "DEPTH_TOLERANCE": "dinloc_jax.geometry.overlap",
     "ransac_from_hypotheses": "dinloc_jax.geometry.ransac",
+    "refit_on_inliers": "dinloc_jax.geometry.inlier_refit",
+    "RefitResult": "dinloc_jax.geometry.inlier_refit",
+    "REFIT_MIN_INLIERS": "dinloc_jax.geometry.inlier_refit",
     "Volume": "dinloc_jax.geometry.tsdf",
     "empty_volume": "dinloc_jax.geometry.tsdf",
     "integrate": "dinloc_jax.geometry.tsdf",

@@ -6,7 +6,9 @@ selection; each is off unless its `LocalizeConfig` field is set:
   (`covisible_candidates`);
 - `--correct N` (`config.correct`): the N best re-solved by guided matching (`pose_correction`);
 - `--fuse` (`config.fuse`): the selected pose averaged with the scored candidates that agree with it
-  (`pose_fusion`).
+  (`pose_fusion`);
+- `--refit` (`config.refit`): the selected pose re-fitted on its inliers among all k retrieved images'
+  matches (`geometry.inlier_refit`), after `--refine` and `--fuse`.
 
 Candidates are rows of (`Correspondences`, `PoseCandidates`) with one name each (the database image,
 or a prefixed name for the pooled ones), as the shortlist, verification and records read them.
@@ -17,8 +19,10 @@ here: the localizer imports this module).
 from __future__ import annotations
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
+from dinloc_jax.geometry.inlier_refit import refit_on_inliers
 from dinloc_jax.localization import stages
 from dinloc_jax.localization.covisible_candidates import (
     COVISIBLE,
@@ -77,3 +81,28 @@ def fused_selection(best: stages.Selection, poses: PoseCandidates, order: np.nda
     w[1:][scored == order[best.index]] = 0.0           # the selected one counts once (refined or not)
     Rf, tf, _ = fuse_agreeing(R, t, w, 0, radius_m, radius_deg)
     return stages.Selection(best.index, Rf, tf, best.num_inliers)
+
+
+def final_selection(loc, best: stages.Selection, poses: PoseCandidates, order: np.ndarray, errors: np.ndarray,
+                    corr: Correspondences, tick) -> stages.Selection:
+    """The selection after `--fuse` (`fused_selection`) and then `--refit` (`refitted_selection`
+    on `corr`, the k retrieved images' rows), each where its config field is on; `tick(stage)`
+    times the refit."""
+    cfg = loc.config
+    if cfg.fuse:
+        best = fused_selection(best, poses, order, errors, cfg.fuse_radius_m, cfg.fuse_radius_deg)
+    if cfg.refit:
+        best = refitted_selection(best, corr, loc.K, cfg.pnp_threshold_px, cfg.refit_rounds, cfg.refit_steps)
+        tick("refit")
+    return best
+
+
+def refitted_selection(best: stages.Selection, corr: Correspondences, K: np.ndarray, threshold_px: float,
+                       rounds: int, steps: int) -> stages.Selection:
+    """`best` re-fitted on the matches of all rows of `corr` pooled (`refit_on_inliers`): the
+    index and inlier count stay the selected candidate's, the pose is the re-fitted one."""
+    res = refit_on_inliers(jnp.asarray(best.R, jnp.float32), jnp.asarray(best.t, jnp.float32), jnp.asarray(K),
+                           jnp.asarray(corr.X.reshape(-1, 3)), jnp.asarray(corr.uv.reshape(-1, 2)),
+                           jnp.asarray(corr.valid.reshape(-1)), threshold_px, rounds=rounds, steps=steps)
+    return stages.Selection(best.index, np.asarray(res.R, np.float64), np.asarray(res.t, np.float64),
+                            best.num_inliers)

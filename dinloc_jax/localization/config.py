@@ -73,6 +73,10 @@ class LocalizeConfig:
     fuse: bool = False               # average the candidates that agree with the selected one (pose_fusion)
     fuse_radius_m: float = 0.05      # ... within this distance of its camera centre
     fuse_radius_deg: float = 2.0     # ... and this rotation of it
+    refit: bool = False              # the selected pose re-fitted on its inliers among all k images' matches
+    #                                  (geometry.inlier_refit; after refine and fuse)
+    refit_rounds: int = 3            # ... rounds of inliers-then-Gauss-Newton, each kept when no fewer inliers agree
+    refit_steps: int = 5             # ... Gauss-Newton steps a round
     refine: bool = False             # featuremetric refinement of the best candidates (dinloc_jax.localization.refine)
     refine_top: int = 1              # candidates refined, in selection order (1: the selected one)
     refine_keep_inliers: float = 0.95  # a refined pose must keep this share of its PnP pose's inliers
@@ -106,6 +110,8 @@ class LocalizeConfig:
             raise ValueError(f"correct {self.correct}, correct_rounds {self.correct_rounds}, correct_views "
                              f"{self.correct_views}, correct_radius_px {self.correct_radius_px}: need correct >= 0, "
                              f"rounds >= 1, views >= 1, radius > 0")
+        if self.refit_rounds < 1 or self.refit_steps < 1:
+            raise ValueError(f"refit_rounds {self.refit_rounds}, refit_steps {self.refit_steps}: must be >= 1")
         from dinloc_jax.localization.roll_search import roll_angles
 
         roll_angles(self.roll_search, self.roll_steps)         # raises on a bad turn or step count

@@ -25,7 +25,7 @@ from dinloc_jax.features.retrieval import GlobalDescriptor
 from dinloc_jax.features.similarity_ranking import SimilarityPart, exact_weighted_similarity, max_row_norm
 from dinloc_jax.geometry.pose import Pose
 from dinloc_jax.localization import stages
-from dinloc_jax.localization.candidate_extensions import fused_selection, with_corrected, with_pooled_and_covisible
+from dinloc_jax.localization.candidate_extensions import final_selection, with_corrected, with_pooled_and_covisible
 from dinloc_jax.localization.config import LocalizeConfig
 from dinloc_jax.localization.mapping import Map, cache_dir, load_map
 from dinloc_jax.localization.records import Candidate, QueryRecord
@@ -349,8 +349,7 @@ class Localizer:
         if cfg.refine:
             best = refine_selected(self, front.rgb, dynamic, corr, poses, order, errors, ranking, out.refinement)
             tick("refinement")
-        if cfg.fuse:
-            best = fused_selection(best, poses, order, errors, cfg.fuse_radius_m, cfg.fuse_radius_deg)
+        best = final_selection(self, best, poses, order, errors, out.correspondences, tick)   # --fuse, --refit
         cues = candidate_cues(*cue_args, out.refinement)
         out.candidates = [replace(c, cues=q) for c, q in zip(out.candidates, cues)]
         out.pose, out.num_inliers, out.selected = Pose(best.R, best.t), best.num_inliers, best.index
