@@ -16,7 +16,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from dinloc_jax.geometry.ransac import _gauss_newton, _squared_reprojection
 
-REFIT_MIN_INLIERS = 12     # fewer explained matches than this: the pose is returned as it came (6 DoF, 2 equations a match)
+REFIT_MIN_INLIERS = 12   # fewer explained matches: the pose comes back as it came (6 DoF, 2 equations a match)
 
 
 class RefitResult(NamedTuple):
