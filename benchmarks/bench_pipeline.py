@@ -13,7 +13,7 @@ would run it), and the whole query with hloc's InLoc recipe on the same retrieva
 
     python benchmarks/bench_pipeline.py [--map out/small_map --data out/small] [--split query_dynamic]
                                         [--variant d-inloc] [--queries 12] [--k 10] [--candidates 10]
-                                        [--correct 0] [--retrieval-vlad-weight 1]
+                                        [--correct 0] [--refit] [--retrieval-vlad-weight 1]
                                         [--retrieval-colour-weight 2]
 
 Without a map at --map (run `make demo` first for the `small` numbers), it generates `tiny`
@@ -42,7 +42,8 @@ from dinloc_jax.localization.mapping import MapError, build_map, load_map
 from dinloc_jax.localization.pipeline import DatasetQueries
 
 enable_compilation_cache()
-STAGES = ("segmentation", "features", "retrieval", "matching", "pnp", "correction", "render", "verification")
+STAGES = ("segmentation", "features", "retrieval", "matching", "pnp", "correction", "render", "verification",
+          "refit")
 
 
 def opencv_pnp(uv_all, X_all, valid_all, K, threshold_px: float) -> float:
@@ -65,6 +66,7 @@ def main():
     ap.add_argument("--k", type=int, default=10, help="retrieved database images")
     ap.add_argument("--candidates", type=int, default=10, help="poses verified by rendering (l)")
     ap.add_argument("--correct", type=int, default=0, help="candidates corrected by guided matching (--correct)")
+    ap.add_argument("--refit", action="store_true", help="re-fit the selected pose on all k images' matches")
     ap.add_argument("--retrieval-vlad-weight", type=float, default=LocalizeConfig().retrieval_vlad_weight,
                     help="weight of the local features' VLAD in learned retrieval (0: the head alone)")
     ap.add_argument("--retrieval-colour-weight", type=float, default=LocalizeConfig().retrieval_colour_weight,
@@ -83,7 +85,7 @@ def main():
         map_ = build_map(data, tmp / "tiny_map")
     ds = load(data, splits=(args.split,), check_files=False)
     cfg = LocalizeConfig(variant=args.variant, retrieval_k=args.k, candidates=args.candidates, correct=args.correct,
-                         retrieval_vlad_weight=args.retrieval_vlad_weight,
+                         refit=args.refit, retrieval_vlad_weight=args.retrieval_vlad_weight,
                          retrieval_colour_weight=args.retrieval_colour_weight)
     queries = DatasetQueries(Localizer(map_, cfg), ds, args.split)
     loc = queries.loc
@@ -113,6 +115,7 @@ def main():
     total_mean = float(np.mean(totals))
     table = Table(title=f"{args.variant} on {data.name}/{args.split}: {len(totals)} queries, "
                         f"k={cfg.retrieval_k} retrieved, l={cfg.candidates} candidates, {cfg.correct} corrected, "
+                        f"refit {'on' if cfg.refit else 'off'}, "
                         f"VLAD weight {cfg.retrieval_vlad_weight}, colour weight {cfg.retrieval_colour_weight}")
     for col in ("stage", "median s/query", "mean s/query", "share of mean"):
         table.add_column(col, justify="right")

@@ -10,9 +10,10 @@ on top of `base`: base (the defaults before session 6: `--retrieval global`), he
 head alone, session 6's default: `--retrieval learned --retrieval-vlad-weight 0`), learned
 (`--retrieval learned`: head + VLAD, what the default `auto` does on a map with a head), pool (`--pool`),
 correct3 (`--correct 3`), learned+correct3, learned+pool, learned+covisibleN (`--covisible N`: one pooled
-candidate per cluster of retrieved images sharing >= N map tracks), k25 (k 25 / l 25), oracle (`--retrieval oracle`: the
-ceiling better retrieval can reach; needs the queries' depth and poses), hloc (hloc's InLoc recipe,
-`evaluation.hloc_recipe`).
+candidate per cluster of retrieved images sharing >= N map tracks), learned+refit (`--refit`: the selected
+pose re-fitted on all k images' matches; refit1 / refit6 with 1 / 6 rounds), k25 (k 25 / l 25), oracle
+(`--retrieval oracle`: the ceiling better retrieval can reach; needs the queries' depth and poses), hloc
+(hloc's InLoc recipe, `evaluation.hloc_recipe`).
 `--against STEP` names the row the paired differences are taken against (default base; `learned` for
 the steps on top of today's retrieval). Runs resume (`dinloc localize`'s records);
 OUT/<step>-<static|dynamic>.txt, OUT/table.md, OUT/metrics.json.
@@ -46,6 +47,9 @@ STEPS = {
     "learned+pool": {"retrieval": "learned", "pool": True},
     "learned+covisible1": {"retrieval": "learned", "covisible": 1},
     "learned+covisible10": {"retrieval": "learned", "covisible": 10},
+    "learned+refit": {"retrieval": "learned", "refit": True},
+    "learned+refit1": {"retrieval": "learned", "refit": True, "refit_rounds": 1},
+    "learned+refit6": {"retrieval": "learned", "refit": True, "refit_rounds": 6},
     "k25": {"retrieval_k": 25, "candidates": 25},
     "oracle": {"retrieval": "oracle"},
     "hloc": None,
