@@ -99,10 +99,16 @@ def final_selection(loc, best: stages.Selection, poses: PoseCandidates, order: n
 
 def refitted_selection(best: stages.Selection, corr: Correspondences, K: np.ndarray, threshold_px: float,
                        rounds: int, steps: int) -> stages.Selection:
-    """`best` re-fitted on the matches of all rows of `corr` pooled (`refit_on_inliers`): the
-    index and inlier count stay the selected candidate's, the pose is the re-fitted one."""
+    """`best` re-fitted on the valid matches of all rows of `corr` pooled (`refit_on_inliers`; padded
+    to a power of two, few shapes to compile): the index and inlier count stay the selected
+    candidate's, the pose is the re-fitted one."""
+    valid = corr.valid.reshape(-1)
+    uv, X = corr.uv.reshape(-1, 2)[valid], corr.X.reshape(-1, 3)[valid]
+    n = len(uv)
+    size = max(256, 1 << (max(n, 1) - 1).bit_length())
+    pad = ((0, size - n), (0, 0))
     res = refit_on_inliers(jnp.asarray(best.R, jnp.float32), jnp.asarray(best.t, jnp.float32), jnp.asarray(K),
-                           jnp.asarray(corr.X.reshape(-1, 3)), jnp.asarray(corr.uv.reshape(-1, 2)),
-                           jnp.asarray(corr.valid.reshape(-1)), threshold_px, rounds=rounds, steps=steps)
+                           jnp.asarray(np.pad(X, pad)), jnp.asarray(np.pad(uv, pad)), jnp.asarray(np.arange(size) < n),
+                           threshold_px, rounds=rounds, steps=steps)
     return stages.Selection(best.index, np.asarray(res.R, np.float64), np.asarray(res.t, np.float64),
                             best.num_inliers)
