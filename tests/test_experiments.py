@@ -25,7 +25,7 @@ def test_every_script_is_covered():
                                                            "tum_fr1_desk", "sevenscenes", "retrieval_recall",
                                                            "real_protocol", "hloc_recipe", "shortlist_grid",
                                                            "candidate_steps", "rolled_queries",
-                                                           "sevenscenes_reference", "ranker_replay",
+                                                           "sevenscenes_reference", "ranker_replay", "pooled_steps",
                                                            "virtual_views"}   # tested in test_densify.py
 
 
@@ -268,6 +268,17 @@ def test_candidate_steps_script(tiny_map, tiny_dataset, tmp_path):
         assert abs(lost - round(3 * (100 - row["coarse"]) / 100)) == 0 and row["ceiling"] >= row["coarse"] - 1e-9
     table = (out / "table.md").read_text()
     assert "| query_static | correct3 |" in table and "| query_static | base |" in table
+    # pooled_steps over that run: the split's queries, the rates of candidate_steps' table
+    from dinloc_jax.data.dataset import load as load_dataset
+
+    n = len(load_dataset(tiny_dataset)["query_static"].names)
+    assert _script("pooled_steps").main(["base", "correct3", f"{out}={tiny_dataset}", "--splits", "query_static",
+                                         "--out", str(out / "pooled.md")]) == 0
+    pooled = (out / "pooled.md").read_text().splitlines()[-1]
+    coarse = [100 * round(3 * m[s]["coarse"] / 100) / n for s in ("base", "correct3")]
+    assert f"**pooled ({n})**" in pooled and f"{coarse[0]:.1f} -> {coarse[1]:.1f}" in pooled.split("|")[3]
+    with pytest.raises(SystemExit, match="does not exist"):
+        _script("pooled_steps").main(["base", "pool", f"{out}={tiny_dataset}", "--splits", "query_static"])
 
 
 @pytest.mark.slow

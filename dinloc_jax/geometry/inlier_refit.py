@@ -5,8 +5,6 @@ reprojection error under the threshold, in front of the camera), runs a few weig
 steps on them (the LO step of `ransac_pnp`) and keeps the result only when it explains at least as
 many matches; so the pose never moves to where fewer matches agree with it. Fixed shapes; jit."""
 
-from __future__ import annotations
-
 from functools import partial
 from typing import NamedTuple
 
