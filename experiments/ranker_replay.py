@@ -9,7 +9,8 @@ candidate the ranker ranks first among those whose cues were recorded, and the r
 the ranker has nothing to choose between (failed queries, fewer than two candidates with cues);
 the records and settings are copied beside it so that `dinloc evaluate` gives the loss table too.
 Exact for runs without `--refine` (the ranker sees the cues before refinement), so it equals
-`dinloc localize ... --ranker CKPT` on the same candidates (tests/test_experiments.py).
+`dinloc localize ... --ranker CKPT` on the same candidates (tests/test_experiments.py). Runs made
+with `--refit` are refused: their recorded candidates are the poses before the refit.
 """
 
 from __future__ import annotations
@@ -61,6 +62,13 @@ def main(argv=None) -> int:
         for suffix in ("", ".jsonl", ".config.json"):
             if not res.with_name(res.name + suffix).is_file():
                 p.error(f"{res}: no {res.name + suffix} (a `dinloc localize` results file with its records)")
+        try:
+            refit = json.loads(res.with_name(res.name + ".config.json").read_text())["config"].get("refit", False)
+        except (json.JSONDecodeError, KeyError, TypeError) as e:
+            p.error(f"{res}.config.json: not the settings of a `dinloc localize` run ({e})")
+        if refit:
+            p.error(f"{res}: localized with --refit; its recorded candidates are the poses before the refit, so a "
+                    "replay would mix re-fitted and raw poses (replay a run without --refit)")
         try:
             poses, changed = replayed_poses(res, ranker)
         except (EvaluateError, RecordError, RankerError) as e:

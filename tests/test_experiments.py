@@ -227,7 +227,7 @@ def test_shortlist_grid_script(tiny_map, tiny_dataset, tmp_path):
 
 
 
-def test_ranker_replay_equals_the_live_ranker(tiny_map, tiny_dataset, tmp_path):
+def test_ranker_replay_equals_the_live_ranker(tiny_map, tiny_dataset, tmp_path, capsys):
     """A ranker that prefers the fewest PnP inliers, replayed on a default run's records, gives the poses of
     `localize --ranker` with it (the same candidates: RANSAC keys come from the query index), and differs from
     the default's own choice somewhere (else the equality would say nothing)."""
@@ -253,6 +253,15 @@ def test_ranker_replay_equals_the_live_ranker(tiny_map, tiny_dataset, tmp_path):
         np.testing.assert_allclose(replay[name][1], want[name][1], atol=1e-9)
     assert any(not np.allclose(replay[n][1], default[n][1]) for n in replay)
     assert (tmp_path / "replay" / "r.txt.jsonl").is_file()
+    # a run made with --refit is refused by name (its candidates are the poses before the refit)
+    cfg = base.with_name("r.txt.config.json")
+    meta = json.loads(cfg.read_text())
+    meta["config"]["refit"] = True
+    cfg.write_text(json.dumps(meta))
+    capsys.readouterr()
+    with pytest.raises(SystemExit):
+        _script("ranker_replay").main([str(base), "--ranker", str(ckpt), "--out", str(tmp_path / "replay2")])
+    assert "r.txt: localized with --refit" in capsys.readouterr().err
 
 
 def test_candidate_steps_script(tiny_map, tiny_dataset, tmp_path):
