@@ -25,13 +25,13 @@ THRESHOLDS = ((0.05, 2.0), (0.25, 10.0))
 SPLITS = ("query_static", "query_dynamic")
 
 
-def split_hits(out: Path, dataset: Path, split: str, step: str) -> list[np.ndarray]:
-    """(Q,) bool hits of `step` on `split` at each of THRESHOLDS."""
+def split_hits(out: Path, split_data, split: str, step: str) -> list[np.ndarray]:
+    """(Q,) bool hits of `step` on `split` (`split_data`: its ground truth, `load(...)[split]`) at
+    each of THRESHOLDS."""
     res = out / f"{step}-{split.removeprefix('query_')}.txt"
     if not res.is_file():
         raise SystemExit(f"pooled_steps: {res} does not exist (run candidate_steps.py --steps {step} first)")
-    sp = load(dataset, splits=(split,), check_files=False)[split]
-    pos, rot = pose_errors(read_results(res), sp.names, sp.R, sp.t)
+    pos, rot = pose_errors(read_results(res), split_data.names, split_data.R, split_data.t)
     return [hits_at(pos, rot, d, a) for d, a in THRESHOLDS]
 
 
@@ -60,8 +60,9 @@ def main(argv: list[str] | None = None) -> int:
         if "=" not in run:
             raise SystemExit(f"pooled_steps: {run!r} is not OUT=DATASET")
         out, dataset = (Path(x) for x in run.split("=", 1))
+        ds = load(dataset, splits=tuple(a.splits), check_files=False)
         for split in a.splits:
-            ha, hb = split_hits(out, dataset, split, a.step_a), split_hits(out, dataset, split, a.step_b)
+            ha, hb = split_hits(out, ds[split], split, a.step_a), split_hits(out, ds[split], split, a.step_b)
             for i in range(len(THRESHOLDS)):
                 pooled_a[i].append(ha[i])
                 pooled_b[i].append(hb[i])

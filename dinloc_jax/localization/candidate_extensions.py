@@ -105,7 +105,7 @@ def refitted_selection(best: stages.Selection, corr: Correspondences, K: np.ndar
     valid = corr.valid.reshape(-1)
     uv, X = corr.uv.reshape(-1, 2)[valid], corr.X.reshape(-1, 3)[valid]
     n = len(uv)
-    size = max(256, 1 << (max(n, 1) - 1).bit_length())
+    size = stages.bucket_size(n, valid.size)
     pad = ((0, size - n), (0, 0))
     res = refit_on_inliers(jnp.asarray(best.R, jnp.float32), jnp.asarray(best.t, jnp.float32), jnp.asarray(K),
                            jnp.asarray(np.pad(X, pad)), jnp.asarray(np.pad(uv, pad)), jnp.asarray(np.arange(size) < n),

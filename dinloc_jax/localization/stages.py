@@ -222,7 +222,7 @@ def match_2d3d(extractor, query: Features, retrieved: Retrieved, db_features: li
     k = len(retrieved.indices)
     all_matches = match_many(extractor, query, db_features, image_size) if matches is None else matches
     count = np.array([min(len(m), N) for m in all_matches], np.int64)
-    m_pad = _bucket(int(count.max(initial=1)), N)                    # few shapes to compile
+    m_pad = bucket_size(int(count.max(initial=1)), N)                    # few shapes to compile
     uv = np.zeros((k, m_pad, 2), np.float32)
     X = np.zeros((k, m_pad, 3), np.float32)
     has_point = np.zeros((k, m_pad), bool)
@@ -248,10 +248,10 @@ def correspondence_padding(raw: RawMatches, max_correspondences: int) -> int:
     """The padded size of each PnP problem: the power-of-two bucket (>= 256, <= max) of the most
     matches with a 3D point in one image, before the mask filter (so every setting of the
     filter gives problems of the same shape)."""
-    return _bucket(int(raw.has_point.sum(1).max(initial=1)), max_correspondences)
+    return bucket_size(int(raw.has_point.sum(1).max(initial=1)), max_correspondences)
 
 
-def _bucket(n: int, cap: int) -> int:
+def bucket_size(n: int, cap: int) -> int:
     """The power of two >= n, at least 256 and at most `cap` (padded sizes: few compilations)."""
     return min(cap, max(256, 1 << (max(n, 1) - 1).bit_length()))
 
