@@ -110,8 +110,14 @@ def test_guided_matching_edge_cases(seed):
     flip = np.diag([-1.0, 1.0, -1.0])                        # the camera turned around: all behind it
     _, m = _kernel(flip @ R, flip @ t, X, desc, every, q_uv, q_desc, some, 8.0, 0.7)
     assert not m.any()
-    _, m = _kernel(R, t, X, -desc, every, q_uv, q_desc, some, 8.0, 0.7)
-    assert not m.any()                                       # no descriptor similar enough
+    _, m = _kernel(R, t, X, desc, every, q_uv, q_desc, some, 8.0, 1.01)
+    assert not m.any()                                       # no unit descriptor pair is that similar
+    # negated descriptors: a neighbour's may still pass by chance, as in the float64 reference
+    j, want = _reference(R, t, X, -desc, every, q_uv, q_desc, some, 8.0, 0.7)
+    uv, m = _kernel(R, t, X, -desc, every, q_uv, q_desc, some, 8.0, 0.7)
+    np.testing.assert_array_equal(m, want)
+    np.testing.assert_array_equal(uv[m], q_uv[j[want]])
+    assert m.sum() <= 0.1 * len(X)
     # a full cell keeps only `per_cell` keypoints, never a wrong match
     i = int(np.flatnonzero(seen)[0])
     crowd = np.repeat(q_uv[i:i + 1], 40, 0)
