@@ -13,7 +13,7 @@ would run it), and the whole query with hloc's InLoc recipe on the same retrieva
 
     python benchmarks/bench_pipeline.py [--map out/small_map --data out/small] [--split query_dynamic]
                                         [--variant d-inloc] [--queries 12] [--k 10] [--candidates 10]
-                                        [--correct 0] [--refit] [--retrieval-vlad-weight 1]
+                                        [--correct 0] [--no-refit] [--retrieval-vlad-weight 1]
                                         [--retrieval-colour-weight 2]
 
 Without a map at --map (run `make demo` first for the `small` numbers), it generates `tiny`
@@ -66,7 +66,8 @@ def main():
     ap.add_argument("--k", type=int, default=10, help="retrieved database images")
     ap.add_argument("--candidates", type=int, default=10, help="poses verified by rendering (l)")
     ap.add_argument("--correct", type=int, default=0, help="candidates corrected by guided matching (--correct)")
-    ap.add_argument("--refit", action="store_true", help="re-fit the selected pose on all k images' matches")
+    ap.add_argument("--refit", action=argparse.BooleanOptionalAction, default=LocalizeConfig().refit,
+                    help="re-fit the selected pose on all k images' matches (default: on; --no-refit: off)")
     ap.add_argument("--retrieval-vlad-weight", type=float, default=LocalizeConfig().retrieval_vlad_weight,
                     help="weight of the local features' VLAD in learned retrieval (0: the head alone)")
     ap.add_argument("--retrieval-colour-weight", type=float, default=LocalizeConfig().retrieval_colour_weight,

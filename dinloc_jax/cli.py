@@ -9,6 +9,7 @@ import argparse
 import sys
 import warnings
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from dinloc_jax.cli_build_map import build_map_parser
 from dinloc_jax.cli_common import add_ray_arguments as _add_ray_arguments
@@ -16,6 +17,9 @@ from dinloc_jax.cli_convert import convert_parser
 from dinloc_jax.cli_densify import densify_parser
 from dinloc_jax.cli_ranker import train_ranker_parser
 from dinloc_jax.cli_retrieval import train_retrieval_parser
+
+if TYPE_CHECKING:
+    from dinloc_jax.localization.config import LocalizeConfig
 
 
 def _cmd_generate(args) -> int:
@@ -92,19 +96,32 @@ LOCALIZE_OPTIONS = (
 
 
 def _add_config_option(p, flag: str, field: str, help_text: str) -> None:
+    """A `dinloc localize` flag for one LocalizeConfig field; its parsed value is None unless given
+    (`localize_config` fills in the preset's or LocalizeConfig's value)."""
     from dataclasses import fields
 
     from dinloc_jax.localization.config import LocalizeConfig
 
     default = getattr(LocalizeConfig(), field)
     if isinstance(default, bool):
-        p.add_argument(flag, dest=field, action=argparse.BooleanOptionalAction, default=default,
+        p.add_argument(flag, dest=field, action=argparse.BooleanOptionalAction, default=None,
                        help=help_text + f" (default: {'on' if default else 'off'})")
         return
     kind = {f.name: f.type for f in fields(LocalizeConfig)}[field]
     cast = float if "float" in str(kind) else int if "int" in str(kind) else str
     shown = "" if default is None else f" (default: {default})"
-    p.add_argument(flag, dest=field, type=cast, default=default, help=help_text + shown)
+    p.add_argument(flag, dest=field, type=cast, default=None, help=help_text + shown)
+
+
+def localize_config(args: argparse.Namespace) -> LocalizeConfig:
+    """The LocalizeConfig of parsed `dinloc localize` arguments: the flags given, on top of
+    `--preset`'s settings when one is named, on top of LocalizeConfig's defaults."""
+    from dinloc_jax.localization.config import LocalizeConfig
+
+    segmenter = args.segmenter or _map_segmenter(args.map)
+    given = {field: v for _, field, _ in LOCALIZE_OPTIONS if (v := getattr(args, field)) is not None}
+    fields = {"variant": args.variant, "scorer": args.scorer, "segmenter": segmenter, **given}
+    return LocalizeConfig.from_preset(args.preset, **fields) if args.preset else LocalizeConfig(**fields)
 
 
 def _map_segmenter(map_root: str) -> str:
@@ -120,15 +137,10 @@ def _map_segmenter(map_root: str) -> str:
 
 def _cmd_localize(args) -> int:
     from dinloc_jax.jax_setup import enable_compilation_cache
-    from dinloc_jax.localization.config import LocalizeConfig, apply_preset
     from dinloc_jax.localization.pipeline import localize
 
     enable_compilation_cache()
-    segmenter = args.segmenter or _map_segmenter(args.map)
-    given = {field: getattr(args, field) for _, field, _ in LOCALIZE_OPTIONS}
-    if args.preset:                # the preset's settings, except where a flag asks for another value
-        given = apply_preset(given, args.preset)
-    cfg = LocalizeConfig(variant=args.variant, scorer=args.scorer, segmenter=segmenter, **given)
+    cfg = localize_config(args)
     summary = localize(args.map, args.dataset, args.split, args.out, cfg, limit=args.limit, workers=args.workers,
                        ray_address=args.ray_address)
     print(f"{args.out}: {summary['localized']} of {summary['queries']} queries localized")
@@ -217,7 +229,8 @@ def _localize_parser(sub) -> None:
     lo.add_argument("--limit", type=int, default=None, help="only the first N queries")
     lo.add_argument("--preset", default=None, choices=list(PRESETS),
                     help="named settings; real: photographs of real recordings (--refine --refine-features dsift "
-                         "--selection-tolerance 0.01, chosen on the real-data tuning splits); flags override it")
+                         "--selection-tolerance 0.01 --retrieval global --no-refit, chosen on the real-data tuning "
+                         "splits); flags given override it")
     _add_ray_arguments(lo)
     lo.set_defaults(func=_cmd_localize)
 

@@ -6,14 +6,14 @@ difference against the default, and the median seconds a query.
     python experiments/candidate_steps.py MAP DATASET --out OUT [--steps base correct3 ...] [--limit N]
 
 Steps (`query_static` with inloc, `query_dynamic` with d-inloc; k 10 / l 10 unless named), each
-on top of `base`: base (the defaults before session 6: `--retrieval global`), head (the learned
+on top of `base`: base (the defaults before session 6: `--retrieval global --no-refit`), head (the learned
 head alone, session 6's default: `--retrieval learned --retrieval-vlad-weight 0`), learned
 (`--retrieval learned`: head + VLAD, what the default `auto` does on a map with a head), pool (`--pool`),
 correct3 (`--correct 3`), learned+correct3, learned+pool, learned+covisibleN (`--covisible N`: one pooled
 candidate per cluster of retrieved images sharing >= N map tracks), learned+refit (`--refit`: the selected
-pose re-fitted on all k images' matches; refit1 / refit6 with 1 / 6 rounds), k25 (k 25 / l 25), oracle
-(`--retrieval oracle`: the ceiling better retrieval can reach; needs the queries' depth and poses), hloc
-(hloc's InLoc recipe, `evaluation.hloc_recipe`).
+pose re-fitted on all k images' matches, today's default on a map with a head; refit1 / refit6 with 1 / 6
+rounds), k25 (k 25 / l 25), oracle (`--retrieval oracle`: the ceiling better retrieval can reach; needs the
+queries' depth and poses), hloc (hloc's InLoc recipe, `evaluation.hloc_recipe`).
 `--against STEP` names the row the paired differences are taken against (default base; `learned` for
 the steps on top of today's retrieval). Runs resume (`dinloc localize`'s records);
 OUT/<step>-<static|dynamic>.txt, OUT/table.md, OUT/metrics.json.
@@ -36,7 +36,7 @@ from dinloc_jax.localization.config import LocalizeConfig
 from dinloc_jax.localization.pipeline import localize
 from dinloc_jax.localization.records import read_records
 
-BASE = {"retrieval": "global"}      # the defaults before session 6 (retrieval by the global descriptor)
+BASE = {"retrieval": "global", "refit": False}   # the defaults before session 6 (by the global descriptor, no refit)
 STEPS = {
     "base": {},
     "head": {"retrieval": "learned", "retrieval_vlad_weight": 0.0},

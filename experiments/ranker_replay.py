@@ -10,7 +10,8 @@ the ranker has nothing to choose between (failed queries, fewer than two candida
 the records and settings are copied beside it so that `dinloc evaluate` gives the loss table too.
 Exact for runs without `--refine` (the ranker sees the cues before refinement), so it equals
 `dinloc localize ... --ranker CKPT` on the same candidates (tests/test_experiments.py). Runs made
-with `--refit` are refused: their recorded candidates are the poses before the refit.
+with `--refit` (the default) are refused: their recorded candidates are the poses before the refit;
+replay runs made with `--no-refit`.
 """
 
 from __future__ import annotations
@@ -67,8 +68,8 @@ def main(argv=None) -> int:
         except (json.JSONDecodeError, KeyError, TypeError) as e:
             p.error(f"{res}.config.json: not the settings of a `dinloc localize` run ({e})")
         if refit:
-            p.error(f"{res}: localized with --refit; its recorded candidates are the poses before the refit, so a "
-                    "replay would mix re-fitted and raw poses (replay a run without --refit)")
+            p.error(f"{res}: localized with --refit (the default); its recorded candidates are the poses before the "
+                    "refit, so a replay would mix re-fitted and raw poses (replay a run made with --no-refit)")
         try:
             poses, changed = replayed_poses(res, ranker)
         except (EvaluateError, RecordError, RankerError) as e:

@@ -59,14 +59,17 @@ LOCALIZE = {
     "inloc, global retrieval (the default before session 6)": ({"retrieval": "global"}, False),
     "inloc, no colour layout in retrieval (the default before session 14)": ({"retrieval_colour_weight": 0.0}, False),
     "inloc --refine, dsift features, tolerance 0.01, global retrieval (--preset real)": (
-        {"refine_features": "dsift", "selection_tolerance": 0.01, "retrieval": "global"}, True),
+        {"refine_features": "dsift", "selection_tolerance": 0.01, "retrieval": "global", "refit": False}, True),
     "inloc --correct 3, global retrieval": ({"correct": 3, "retrieval": "global"}, False),
     "inloc, the shipped ranker (as inloc++), global retrieval": ({"ranker": "shipped", "retrieval": "global"}, False),
     "inloc --refine, dsift features, tolerance 0.01, global retrieval, --roll-search 20 --roll-steps 2": (
         {"refine_features": "dsift", "selection_tolerance": 0.01, "retrieval": "global", "roll_search": 20.0,
-         "roll_steps": 2}, True),
+         "roll_steps": 2, "refit": False}, True),
     "inloc --fuse": ({"fuse": True}, False),
     "inloc --fuse --refine": ({"fuse": True}, True),
+    "inloc --no-refit (the default before session 21)": ({"refit": False}, False),
+    "inloc --refine, dsift features, tolerance 0.01, global retrieval, --refit (--preset real + the refit)": (
+        {"refine_features": "dsift", "selection_tolerance": 0.01, "retrieval": "global"}, True),
 }
 # converter settings: name -> `dinloc convert` overrides; the first is the default, the "before" the last release's
 CONVERTERS = {
@@ -83,8 +86,8 @@ CONVERTERS = {
         "depth as recorded, f 585 (before 0.6)": {"registration": "none"},
     },
 }
-BEFORE = {"fr1": ("TUM converter (default)", "inloc (default: tolerance 0.005)"),
-          "7scenes": ("depth as recorded, f 585 (before 0.6)", "inloc (default: tolerance 0.005)")}
+BEFORE = {"fr1": ("TUM converter (default)", "inloc --no-refit (the default before session 21)"),
+          "7scenes": ("depth as recorded, f 585 (before 0.6)", "inloc --no-refit (the default before session 21)")}
 SPLITS = {"fr1": ("tune", "test", "cross"), "7scenes": ("tune", "test")}
 
 SEVEN_HALF = 25
@@ -143,6 +146,15 @@ def run_one(data: str, split: str, converter: str, localize: str, out: Path) -> 
         run_real(map_dir, data_dir, res_dir, ["inloc"], refine=refine, settings=settings, progress=False)
     rows = json.loads(done.read_text())["rows"]
     return next(v for k, v in rows.items() if not k.startswith("PoseLib"))
+
+
+def _unrefitted(localize: str) -> str | None:
+    """The localization configuration that differs from `localize` only by `refit` off (`--no-refit`)."""
+    settings, refine = LOCALIZE[localize]
+    if settings.get("refit", True) is False:
+        return None
+    plain = {**settings, "refit": False}
+    return next((c for c, (s, r) in LOCALIZE.items() if r == refine and s == plain), None)
 
 
 def _unrefined(localize: str) -> str | None:
@@ -238,13 +250,15 @@ def miss_report(data: str, splits: list[str], chosen: tuple[str, str], out: Path
 
 def paired_report(data: str, splits: list[str], chosen: tuple[str, str], localize: list[str], out: Path) -> str:
     """Paired differences (percentage points, 95 % paired-bootstrap interval) per split and
-    threshold: the chosen setting against BEFORE, and every refining configuration against the same
-    without refinement (both with the chosen converter)."""
+    threshold: the chosen setting against BEFORE, every refining configuration against the same
+    without refinement and every re-fitting one against the same with `--no-refit` (all with the
+    chosen converter)."""
     from dinloc_jax.evaluation.statistics import paired_comparison
 
     conv = chosen[0]
     pairs = [(BEFORE[data], chosen)] if chosen != BEFORE[data] else []
     pairs += [((conv, p), (conv, c)) for c in localize if (p := _unrefined(c)) in localize]
+    pairs += [((conv, p), (conv, c)) for c in localize if (p := _unrefitted(c)) in localize]
     head = " | ".join(f"{s} ({d:g} m, {a:g} deg)" for s in splits for d, a in REAL_THRESHOLDS[:2])
     lines = [f"| B against A | {head} |", "|" + "---|" * (1 + 2 * len(splits))]
     for sa, sb in pairs:

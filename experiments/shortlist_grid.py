@@ -14,7 +14,8 @@ the same cell by inliers. Cells with l >= k are run once (pruning changes nothin
 `--ranker CKPT` adds, for every cell, the choice a selection ranker (`dinloc localize --ranker`)
 makes among the same rendered candidates, replayed from their recorded cues (exact without
 `--refine`: the ranker sees the cues before refinement), with its paired difference against the
-cell's own choice.
+cell's own choice; with it every cell runs with `--no-refit` (a replayed choice is a recorded
+candidate's pose, before any refit, and so is then the cell's own).
 """
 
 from __future__ import annotations
@@ -53,7 +54,7 @@ def cell_metrics(results: Path, split, ranker: TrainedRanker | None = None) -> d
     for d, a in THRESHOLDS:
         key = f"{d:g} m, {a:g} deg"
         out["hits"][key] = hits_at(pos, rot, d, a)
-        out["ceiling"][key] = np.array([bool(np.any(hits_at(cp, cr, d, a))) for cp, cr in cand_err])
+        out["ceiling"][key] = np.array([bool(np.any(hits_at(cp, cr, d, a))) for cp, cr in cand_err]) | out["hits"][key]
         if ranker is not None:
             out["ranker"][key] = np.array([j >= 0 and bool(hits_at(cp[j:j + 1], cr[j:j + 1], d, a)[0])
                                            for j, (cp, cr) in zip(ranked, cand_err)])
@@ -96,7 +97,7 @@ def main(argv: list[str] | None = None) -> int:
             for pruned in ((False, True) if a.prune and l < k else (False,)):
                 name = f"k{k}_l{l}" + ("_pruned" if pruned else "")
                 cfg = LocalizeConfig(variant=a.variant, retrieval_k=k, candidates=l,
-                                     prune=str(a.prune) if pruned else None)
+                                     prune=str(a.prune) if pruned else None, refit=ranker is None)
                 res = out / f"{name}.txt"
                 print(f"== {a.split} {name}", flush=True)
                 localize(a.map, a.dataset, a.split, res, cfg, limit=a.limit)

@@ -38,6 +38,13 @@ def test_parse_grid_names_the_bad_argument():
     assert parse_grid(["selection_tolerance=0,0.005"]) == {"selection_tolerance": (0.0, 0.005)}
 
 
+def test_a_base_config_with_a_stage_the_ablation_does_not_run_is_refused(tmp_path):
+    for field, value in (("fuse", True), ("correct", 3), ("refine", True)):
+        with pytest.raises(AblationError, match=f"base config sets {field}"):
+            run_ablation(tmp_path / "no_map", tmp_path / "no_data", SPLIT, tmp_path / "out", GRID,
+                         LocalizeConfig(variant="d-inloc", **{field: value}))
+
+
 @pytest.fixture(scope="module")
 def ablation(tiny_map, tiny_dataset, tmp_path_factory):
     out = tmp_path_factory.mktemp("ablation")
@@ -105,13 +112,17 @@ def test_selection_tolerance_as_a_grid_field_equals_the_loop(ablation, tiny_map,
     queries = DatasetQueries(Localizer(load_map(tiny_map), LocalizeConfig(variant="d-inloc")), ds, SPLIT)
     loc = queries.loc
     settings = [replace(res.settings[0], selection_tolerance=v) for v in (None, 0.0, 0.005, 1.0)]
+    settings.append(replace(res.settings[0], refit=False))          # the selected candidate's own PnP pose
+    moved = []
     for inp in cached_inputs(queries, res.names[:3], out / "cache" / SPLIT, progress=False):
         rgb, index = ds.read_rgb(SPLIT, inp.name), ds[SPLIT].index(inp.name)
         grid, loop = run_query_grid(loc, inp, rgb, index, settings), run_query_loop(loc, inp, rgb, index, settings)
         for a, b in zip(grid, loop):
-            assert a.failure == b.failure and (a.R is None or np.array_equal(a.R, b.R))
+            assert a.failure == b.failure and (a.R is None or np.array_equal(a.R, b.R) and np.array_equal(a.t, b.t))
         if grid[0].R is not None:
             assert np.array_equal(grid[0].R, grid[2].R)            # None is the scorer's resolution, 0.005
+            moved.append(not np.array_equal(grid[0].t, grid[-1].t))
+    assert any(moved)                                               # the refit (default) moved some pose
 
 
 def test_outputs_written(ablation):

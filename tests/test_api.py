@@ -72,7 +72,7 @@ def test_localize_one_photo_gives_a_typed_result(setup):
     assert 0 < len(res.candidates) <= loc.config.candidates
     assert sorted(c.rank for c in res.candidates) == list(range(len(res.candidates)))
     chosen = res.candidates[res.selected]
-    assert chosen.rank == 0 and np.array_equal(chosen.pose.R, res.pose.R)
+    assert chosen.rank == 0 and "refit" in res.timings      # the pose: the chosen candidate's, re-fitted (default)
     assert res.correspondences is not None and res.correspondences.uv.shape[0] == len(res.retrieved)
     assert res.renders is not None and res.renders.count == len(res.candidates)
     table = res.candidate_table()

@@ -81,6 +81,13 @@ def test_miss_causes_and_picked_best_on_known_records(seed):
     assert out["0.25m_10deg"]["ceiling"]["recall"] == 100.0
     assert out["0.25m_10deg"]["kinds"] == {"selection": {"few matches": 1, "elsewhere": 0, "near miss": 0,
                                                          "no pose": 0}}     # no matches recorded: few
+    # a reported pose within where no candidate is (a re-fitted pose, `--refit`): counted in the
+    # ceiling (never below the rate) and no miss; reported outside, the ceiling drops with it
+    far = {"c": QueryRecord("c", candidates=[cand(0.5), cand(2.0)], selected=0)}
+    for pos_c, ceiling in ((0.1, 100.0), (0.4, 0.0)):
+        out = miss_analysis(far, ["c"], np.array([pos_c]), np.zeros(1), R_gt[:1], t_gt[:1], {}, seed=seed)
+        assert out["0.25m_10deg"]["ceiling"]["recall"] == ceiling
+        assert sum(out["0.25m_10deg"]["misses"].values()) == (ceiling == 0.0)
 
 
 def test_miss_kinds_on_known_records(seed):

@@ -228,7 +228,7 @@ def test_shortlist_grid_script(tiny_map, tiny_dataset, tmp_path):
 
 
 def test_ranker_replay_equals_the_live_ranker(tiny_map, tiny_dataset, tmp_path, capsys):
-    """A ranker that prefers the fewest PnP inliers, replayed on a default run's records, gives the poses of
+    """A ranker that prefers the fewest PnP inliers, replayed on a --no-refit run's records, gives the poses of
     `localize --ranker` with it (the same candidates: RANSAC keys come from the query index), and differs from
     the default's own choice somewhere (else the equality would say nothing)."""
     from dinloc_jax import LocalizeConfig, localize
@@ -243,8 +243,8 @@ def test_ranker_replay_equals_the_live_ranker(tiny_map, tiny_dataset, tmp_path, 
                        {"dropped_cues": []})
     base, live = tmp_path / "base" / "r.txt", tmp_path / "live" / "r.txt"
     for out, ranker in ((base, None), (live, str(ckpt))):
-        localize(tiny_map, tiny_dataset, "query_static", out, LocalizeConfig(variant="inloc", ranker=ranker),
-                 progress=False, limit=3)
+        localize(tiny_map, tiny_dataset, "query_static", out, LocalizeConfig(variant="inloc", ranker=ranker,
+                                                                            refit=False), progress=False, limit=3)
     assert _script("ranker_replay").main([str(base), "--ranker", str(ckpt), "--out", str(tmp_path / "replay")]) == 0
     replay, want, default = (read_results(p) for p in (tmp_path / "replay" / "r.txt", live, base))
     assert set(replay) == set(want) == set(default) and replay

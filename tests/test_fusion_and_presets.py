@@ -50,19 +50,32 @@ def test_rotation_mean_is_a_rotation(seed):
 
 
 def test_presets_fill_defaults_and_flags_win():
-    """`--preset real`: its settings where a flag kept the default, the flag's value where it did not."""
+    """`--preset real`: its settings where no flag was given, the flag's value where one was (also a
+    flag that gives LocalizeConfig's default back); the command line resolves the same way."""
     import pytest
 
+    from dinloc_jax.cli import build_parser, localize_config
     from dinloc_jax.localization.config import PRESETS, LocalizeConfig, apply_preset
 
     cfg = LocalizeConfig.from_preset("real")
-    assert (cfg.refine, cfg.refine_features, cfg.selection_tolerance, cfg.retrieval) == (True, "dsift", 0.01,
-                                                                                        "global")
-    given = {"refine": False, "refine_features": "intensity", "selection_tolerance": 0.002, "candidates": 5}
+    assert (cfg.refine, cfg.refine_features, cfg.selection_tolerance, cfg.retrieval, cfg.refit) == (
+        True, "dsift", 0.01, "global", False)
+    given = {"refine_features": "intensity", "selection_tolerance": 0.002, "candidates": 5}
     merged = apply_preset(given, "real")
-    assert merged == {"refine": True, "refine_features": "dsift", "selection_tolerance": 0.002, "candidates": 5,
-                      "retrieval": "global"}
+    assert merged == {"refine": True, "refine_features": "intensity", "selection_tolerance": 0.002, "candidates": 5,
+                      "retrieval": "global", "refit": False}
     assert apply_preset({"retrieval": "learned"}, "real")["retrieval"] == "learned"      # a flag wins
+    assert apply_preset({"refit": True}, "real")["refit"] is True                         # ... also the default
+
+    def resolved(*flags):
+        return localize_config(build_parser().parse_args(["localize", "M", "D", "--split", "q", "--out", "r.txt",
+                                                          "--segmenter", "none", *flags]))
+
+    assert resolved() == LocalizeConfig(segmenter="none")
+    assert resolved("--preset", "real") == LocalizeConfig.from_preset("real", segmenter="none")
+    assert resolved("--preset", "real", "--refit").refit and not resolved("--preset", "real").refit
+    assert resolved("--preset", "real", "--no-refine", "--k", "5") == LocalizeConfig.from_preset(
+        "real", segmenter="none", refine=False, retrieval_k=5)
     assert set(PRESETS) == {"real"}
     with pytest.raises(ValueError, match="preset 'nope'"):
         apply_preset({}, "nope")

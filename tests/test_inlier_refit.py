@@ -134,8 +134,9 @@ def test_a_round_is_kept_only_when_no_fewer_matches_agree(seed):
 
 
 def test_the_localizer_refits_its_selection_on_all_k_images_matches(tiny_map, tiny_dataset):
-    """`LocalizeConfig(refit=True)`: the same candidates and selection, a pose that explains no
-    fewer of the k images' pooled matches; the CLI flag sets the field; bad settings are refused."""
+    """The default (`refit` on) against `refit=False`: the same candidates and selection, a pose that
+    explains no fewer of the k images' pooled matches (off: the selected candidate's own pose); the
+    CLI flags set the field; bad settings are refused."""
     from dinloc_jax import LocalizeConfig, Localizer, load_map
     from dinloc_jax.data.dataset import load
     from dinloc_jax.localization.config import LocalizeConfig as Config
@@ -143,10 +144,13 @@ def test_the_localizer_refits_its_selection_on_all_k_images_matches(tiny_map, ti
     map_, ds = load_map(tiny_map), load(tiny_dataset)
     split = "query_static"
     rgb = ds.read_rgb(split, ds[split].names[0])
-    loc = Localizer(map_, LocalizeConfig(variant="inloc"))
+    assert LocalizeConfig().refit
+    loc = Localizer(map_, LocalizeConfig(variant="inloc", refit=False))
     plain = loc.localize(rgb)
-    refit = Localizer(map_, LocalizeConfig(variant="inloc", refit=True)).localize(rgb)
+    refit = Localizer(map_, LocalizeConfig(variant="inloc")).localize(rgb)
     assert plain.localized and refit.localized and "refit" in refit.timings and "refit" not in plain.timings
+    chosen = plain.candidates[plain.selected].pose
+    assert np.array_equal(chosen.R, plain.pose.R) and np.array_equal(chosen.t, plain.pose.t)
     assert refit.selected == plain.selected and refit.num_inliers == plain.num_inliers
     assert [c.inliers for c in refit.candidates] == [c.inliers for c in plain.candidates]
     c = refit.correspondences
@@ -162,3 +166,9 @@ def test_the_localizer_refits_its_selection_on_all_k_images_matches(tiny_map, ti
     assert explained(refit.pose) >= explained(plain.pose) - 2       # float32 kernel vs float64 count here
     with pytest.raises(ValueError, match="refit_rounds"):
         Config(refit_rounds=0)
+    from dinloc_jax.cli import build_parser, localize_config
+
+    for flags, want in (([], True), (["--no-refit"], False), (["--refit", "--refit-rounds", "2"], True)):
+        cfg = localize_config(build_parser().parse_args(["localize", "M", "D", "--split", "q", "--out", "r.txt",
+                                                         "--segmenter", "none", *flags]))
+        assert cfg.refit is want and cfg.refit_rounds == (2 if flags[1:] else 3), flags

@@ -11,7 +11,10 @@ the raw 2D-3D matches (`stages.match_2d3d`). The grid then runs the rest of Algo
   pipeline's own kernels, the minimal samples once per problem and the ranking and local
   optimisation once per RANSAC threshold (`pnp_threshold_px`);
 - shortlist by inliers (`candidates`), rendering and scoring of the distinct candidate poses,
-  selection.
+  selection, and the selected pose re-fitted on all k images' matches (`refit`, the default).
+
+The candidate extensions and the learned selection (UNBATCHED_FIELDS: `--pool`, `--correct`,
+`--refine`, `--fuse`, a ranker, ...) are not run here; a base config that turns one on is refused.
 
 Every setting's answer is the one the pipeline gives with that `LocalizeConfig` (same kernels,
 same shapes, same keys; tested against `localize` and against `run_query_loop`, the plain loop
@@ -48,16 +51,22 @@ from dinloc_jax.evaluation.ablation_report import (  # noqa: F401
     plot_heatmaps,
 )
 from dinloc_jax.localization import stages
+from dinloc_jax.localization.candidate_extensions import refitted_selection
 from dinloc_jax.localization.config import LocalizeConfig
 from dinloc_jax.localization.localizer import Localizer
 from dinloc_jax.localization.mapping import load_map
 from dinloc_jax.localization.pipeline import DatasetQueries
+from dinloc_jax.localization.stage_types import Correspondences
 from dinloc_jax.locks import run_lock, write_text_atomic
 from dinloc_jax.masks import criteria as masks
 from dinloc_jax.threads import single_threaded_blas
 
 DEFAULT_GRID = {"gamma": (100, 400, 1600, 6400), "delta": (1e-9, 1e-6, 3e-5, 1e-3),
                 "pnp_threshold_px": (4.0, 8.0, 12.0)}
+
+
+# LocalizeConfig fields of stages the ablation does not run: a base config must leave them at their defaults
+UNBATCHED_FIELDS = ("pool", "covisible", "correct", "prune", "ranker", "roll_search", "refine", "fuse")
 
 
 class AblationError(ValueError):
@@ -204,8 +213,17 @@ def run_query_grid(loc, q: QueryInputs, rgb: np.ndarray, index: int, settings: l
         poses, order, slots = entry
         best = stages.select_pose(poses, order, errors[slots], s.tolerance_for(loc.scorer),
                                   s.min_inliers_for(loc.map.info))
+        f = fidx[filter_key(s)]
+        best = _refitted(best, s, Correspondences(uv[f], X[f], valid[f], num[f]), K)
         out.append(SettingResult(best.R, best.t, "", best.num_inliers))
     return out
+
+
+def _refitted(best: stages.Selection, s: LocalizeConfig, corr: Correspondences, K: np.ndarray) -> stages.Selection:
+    """`best` re-fitted on all k images' matches where `s.refit` is on (as the pipeline does)."""
+    if not s.refit:
+        return best
+    return refitted_selection(best, corr, K, s.pnp_threshold_px, s.refit_rounds, s.refit_steps)
 
 
 def _score_poses(loc, rgb, dynamic, poses: list, batch: int) -> np.ndarray:
@@ -250,6 +268,7 @@ def run_query_loop(loc, q: QueryInputs, rgb: np.ndarray, index: int, settings: l
                                          gate_renders)
         best = stages.select_pose(poses, order, errors, s.tolerance_for(loc.scorer),
                                   s.min_inliers_for(loc.map.info))
+        best = _refitted(best, s, corr, loc.K)
         out.append(SettingResult(best.R, best.t, "", best.num_inliers))
     return out
 
@@ -279,6 +298,11 @@ def run_ablation(map_root: str | Path, dataset_root: str | Path, split: str, out
     grid = dict(DEFAULT_GRID) if grid is None else grid
     if base.pnp_adaptive and mode == "batched":
         raise AblationError("the batched ablation runs the fixed-sample PnP (pnp_adaptive=False)")
+    defaults = LocalizeConfig()
+    unbatched = [f for f in UNBATCHED_FIELDS if getattr(base, f) != getattr(defaults, f)]
+    if unbatched:
+        raise AblationError(f"base config sets {', '.join(unbatched)}: the ablation does not run "
+                            f"{'these stages' if len(unbatched) > 1 else 'this stage'} (leave at the default)")
     settings = grid_settings(grid, base)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

@@ -8,8 +8,9 @@ Every percentage comes with a 95 % percentile-bootstrap interval over queries (s
 `dinloc_jax.evaluation.statistics`), two methods on the same queries with a paired comparison. With the
 per-query records beside a results file (`<results>.jsonl`), evaluation also gives the
 oracle-among-candidates ceiling (the rate if verification always picked the best verified
-candidate) and, for each miss, where it was lost: `failed` (no pose: the record's failure code),
-`retrieval` (no retrieved database image within 2 m and 45 deg of the truth and no verified
+candidate; a query whose reported pose is within counts too, as a pose re-fitted by `--refit` can
+be where no candidate was) and, for each miss, where it was lost: `failed` (no pose: the record's
+failure code), `retrieval` (no retrieved database image within 2 m and 45 deg of the truth and no verified
 candidate within the threshold), `pose` (a retrieved image near the truth, but no verified
 candidate within the threshold) or `selection` (a verified candidate within the threshold, not
 chosen). The selection ceiling: `picked_best`, how often the chosen candidate is the best of the
@@ -136,8 +137,10 @@ def miss_analysis(records: dict, names: list[str], pos: np.ndarray, rot: np.ndar
                     break
     out = {}
     for d, a in THRESHOLDS:
-        good = np.array([bool(np.any(hits_at(cp, cr, d, a))) for cp, cr in candidate_errors], bool)
         miss = ~hits_at(pos, rot, d, a)
+        # a candidate within, or the reported pose itself (a re-fitted pose, `--refit`, can be within
+        # where no candidate was): the ceiling is never below the rate
+        good = np.array([bool(np.any(hits_at(cp, cr, d, a))) for cp, cr in candidate_errors], bool) | ~miss
         cause = [None if not m else "failed" if f else "selection" if g else "pose" if n else "retrieval"
                  for m, f, g, n in zip(miss, failed, good, near)]
         out[threshold_key(d, a)] = {

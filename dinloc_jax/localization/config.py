@@ -16,7 +16,8 @@ RETRIEVALS = ("auto", "global", "learned", "oracle")
 # with the global descriptor (the setting it was chosen with; the shared recordings' maps are too
 # small to learn a retrieval head from).
 PRESETS = {
-    "real": {"refine": True, "refine_features": "dsift", "selection_tolerance": 0.01, "retrieval": "global"},
+    "real": {"refine": True, "refine_features": "dsift", "selection_tolerance": 0.01, "retrieval": "global",
+             "refit": False},       # the refit lost on the real tuning splits (docs/results/real-data.md, session 21)
 }
 
 
@@ -73,8 +74,9 @@ class LocalizeConfig:
     fuse: bool = False               # average the candidates that agree with the selected one (pose_fusion)
     fuse_radius_m: float = 0.05      # ... within this distance of its camera centre
     fuse_radius_deg: float = 2.0     # ... and this rotation of it
-    refit: bool = False              # the selected pose re-fitted on its inliers among all k images' matches
-    #                                  (geometry.inlier_refit; after refine and fuse)
+    refit: bool = True               # the selected pose re-fitted on its inliers among all k images' matches
+    #                                  (geometry.inlier_refit; after refine and fuse; default since session 21,
+    #                                  docs/results/candidates.md; False: the selected candidate's own PnP pose)
     refit_rounds: int = 3            # ... rounds of inliers-then-Gauss-Newton, each kept when no fewer inliers agree
     refit_steps: int = 5             # ... Gauss-Newton steps a round
     refine: bool = False             # featuremetric refinement of the best candidates (dinloc_jax.localization.refine)
@@ -145,10 +147,10 @@ class LocalizeConfig:
 
 
 def apply_preset(fields: dict, name: str) -> dict:
-    """`fields` (LocalizeConfig field -> value, e.g. from command-line flags) with PRESETS[name]'s
-    settings wherever a field still has LocalizeConfig's default (a flag set to another value wins)."""
-    base = LocalizeConfig()
-    return {**fields, **{k: v for k, v in _preset(name).items() if fields.get(k, getattr(base, k)) == getattr(base, k)}}
+    """PRESETS[name]'s settings with `fields` (LocalizeConfig field -> value: the ones given, e.g.
+    the command-line flags set) on top: a field given wins, even when it equals LocalizeConfig's
+    default (`--preset real --refit` re-fits)."""
+    return {**_preset(name), **fields}
 
 
 def _preset(name: str) -> dict:
