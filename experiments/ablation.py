@@ -4,7 +4,7 @@ samples solved once per distinct problem and finished once per RANSAC threshold.
 
     python experiments/ablation.py MAP DATASET --split SPLIT --variant VARIANT --out DIR
         [--grid gamma=100,400,1600,6400 delta=1e-9,1e-6,3e-5,1e-3 pnp_threshold_px=4,8,12]
-        [--limit N] [--seed 0] [--mode batched|loop]
+        [--limit N] [--seed 0] [--mode batched|loop] [--no-refit]
 
 Writes DIR/ablation.csv (one row a setting: the LocalizeConfig fields, then pct_0.25m_10deg,
 pct_0.5m_10deg, pct_1m_10deg, median_pos_m, median_rot_deg, then 95 % intervals and counts),
@@ -37,10 +37,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--limit", type=int, default=None, help="first N queries only")
     p.add_argument("--seed", type=int, default=0, help="RANSAC and bootstrap seed")
     p.add_argument("--mode", default="batched", choices=("batched", "loop"))
+    p.add_argument("--refit", action=argparse.BooleanOptionalAction, default=LocalizeConfig.refit,
+                   help="re-fit each setting's chosen pose on all k images' matches, as `dinloc localize` does "
+                        "(default: on)")
     args = p.parse_args(argv)
     try:
         grid = parse_grid(args.grid)
-        base = LocalizeConfig(variant=args.variant, retrieval_k=args.k, seed=args.seed)
+        base = LocalizeConfig(variant=args.variant, retrieval_k=args.k, seed=args.seed, refit=args.refit)
         enable_compilation_cache()
         res = run_ablation(args.map, args.dataset, args.split, args.out, grid, base, limit=args.limit,
                            seed=args.seed, mode=args.mode)

@@ -43,6 +43,9 @@ def test_a_base_config_with_a_stage_the_ablation_does_not_run_is_refused(tmp_pat
         with pytest.raises(AblationError, match=f"base config sets {field}"):
             run_ablation(tmp_path / "no_map", tmp_path / "no_data", SPLIT, tmp_path / "out", GRID,
                          LocalizeConfig(variant="d-inloc", **{field: value}))
+    with pytest.raises(AblationError, match=r"variant 'd-inloc\+\+' selects with a ranker"):
+        run_ablation(tmp_path / "no_map", tmp_path / "no_data", SPLIT, tmp_path / "out", GRID,
+                     LocalizeConfig(variant="d-inloc++"))
 
 
 @pytest.fixture(scope="module")

@@ -84,6 +84,12 @@ def test_ablation_script(tiny_map, tiny_dataset, tmp_path):
     assert (tmp_path / "ablation.csv").read_text().count("\n") == 3
     assert _script("ablation").main([str(tiny_map), str(tiny_dataset), "--split", "query_dynamic", "--out",
                                      str(tmp_path), "--grid", "gama=1"]) == 2
+    assert _script("ablation").main([str(tiny_map), str(tiny_dataset), "--split", "query_dynamic", "--out",
+                                     str(tmp_path), "--variant", "d-inloc++"]) == 2     # its ranker: not ablated
+    assert _script("ablation").main([str(tiny_map), str(tiny_dataset), "--split", "query_dynamic", "--out",
+                                     str(tmp_path / "plain"), "--limit", "2", "--grid", "pnp_threshold_px=8",
+                                     "--no-refit"]) == 0                     # the poses before the refit
+    assert (tmp_path / "plain" / "ablation.csv").read_text().count("\n") == 2
 
 
 def test_benchmark_script(tiny_map, tiny_dataset, tmp_path):

@@ -59,6 +59,7 @@ from dinloc_jax.localization.pipeline import DatasetQueries
 from dinloc_jax.localization.stage_types import Correspondences
 from dinloc_jax.locks import run_lock, write_text_atomic
 from dinloc_jax.masks import criteria as masks
+from dinloc_jax.plugins import get_variant
 from dinloc_jax.threads import single_threaded_blas
 
 DEFAULT_GRID = {"gamma": (100, 400, 1600, 6400), "delta": (1e-9, 1e-6, 3e-5, 1e-3),
@@ -303,6 +304,9 @@ def run_ablation(map_root: str | Path, dataset_root: str | Path, split: str, out
     if unbatched:
         raise AblationError(f"base config sets {', '.join(unbatched)}: the ablation does not run "
                             f"{'these stages' if len(unbatched) > 1 else 'this stage'} (leave at the default)")
+    if get_variant(base.variant).ranker:
+        raise AblationError(f"variant {base.variant!r} selects with a ranker, which the ablation does not run "
+                            "(ablate its variant without the ranker, e.g. inloc for inloc++)")
     settings = grid_settings(grid, base)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
