@@ -39,7 +39,10 @@ def test_pycolmap_recovers_a_pose_through_outliers(seed):
     cam = np.column_stack([rng.uniform(-2, 2, 200), rng.uniform(-1.5, 1.5, 200), rng.uniform(2, 8, 200)])
     X = (cam - t) @ R
     uv = cam[:, :2] / cam[:, 2:] * 500 + [320, 240]
-    uv[:60] = rng.uniform([0, 0], [640, 480], (60, 2))            # 30 % outliers
+    # 30 % outliers, each moved 20-200 px off its projection: none can pass the 4 px test by chance
+    # (a uniform draw can land within 4 px of its own projection, ~1 run in 100, and bend the fit)
+    turn = rng.uniform(0, 2 * np.pi, 60)
+    uv[:60] += rng.uniform(20, 200, (60, 1)) * np.column_stack([np.cos(turn), np.sin(turn)])
     found = pycolmap_pose(uv, X, K, (640, 480), 4.0)
     assert found is not None
     R_est, t_est, inliers = found
