@@ -124,8 +124,8 @@ class LocalizeConfig:
 
     @classmethod
     def from_preset(cls, name: str, **fields) -> LocalizeConfig:
-        """The settings of PRESETS[name], with `fields` on top."""
-        return cls(**{**_preset(name), **fields})
+        """The settings of PRESETS[name], with `fields` on top (`apply_preset`)."""
+        return cls(**apply_preset(fields, name))
 
     @property
     def scorer_name(self) -> str:
