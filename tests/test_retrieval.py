@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dinloc_jax.features.retrieval import GlobalDescriptor, recall_at_k, top_k
+from dinloc_jax.features.retrieval import GlobalDescriptor, kept_mean_colour, recall_at_k, top_k
 
 from tum import read_rgb, tum_frames
 
@@ -42,6 +42,38 @@ def test_mask_leaves_out_the_masked_pixels_exactly(describer, seed):
     assert np.array_equal(describer(rgb, np.zeros_like(keep)), describer(rgb))   # nothing left: plain
     with pytest.raises(ValueError, match="keep mask shape"):
         describer(rgb, keep[:10])
+
+
+@pytest.mark.shared_data
+def test_jax_backend_matches_the_torch_network(describer, seed):
+    """The default backend (the JAX port, jit-compiled) against the wheel's torch network on real
+    frames, whole and masked, at two widths (two compiled sizes)."""
+    rng = np.random.default_rng(seed)
+    frames = tum_frames()
+    for width, jax_describer in ((320, describer), (448, GlobalDescriptor())):
+        reference = GlobalDescriptor(width, backend="torch")
+        assert jax_describer.backend == "jax" and jax_describer.resize_width == width
+        rgb = read_rgb(frames[int(rng.integers(0, len(frames)))][0])
+        keep = np.ones(rgb.shape[:2], bool)
+        y0, x0 = int(rng.integers(0, 240)), int(rng.integers(0, 320))
+        keep[y0:y0 + 200, x0:x0 + 300] = False
+        for k in (None, keep):
+            a, b = jax_describer(rgb, k), reference(rgb, k)
+            assert np.abs(a - b).max() < 1e-5 and abs(float(a @ b) - 1) < 1e-6, np.abs(a - b).max()
+    with pytest.raises(ValueError, match="backend 'tf'"):
+        GlobalDescriptor(backend="tf")
+
+
+def test_kept_mean_colour_against_float64(seed):
+    rng = np.random.default_rng(seed)
+    rgb = rng.integers(0, 256, (int(rng.integers(5, 60)), int(rng.integers(5, 60)), 3), dtype=np.uint8)
+    keep = rng.random(rgb.shape[:2]) < rng.uniform(0.05, 0.95)
+    keep.flat[int(rng.integers(0, keep.size))] = True          # at least one pixel kept
+    ref = rgb[keep].astype(np.float64).mean(0)
+    assert np.allclose(kept_mean_colour(rgb, keep), ref, rtol=0, atol=1e-4)
+    one = np.zeros_like(keep)
+    one[0, 0] = True
+    assert np.array_equal(kept_mean_colour(rgb, one), rgb[0, 0].astype(np.float32))   # one pixel: its colour
 
 
 def test_top_k_against_brute_force(seed):
