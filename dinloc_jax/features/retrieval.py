@@ -19,7 +19,7 @@ class GlobalDescriptor:
     """EfficientNet-Lite0 feature map -> GeM (p = 3) -> L2 norm; a (1280,) float32 per image.
 
     `backend="jax"` (the default) runs the network as the jit-compiled JAX port
-    (`features.efficientnet.encode`, one compilation per input size), ~2x faster than torch's eager
+    (`features.efficientnet.encode`, one compilation per input size), ~1.8x faster than torch's eager
     network on 2 CPU cores; `backend="torch"` runs the wheel's torch network itself (the reference:
     the two agree to ~1e-6 a descriptor component, tested). Resizing and GeM pooling are the same
     for both."""
