@@ -4,7 +4,7 @@ intrinsics, the ground truth turned with it; the corners the photo does not reac
 localized with and without `--roll-search` (`localization.roll_search`).
 
     python experiments/rolled_queries.py [--out out/rolled] [--turns 0 15 30 45]
-        [--searches off 30x1 20x2 45x1] [--preset-real]
+        [--searches off 30x1 20x2 45x1] [--preset-real] [--no-refit]
     python experiments/rolled_queries.py --data DIR --map MAP [--split query] [--limit N] ...
 
 With `--data` / `--map` (any converted dataset and its map, e.g. your own recording) the one split
@@ -62,17 +62,20 @@ def split_paths(split: str, out: Path, given: tuple[Path, Path] | None = None) -
 
 
 def run(split: str, setting: str, turn: float, preset: bool, out: Path, given: tuple[Path, Path] | None = None,
-        limit: int | None = None) -> np.ndarray:
+        limit: int | None = None, refit: bool = False) -> np.ndarray:
     """(Q, 2) position (m) and rotation (deg) errors of one (split, search setting, turn); inf: failed.
-    `given`: (dataset, map) instead of real_protocol's fr1 split; `limit`: the first queries only."""
-    tag = ("preset-real-" if preset else "") + setting
+    `given`: (dataset, map) instead of real_protocol's fr1 split; `limit`: the first queries only;
+    `refit`: re-fit the selected pose (rows without the preset; the preset's own setting is off)."""
+    refit = refit and not preset
+    tag = ("preset-real-" if preset else "") + setting + ("-refit" if refit else "")   # no suffix: runs before it
     path = out / split / tag / (f"turn{turn:g}" + (f"-first{limit}" if limit else "") + ".json")
     if path.exists():
         return np.array(json.loads(path.read_text()), float)
     data, map_dir = split_paths(split, out, given)
     query = split if given is not None else "query"
     ds = load(data, splits=("db", query))
-    fields = {"variant": "inloc", "retrieval": "global", **(PRESETS["real"] if preset else {}), **_search(setting)}
+    fields = {"variant": "inloc", "retrieval": "global", "refit": refit, **(PRESETS["real"] if preset else {}),
+              **_search(setting)}
     loc = Localizer(load_map(map_dir), LocalizeConfig(**fields))
     q, Rz = ds[query], roll_rotation(turn)
     names, found = q.names[:limit], {}
@@ -105,6 +108,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--map", type=Path, help="with --data: its map")
     ap.add_argument("--split", default="query", help="with --data: the query split")
     ap.add_argument("--limit", type=int, default=None, help="the first N queries of each split")
+    ap.add_argument("--refit", action=argparse.BooleanOptionalAction, default=LocalizeConfig().refit,
+                    help="re-fit the selected pose, rows without the preset (the default since session 21; "
+                         "real-data.md's table was made before it: --no-refit)")
     args = ap.parse_args(argv)
     from tqdm import tqdm
 
@@ -119,7 +125,7 @@ def main(argv: list[str] | None = None) -> int:
     record.write_text(json.dumps(source))
     splits = [args.split] if given else ["tune", "test"]
     runs = [(s, c, t) for s in splits for c in args.searches for t in args.turns]
-    res = {r: run(*r, False, args.out, given, args.limit)
+    res = {r: run(*r, False, args.out, given, args.limit, args.refit)
            for r in tqdm(runs, desc="split x setting x turn", unit="run")}
 
     def hits(split, setting):

@@ -5,6 +5,7 @@ variant and print the same table as `tum_fr1_desk.py` (rates at (5 cm, 2 deg), (
 
     python experiments/sevenscenes.py [--src ../shared/data/sevenscenes_redkitchen_sample] [--out out/sevenscenes]
         [--query-blocks 10 | --split-every N] [--frames N] [--variants inloc] [--segmenter none|yolo] [--refine]
+        [--no-refit]
 """
 
 from __future__ import annotations

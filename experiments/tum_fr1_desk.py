@@ -5,6 +5,7 @@ next to PoseLib's pose from the same matches, the split's difficulty and the tim
 
     python experiments/tum_fr1_desk.py [--src ../shared/data/tum_fr1_desk] [--out out/tum_fr1_desk]
         [--query-blocks 2 | --split-every N] [--frames N] [--variants inloc] [--segmenter none|yolo] [--refine]
+        [--no-refit]
 
 Writes OUT/data (the converted dataset), OUT/map, OUT/results/ (results, records, table.md,
 metrics.json, failures/*.jpg: the worst queries beside the render at their estimated pose).

@@ -149,8 +149,10 @@ def test_sevenscenes_script(tmp_path):
 @pytest.mark.slow
 @pytest.mark.shared_data
 def test_tum_fr1_desk_script(tmp_path):
-    assert _script("tum_fr1_desk").main(["--out", str(tmp_path), "--frames", "24", "--query-blocks", "1"]) == 0
+    assert _script("tum_fr1_desk").main(["--out", str(tmp_path), "--frames", "24", "--query-blocks", "1",
+                                         "--no-refit"]) == 0
     metrics = json.loads((tmp_path / "results" / "metrics.json").read_text())
+    assert metrics["configs"]["inloc"]["refit"] is False                          # the flag reaches the config
     row = metrics["rows"]["inloc"]
     assert row["queries"] >= 8 and row["localized"] >= row["queries"] - 1        # 24 frames in 1 s blocks
     assert row["median_position_m"] < 0.05 and row["median_rotation_deg"] < 2.0   # near frames: cm precision
@@ -299,16 +301,21 @@ def test_candidate_steps_script(tiny_map, tiny_dataset, tmp_path):
 @pytest.mark.slow
 def test_rolled_queries_script(tiny_map, tiny_dataset, tmp_path):
     """Two `tiny` queries upright and turned by 30 deg, with and without a search, tabled; the runs
-    are kept (a second call reads them back) and another dataset in the same --out is refused."""
+    are kept (a second call reads them back), `--no-refit` runs apart from the re-fitted ones, and
+    another dataset in the same --out is refused."""
     mod = _script("rolled_queries")
     args = ["--data", str(tiny_dataset), "--map", str(tiny_map), "--split", "query_static", "--limit", "2",
             "--turns", "0", "30", "--searches", "off", "30x1", "--out", str(tmp_path)]
     assert mod.main(args) == 0
     table = (tmp_path / "table.md").read_text()
     assert table.count("| query_static |") == 4 and "reported only" in table
-    errors = np.array(json.loads((tmp_path / "query_static" / "30x1" / "turn30-first2.json").read_text()))
+    errors = np.array(json.loads((tmp_path / "query_static" / "30x1-refit" / "turn30-first2.json").read_text()))
     assert errors.shape == (2, 2) and np.isfinite(errors).all()
     assert mod.main(args) == 0
+    unrefitted = args[:args.index("--turns")] + ["--turns", "0", "--searches", "off", "--no-refit",
+                                                 "--out", str(tmp_path)]
+    assert mod.main(unrefitted) == 0                             # --no-refit: kept apart (the runs before the refit)
+    assert (tmp_path / "query_static" / "off" / "turn0-first2.json").exists()
     with pytest.raises(SystemExit):
         mod.main([a if a != str(tiny_dataset) else str(tmp_path) for a in args])
 

@@ -5,8 +5,10 @@ pictures. Used by `experiments/tum_fr1_desk.py` and `experiments/sevenscenes.py`
 
 from __future__ import annotations
 
+import argparse
 import json
 import time
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -130,7 +132,8 @@ def run_real(map_root: Path, data: Path, out: Path, variants: list[str], *, segm
     """Localizes `split` with each variant (the map's segmenter for those with masks; `settings`:
     further LocalizeConfig fields, e.g. {"selection_tolerance": 0.0}), plus the
     peer estimator on the selected candidate's matches; writes out/<variant>.txt(.jsonl),
-    out/table.md, out/metrics.json, out/failures/*.jpg (the worst queries). Returns the rows."""
+    out/table.md, out/metrics.json (with each variant's LocalizeConfig under "configs"),
+    out/failures/*.jpg (the worst queries). Returns the rows."""
     from tqdm import tqdm
 
 
@@ -139,9 +142,10 @@ def run_real(map_root: Path, data: Path, out: Path, variants: list[str], *, segm
     map_ = load_map(map_root)
     sp = ds[split]
     speed = angular_speed(ds, split)
-    rows, timings = {}, {}
+    rows, timings, configs = {}, {}, {}
     for variant in variants:
         cfg = LocalizeConfig(variant=variant, seed=seed, segmenter=segmenter, refine=refine, **(settings or {}))
+        configs[variant] = asdict(cfg)
         queries = DatasetQueries(Localizer(map_, cfg), ds, split)
         found, peer, recs, consistency = {}, {}, [], {}
         t0 = time.perf_counter()
@@ -195,7 +199,7 @@ def run_real(map_root: Path, data: Path, out: Path, variants: list[str], *, segm
         text += (f"\n{label}: {rows[label]['seconds_per_query']:.2f} s per query ("
                  + ", ".join(f"{k} {v:.2f}" for k, v in st.items()) + ")")
     (out / "table.md").write_text(text + "\n")
-    (out / "metrics.json").write_text(json.dumps({"rows": rows, "split": diff}, indent=1))
+    (out / "metrics.json").write_text(json.dumps({"rows": rows, "split": diff, "configs": configs}, indent=1))
     return {"rows": rows, "split": diff, "text": text}
 
 
@@ -269,6 +273,9 @@ def add_experiment_arguments(ap, default_out: str, block_help: str) -> None:
                     help="variants with masks need a real segmenter (--segmenter yolo)")
     ap.add_argument("--segmenter", default="none", help="none | yolo (the optional extra)")
     ap.add_argument("--refine", action="store_true")
+    ap.add_argument("--refit", action=argparse.BooleanOptionalAction, default=LocalizeConfig().refit,
+                    help="re-fit the selected pose on all k images' matches (the default since session 21; "
+                         "the tables of docs/results/real-data.md made before it: --no-refit)")
 
 
 def run_experiment(args, convert) -> int:
@@ -284,6 +291,7 @@ def run_experiment(args, convert) -> int:
             raise MapError("settings changed")
     except MapError:
         build_map(data, map_dir, config, force=True)
-    res = run_real(map_dir, data, args.out / "results", args.variants, segmenter=args.segmenter, refine=args.refine)
+    res = run_real(map_dir, data, args.out / "results", args.variants, segmenter=args.segmenter, refine=args.refine,
+                   settings={"refit": args.refit})
     print(res["text"])
     return 0
