@@ -136,6 +136,7 @@ def main(argv: list[str] | None = None) -> int:
     chosen = None if given else max(args.searches, key=lambda c: (hits("tune", c), -cost[c]))
     head = (f"Chosen on tune (hits at (10 cm, 5 deg), turns {', '.join(f'{t:g}' for t in args.turns)} pooled): "
             f"**{chosen}**\n") if chosen else f"{args.data} `{args.split}` (no tuning split: reported only)\n"
+    head += f"Selected pose re-fitted (rows without the preset): {'yes' if args.refit else 'no (--no-refit)'}\n"
     lines = [head, "| split | search | turn (deg) | (5 cm, 2 deg) | (10 cm, 5 deg) | (0.25 m, 10 deg) |",
              "|---|---|---|---|---|---|"]
     for (split, setting, turn), e in res.items():
