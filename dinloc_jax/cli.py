@@ -75,6 +75,8 @@ LOCALIZE_OPTIONS = (
                          "(a few Gauss-Newton rounds, each kept when no fewer matches agree)"),
     ("--refit-rounds", "refit_rounds", "with --refit: rounds of inliers-then-Gauss-Newton"),
     ("--refit-steps", "refit_steps", "with --refit: Gauss-Newton steps a round"),
+    ("--refit-refined", "refit_refined", "with --refit and --refine: re-fit the selected pose also where its "
+                                         "featuremetric refinement was accepted (default: keep the refined pose)"),
     ("--refine-top", "refine_top", "with --refine: candidates refined, best verified first"),
     ("--refine-texture", "refine_texture", "with --refine: database images whose colours are projected onto the "
                                            "renders (0: the mesh's vertex colours)"),

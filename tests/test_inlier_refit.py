@@ -172,3 +172,44 @@ def test_the_localizer_refits_its_selection_on_all_k_images_matches(tiny_map, ti
         cfg = localize_config(build_parser().parse_args(["localize", "M", "D", "--split", "q", "--out", "r.txt",
                                                          "--segmenter", "none", *flags]))
         assert cfg.refit is want and cfg.refit_rounds == (2 if flags[1:] else 3), flags
+
+
+def test_a_pose_the_refinement_accepted_is_not_refitted(seed):
+    """`final_selection` with `refit` on: a selected candidate whose featuremetric refinement was
+    accepted (the refinement trace) keeps its pose bit for bit; one whose refinement was rejected,
+    or any with `refit_refined`, is re-fitted (it then explains more of the pooled matches)."""
+    from types import SimpleNamespace
+
+    from dinloc_jax.localization.candidate_extensions import final_selection, refined_accepted
+    from dinloc_jax.localization.config import LocalizeConfig
+    from dinloc_jax.localization.stage_types import Correspondences, Selection
+
+    rng = np.random.default_rng(seed)
+    R, t, X, uv, _ = _scene(rng)
+    R0, t0 = _perturbed(rng, R, t, 0.3, 0.02)
+    corr = Correspondences(uv.reshape(2, -1, 2).astype(np.float32), X.reshape(2, -1, 3).astype(np.float32),
+                           np.ones((2, len(X) // 2), bool), np.full(2, len(X) // 2))
+    best = Selection(1, R0, t0, 100)
+    ticks = []
+
+    def run(trace, **cfg):
+        loc = SimpleNamespace(config=LocalizeConfig(variant="inloc", **cfg), K=K.astype(np.float32))
+        return final_selection(loc, best, None, np.arange(3), np.zeros(3), corr, ticks.append, trace)
+
+    accepted = [{"candidate": 0, "accepted": False}, {"candidate": 1, "accepted": True}]
+    rejected = [{"candidate": 1, "accepted": False}]
+    assert refined_accepted(accepted, 1) and not refined_accepted(accepted, 0) and not refined_accepted(rejected, 1)
+    kept = run(accepted)
+    assert np.array_equal(kept.R, R0) and np.array_equal(kept.t, t0) and ticks == []
+    before = _explained(R0, t0, X, uv).sum()
+    for trace, cfg in ((rejected, {}), ([], {}), (accepted, {"refit_refined": True})):
+        out = run(trace, **cfg)
+        assert out.index == 1 and out.num_inliers == 100
+        assert not np.array_equal(out.t, t0) and _explained(out.R, out.t, X, uv).sum() >= before, (trace, cfg)
+    assert ticks == ["refit"] * 3
+    assert np.array_equal(run(accepted, refit=False).t, t0)
+    from dinloc_jax.cli import build_parser, localize_config
+
+    for flags, want in (([], False), (["--refit-refined"], True)):
+        args = ["localize", "M", "D", "--split", "q", "--out", "r.txt", "--refine", *flags]
+        assert localize_config(build_parser().parse_args(args)).refit_refined is want, flags

@@ -8,7 +8,8 @@ selection; each is off unless its `LocalizeConfig` field is set:
 - `--fuse` (`config.fuse`): the selected pose averaged with the scored candidates that agree with it
   (`pose_fusion`);
 - `--refit` (`config.refit`): the selected pose re-fitted on its inliers among all k retrieved images'
-  matches (`geometry.inlier_refit`), after `--refine` and `--fuse`.
+  matches (`geometry.inlier_refit`), after `--fuse`; a pose `--refine` accepted is kept as refined
+  (unless `config.refit_refined`).
 
 Candidates are rows of (`Correspondences`, `PoseCandidates`) with one name each (the database image,
 or a prefixed name for the pooled ones), as the shortlist, verification and records read them.
@@ -84,17 +85,25 @@ def fused_selection(best: stages.Selection, poses: PoseCandidates, order: np.nda
 
 
 def final_selection(loc, best: stages.Selection, poses: PoseCandidates, order: np.ndarray, errors: np.ndarray,
-                    corr: Correspondences, tick) -> stages.Selection:
+                    corr: Correspondences, tick, refinement: list[dict] = ()) -> stages.Selection:
     """The selection after `--fuse` (`fused_selection`) and then `--refit` (`refitted_selection`
     on `corr`, the k retrieved images' rows), each where its config field is on; `tick(stage)`
-    times the refit."""
+    times the refit. `refinement`: the refinement step's trace (`refine_selected`); the refit
+    leaves a selected pose whose refinement was accepted as it is (a dense fit it would replace
+    by an 8 px one), unless `refit_refined`."""
     cfg = loc.config
     if cfg.fuse:
         best = fused_selection(best, poses, order, errors, cfg.fuse_radius_m, cfg.fuse_radius_deg)
-    if cfg.refit:
+    if cfg.refit and (cfg.refit_refined or not refined_accepted(refinement, best.index)):
         best = refitted_selection(best, corr, loc.K, cfg.pnp_threshold_px, cfg.refit_rounds, cfg.refit_steps)
         tick("refit")
     return best
+
+
+def refined_accepted(refinement: list[dict], index: int) -> bool:
+    """Whether the refinement trace (`refine_selected`'s dicts) accepted candidate `index` (a
+    position in the shortlist's `order`)."""
+    return any(e["accepted"] and e["candidate"] == index for e in refinement)
 
 
 def refitted_selection(best: stages.Selection, corr: Correspondences, K: np.ndarray, threshold_px: float,

@@ -17,8 +17,8 @@ RETRIEVALS = ("auto", "global", "learned", "oracle")
 # small to learn a retrieval head from).
 PRESETS = {
     "real": {"refine": True, "refine_features": "dsift", "selection_tolerance": 0.01, "retrieval": "global",
-             "refit": False},       # the refit lost on the real tuning splits (docs/results/real-data.md, session 21)
-}
+             "refit": False},       # the refit lost on the real tuning splits (docs/results/real-data.md, session 21;
+}                                   # since session 23 it keeps refined poses: with it on, the same rows exactly)
 
 
 VIRTUAL_MIN_INLIER_SHARE = 0.5     # `selection_min_inliers` by default on a map with virtual views
@@ -79,6 +79,8 @@ class LocalizeConfig:
     #                                  docs/results/candidates.md; False: the selected candidate's own PnP pose)
     refit_rounds: int = 3            # ... rounds of inliers-then-Gauss-Newton, each kept when no fewer inliers agree
     refit_steps: int = 5             # ... Gauss-Newton steps a round
+    refit_refined: bool = False      # ... also a pose the featuremetric refinement accepted (`refine`; before
+    #                                  session 23 it was: an 8 px fit replaced the refined pose, real-data.md)
     refine: bool = False             # featuremetric refinement of the best candidates (dinloc_jax.localization.refine)
     refine_top: int = 1              # candidates refined, in selection order (1: the selected one)
     refine_keep_inliers: float = 0.95  # a refined pose must keep this share of its PnP pose's inliers

@@ -349,7 +349,8 @@ class Localizer:
         if cfg.refine:
             best = refine_selected(self, front.rgb, dynamic, corr, poses, order, errors, ranking, out.refinement)
             tick("refinement")
-        best = final_selection(self, best, poses, order, errors, out.correspondences, tick)   # --fuse, --refit
+        best = final_selection(self, best, poses, order, errors, out.correspondences, tick,   # --fuse, --refit
+                               out.refinement)
         cues = candidate_cues(*cue_args, out.refinement)
         out.candidates = [replace(c, cues=q) for c, q in zip(out.candidates, cues)]
         out.pose, out.num_inliers, out.selected = Pose(best.R, best.t), best.num_inliers, best.index
