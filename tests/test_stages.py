@@ -415,6 +415,9 @@ def test_localize_with_refine_records_the_trace(tiny_map, tiny_dataset, tmp_path
             if step["accepted"]:
                 assert step["error_after"] < step["error_before"] + LocalizeConfig().refine_score_tolerance
                 assert step["inliers_after"] >= LocalizeConfig().refine_keep_inliers * step["inliers_before"]
+            if step["accepted"] and step["candidate"] == r.selected:     # the refit (on) keeps a refined pose
+                np.testing.assert_allclose(r.R, step["R"], atol=1e-9)
+                np.testing.assert_allclose(r.t, step["t"], atol=1e-9)
 
 
 def test_count_inliers_agrees_with_opencv(seed):
