@@ -15,10 +15,12 @@ RETRIEVALS = ("auto", "global", "learned", "oracle")
 # tuning splits and reported on test splits (experiments/real_protocol.py, docs/results/real-data.md),
 # with the global descriptor (the setting it was chosen with; the shared recordings' maps are too
 # small to learn a retrieval head from).
+# The refit is off: it lost on the real tuning splits (docs/results/real-data.md, session 21); since
+# session 23 it keeps a refined pose, and with it on the preset's rows are the same exactly.
 PRESETS = {
     "real": {"refine": True, "refine_features": "dsift", "selection_tolerance": 0.01, "retrieval": "global",
-             "refit": False},       # the refit lost on the real tuning splits (docs/results/real-data.md, session 21;
-}                                   # since session 23 it keeps refined poses: with it on, the same rows exactly)
+             "refit": False},
+}
 
 
 VIRTUAL_MIN_INLIER_SHARE = 0.5     # `selection_min_inliers` by default on a map with virtual views
