@@ -18,7 +18,8 @@ The rule, in two steps: (1) the 7-Scenes converter setting with the highest rate
 (5 cm, 2 deg) on both `tune` splits together (fr1/desk with its converter, 7-Scenes with the one of
 step 1). Ties go to the lower median position error on `tune`. `test` and `cross` are reported, never
 used to choose. Each (split, setting) run keeps its results under OUT/<data>/<split>/, so a second
-call only adds what is missing. Writes OUT/table.md and OUT/metrics.json.
+call only adds what is missing (a run whose recorded LocalizeConfig differs from today's is made again).
+Writes OUT/table.md and OUT/metrics.json.
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ import argparse
 import functools
 import json
 import sys
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -35,6 +37,7 @@ from dinloc_jax.data.convert import convert_tum, tum_frames
 from dinloc_jax.data.sevenscenes import convert_7scenes, sevenscenes_frames
 from dinloc_jax.evaluation.realdata import REAL_THRESHOLDS, run_real
 from dinloc_jax.jax_setup import enable_compilation_cache
+from dinloc_jax.localization.config import LocalizeConfig
 from dinloc_jax.localization.mapping import MapConfig, MapError, build_map, load_map
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -134,6 +137,9 @@ def run_one(data: str, split: str, converter: str, localize: str, out: Path) -> 
     settings, refine = LOCALIZE[localize]
     data_dir, res_dir = _dirs(data, split, converter, localize, out)
     done = res_dir / "metrics.json"
+    if done.exists() and stale_run(done, settings, refine):
+        print(f"{res_dir}: made with other settings than today's (a changed default); localizing again")
+        done.unlink()
     if not done.exists():
         convert_split(data, split, CONVERTERS[data][converter], data_dir)
         map_dir = data_dir.parent / "map"
@@ -146,6 +152,15 @@ def run_one(data: str, split: str, converter: str, localize: str, out: Path) -> 
         run_real(map_dir, data_dir, res_dir, ["inloc"], refine=refine, settings=settings, progress=False)
     rows = json.loads(done.read_text())["rows"]
     return next(v for k, v in rows.items() if not k.startswith("PoseLib"))
+
+
+def stale_run(metrics: Path, settings: dict, refine: bool) -> bool:
+    """Whether a cached run's metrics.json was made with another LocalizeConfig than `settings` and
+    `refine` give today (a library default changed since, or a cache from before the configs were
+    recorded): its folder is keyed by `settings` alone."""
+    want = asdict(LocalizeConfig(variant="inloc", segmenter="none", refine=refine, **settings))
+    got = json.loads(metrics.read_text()).get("configs", {}).get("inloc")
+    return got != json.loads(json.dumps(want))
 
 
 def _unrefitted(localize: str) -> str | None:

@@ -178,6 +178,16 @@ def test_real_protocol_script(tmp_path):
     summary = json.loads((tmp_path / "7scenes" / "tune.registration=focal" / "data" / "summary.json").read_text())
     assert summary["source"]["registration"] == "focal"
     assert "(chosen on tune)" in (tmp_path / "table.md").read_text()
+    settings, refine = mod.LOCALIZE[loc]                              # a cached run made under other defaults
+    done = mod._dirs("7scenes", "tune", conv, loc, tmp_path)[1] / "metrics.json"
+    assert not mod.stale_run(done, settings, refine)
+    saved = json.loads(done.read_text())
+    saved["configs"]["inloc"]["refit"] = not saved["configs"]["inloc"]["refit"]
+    done.write_text(json.dumps(saved))
+    assert mod.stale_run(done, settings, refine)
+    del saved["configs"]
+    done.write_text(json.dumps(saved))
+    assert mod.stale_run(done, settings, refine)
 
 
 def test_retrieval_recall_script(tiny_map, tiny_dataset, tmp_path):
