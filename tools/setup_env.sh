@@ -20,7 +20,7 @@ fi
 
 # The environment takes ~3 GB and pip unpacks wheels under $TMPDIR first: say so plainly when space is short.
 for dir in . "${TMPDIR:-/tmp}"; do
-  free_kb=$(df -Pk "$dir" | awk 'NR == 2 {print $4}')
+  free_kb=$(df -Pk "$dir" 2>/dev/null | awk 'NR == 2 {print $4}') || free_kb=""
   if [ -n "$free_kb" ] && [ "$free_kb" -lt 6000000 ]; then
     echo "[setup] WARNING: only $((free_kb / 1024)) MB free on the disk of $dir; installing needs ~6 GB" >&2
   fi
