@@ -35,9 +35,8 @@ import numpy as np
 
 from dinloc_jax.data.convert import convert_tum, tum_frames
 from dinloc_jax.data.sevenscenes import convert_7scenes, sevenscenes_frames
-from dinloc_jax.evaluation.realdata import REAL_THRESHOLDS, run_real
+from dinloc_jax.evaluation.realdata import REAL_THRESHOLDS, real_config, run_real
 from dinloc_jax.jax_setup import enable_compilation_cache
-from dinloc_jax.localization.config import LocalizeConfig
 from dinloc_jax.localization.mapping import MapConfig, MapError, build_map, load_map
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -158,7 +157,7 @@ def stale_run(metrics: Path, settings: dict, refine: bool) -> bool:
     """Whether a cached run's metrics.json was made with another LocalizeConfig than `settings` and
     `refine` give today (a library default changed since, or a cache from before the configs were
     recorded): its folder is keyed by `settings` alone."""
-    want = asdict(LocalizeConfig(variant="inloc", segmenter="none", refine=refine, **settings))
+    want = asdict(real_config("inloc", refine=refine, settings=settings))
     got = json.loads(metrics.read_text()).get("configs", {}).get("inloc")
     return got != json.loads(json.dumps(want))
 

@@ -126,6 +126,12 @@ def _source_row(rec) -> int:
     return rec.retrieved.index(chosen) if chosen in rec.retrieved else int(np.argmax(rec.inliers))
 
 
+def real_config(variant: str, *, segmenter: str = "none", refine: bool = False, seed: int = 0,
+                settings: dict | None = None) -> LocalizeConfig:
+    """The LocalizeConfig `run_real` localizes `variant` with (recorded in its metrics.json)."""
+    return LocalizeConfig(variant=variant, seed=seed, segmenter=segmenter, refine=refine, **(settings or {}))
+
+
 def run_real(map_root: Path, data: Path, out: Path, variants: list[str], *, segmenter: str = "none",
              refine: bool = False, seed: int = 0, split: str = "query", progress: bool = True,
              settings: dict | None = None) -> dict:
@@ -144,7 +150,7 @@ def run_real(map_root: Path, data: Path, out: Path, variants: list[str], *, segm
     speed = angular_speed(ds, split)
     rows, timings, configs = {}, {}, {}
     for variant in variants:
-        cfg = LocalizeConfig(variant=variant, seed=seed, segmenter=segmenter, refine=refine, **(settings or {}))
+        cfg = real_config(variant, segmenter=segmenter, refine=refine, seed=seed, settings=settings)
         configs[variant] = asdict(cfg)
         queries = DatasetQueries(Localizer(map_, cfg), ds, split)
         found, peer, recs, consistency = {}, {}, [], {}

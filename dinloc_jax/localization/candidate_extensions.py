@@ -19,6 +19,8 @@ here: the localizer imports this module).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -85,7 +87,7 @@ def fused_selection(best: stages.Selection, poses: PoseCandidates, order: np.nda
 
 
 def final_selection(loc, best: stages.Selection, poses: PoseCandidates, order: np.ndarray, errors: np.ndarray,
-                    corr: Correspondences, tick, refinement: list[dict] = ()) -> stages.Selection:
+                    corr: Correspondences, tick, refinement: Sequence[dict] = ()) -> stages.Selection:
     """The selection after `--fuse` (`fused_selection`) and then `--refit` (`refitted_selection`
     on `corr`, the k retrieved images' rows), each where its config field is on; `tick(stage)`
     times the refit. `refinement`: the refinement step's trace (`refine_selected`); the refit
@@ -100,7 +102,7 @@ def final_selection(loc, best: stages.Selection, poses: PoseCandidates, order: n
     return best
 
 
-def refined_accepted(refinement: list[dict], index: int) -> bool:
+def refined_accepted(refinement: Sequence[dict], index: int) -> bool:
     """Whether the refinement trace (`refine_selected`'s dicts) accepted candidate `index` (a
     position in the shortlist's `order`)."""
     return any(e["accepted"] and e["candidate"] == index for e in refinement)
