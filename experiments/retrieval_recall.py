@@ -6,6 +6,11 @@ the query's true view each database image sees (`RetrievalOracle`, from depth). 
 retrieved at k when one of its top k images sees at least `--min-overlap` of its view; "any"
 is the share of queries for which such an image exists at all (the oracle's ceiling).
 
+`misses.md` lists each query d-inloc's retrieval (the fullest masked score the map has) misses at
+`--misses-at` (10): the rank of its first right image, the best overlap any image has, the share
+of dynamic pixels, and where its top image stands from the truth (metres, degrees between the
+optical axes): a wrong place, or the right place looking elsewhere.
+
     python experiments/retrieval_recall.py out/small_map out/small --out out/retrieval_recall
 """
 
@@ -50,7 +55,8 @@ def split_recall(loc: Localizer, dataset_root: Path, split: str, ks: list[int], 
                  limit: int | None = None, head=None, rerank: tuple[int, ...] = (),
                  rerank_keypoints: tuple[int, ...] = (0,)) -> dict:
     """{"queries", "any": hits (Q,), HOW: {k: hits (Q,)}, HOW_first_rank: (Q,) rank of the first
-    image over min_overlap (-1 none)} for one split; HOW is "unmasked" and "masked" (the global
+    image over min_overlap (-1 none), "names", "miss_how": the ranking `misses.md` reads, "details":
+    per query (`_miss_details`)} for one split; HOW is "unmasked" and "masked" (the global
     descriptor), "learned unmasked" / "learned masked" through `head` (a RetrievalHead) when given, and
     "learned+vlad ..." with the VLAD similarity of the local features added when the map has one,
     "learned+vlad+colour ..." with the colour layouts' too (weight `retrieval_colour_weight`), and
@@ -70,6 +76,9 @@ def split_recall(loc: Localizer, dataset_root: Path, split: str, ks: list[int], 
     if colour:
         hows += ["learned+vlad+colour unmasked", "learned+vlad+colour masked"]
     ranks = {h: [] for h in hows}
+    miss_how = next(h for h in ("learned+vlad+colour masked", "learned+vlad masked", "learned masked", "masked")
+                    if h in hows)
+    details = []                                    # per query: (best overlap, top image index) under miss_how
     db_learned = head.apply(loc.map.global_desc) if head is not None else None
     any_hit = []
     for name in tqdm(names, desc=f"recall {split}", unit="query"):
@@ -101,12 +110,52 @@ def split_recall(loc: Localizer, dataset_root: Path, split: str, ks: list[int], 
                 for name_, o in orders.items():
                     hit_at = np.flatnonzero(good[o])
                     ranks[name_].append(int(hit_at[0]) if len(hit_at) else -1)
-    out = {"queries": len(names), "any": np.array(any_hit)}
+                if label == miss_how:
+                    details.append((float(overlaps.max(initial=0.0)), int(order[0])))
+    out = {"queries": len(names), "any": np.array(any_hit), "names": list(names), "miss_how": miss_how,
+           "details": _miss_details(ds[split], names, details, loc.map.R, loc.map.t)}
     for how, r in ranks.items():
         r = np.array(r)
         out[how] = {k: (r >= 0) & (r < k) for k in ks}
         out[f"{how}_first_rank"] = r
     return out
+
+
+def _miss_details(split, names: list[str], details: list[tuple[float, int]], db_R: np.ndarray,
+                  db_t: np.ndarray) -> list[dict]:
+    """Per query: best overlap, dynamic share, and the top image (index, metres and degrees from
+    the truth). `db_R` (N, 3, 3), `db_t` (N, 3): the map's world-to-camera poses."""
+    rows = []
+    for name, (best, top) in zip(names, details):
+        i = split.index(name)
+        centre_q, centre_db = -split.R[i].T @ split.t[i], -db_R[top].T @ db_t[top]
+        cos = float(np.clip(split.R[i][2] @ db_R[top][2], -1.0, 1.0))       # optical axes (row 2 of R)
+        rows.append({"best_overlap": best, "occupancy": split.occupancy.get(name), "top": top,
+                     "top_m": float(np.linalg.norm(centre_q - centre_db)),
+                     "top_deg": float(np.degrees(np.arccos(cos)))})
+    return rows
+
+
+def format_misses(results: dict[str, dict], k: int, db_names: list[str]) -> str:
+    """Markdown: the queries missed at k by each split's `miss_how` ranking, first right rank first."""
+    lines = []
+    for split, r in results.items():
+        first = np.asarray(r[f"{r['miss_how']}_first_rank"])
+        missed = [i for i in range(r["queries"]) if not 0 <= first[i] < k]
+        lines += [f"## {split}: {len(missed)} of {r['queries']} queries missed at {k} ({r['miss_how']})", "",
+                  "| query | first right rank | best overlap | dynamic share | top image | its distance (m) | "
+                  "its angle (deg) |", "|---|---|---|---|---|---|---|"]
+        for i in sorted(missed, key=lambda i: (first[i] < 0, first[i])):
+            d = r["details"][i]
+            occ = "-" if d["occupancy"] is None else f"{d['occupancy']:.2f}"
+            rank = "none" if first[i] < 0 else str(first[i] + 1)
+            lines.append(f"| {r['names'][i]} | {rank} | {d['best_overlap']:.2f} | {occ} | {db_names[d['top']]} | "
+                         f"{d['top_m']:.1f} | {d['top_deg']:.0f} |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+_NOT_RANKINGS = ("queries", "any", "names", "miss_how", "details")
 
 
 def format_table(results: dict[str, dict], ks: list[int], seed: int = 0) -> str:
@@ -118,7 +167,7 @@ def format_table(results: dict[str, dict], ks: list[int], seed: int = 0) -> str:
             "|---|---|---|" + "---|" * (len(ks) + 1) + "\n")
     rows = []
     for split, r in results.items():
-        for how in [h for h in r if not h.endswith("_first_rank") and h not in ("queries", "any")]:
+        for how in [h for h in r if not h.endswith("_first_rank") and h not in _NOT_RANKINGS]:
             rows.append(f"| {split} | {how} | {r['queries']} | " + " | ".join(cell(r[how][k]) for k in ks)
                         + f" | {cell(r['any'])} |")
     return head + "\n".join(rows) + "\n"
@@ -136,6 +185,7 @@ def main(argv: list[str] | None = None) -> int:
                    help="shortlist lengths re-ranked by local matches (rows 'learned+vlad masked rerank L @n')")
     p.add_argument("--rerank-keypoints", type=int, nargs="+", default=[0],
                    help="strongest keypoints an image the re-ranking counts on (0: all)")
+    p.add_argument("--misses-at", type=int, default=10, help="k of the miss list (misses.md)")
     p.add_argument("--no-learned", action="store_true", help="only the global descriptor (a map without a head)")
     p.add_argument("--out", type=Path, required=True)
     a = p.parse_args(argv)
@@ -148,8 +198,9 @@ def main(argv: list[str] | None = None) -> int:
     text = format_table(results, a.ks)
     a.out.mkdir(parents=True, exist_ok=True)
     (a.out / "recall.md").write_text(text)
+    (a.out / "misses.md").write_text(format_misses(results, a.misses_at, list(loc.db_names)))
     (a.out / "recall.json").write_text(json.dumps(
-        {s: {"queries": r["queries"], "any": r["any"].tolist(),
+        {s: {"queries": r["queries"], "any": r["any"].tolist(), "names": r["names"], "miss_how": r["miss_how"],
              **{k: v.tolist() for k, v in r.items() if k.endswith("_first_rank")}}
          for s, r in results.items()}, indent=1))
     print(text)

@@ -193,13 +193,23 @@ def test_real_protocol_script(tmp_path):
 def test_retrieval_recall_script(tiny_map, tiny_dataset, tmp_path):
     """recall@k rises with k, never above the oracle's "any image", on tiny's static queries."""
     assert _script("retrieval_recall").main([str(tiny_map), str(tiny_dataset), "--splits", "query_static",
-                                             "--limit", "3", "--ks", "1", "5", "--out", str(tmp_path)]) == 0
+                                             "--limit", "3", "--ks", "1", "5", "--misses-at", "1", "--out",
+                                             str(tmp_path)]) == 0
     r = json.loads((tmp_path / "recall.json").read_text())["query_static"]
     assert r["queries"] == 3 and len(r["unmasked_first_rank"]) == 3
     first = np.array(r["unmasked_first_rank"])
     assert np.all(first[np.array(r["any"])] >= 0) and np.all(first[~np.array(r["any"])] == -1)
     assert "recall@5" in (tmp_path / "recall.md").read_text()
     assert len(r["learned+vlad masked_first_rank"]) == 3              # the map's VLAD cue, beside the head alone
+    # misses.md: one row per query the fullest masked ranking misses at --misses-at, with its first right rank
+    assert r["miss_how"] == "learned+vlad+colour masked"                 # the map has colour layouts too
+    first = np.array(r[f"{r['miss_how']}_first_rank"])
+    missed = {name: ("none" if f < 0 else str(f + 1)) for name, f in zip(r["names"], first) if not 0 <= f < 1}
+    text = (tmp_path / "misses.md").read_text()
+    assert f"{len(missed)} of 3 queries missed at 1 (learned+vlad+colour masked)" in text
+    rows = [[c.strip() for c in line.strip("|").split("|")] for line in text.splitlines()
+            if line.startswith("| ") and not line.startswith("| query")]
+    assert {row[0]: row[1] for row in rows} == missed
 
 
 def test_hloc_recipe_script(tiny_map, tiny_dataset, tmp_path):
