@@ -7,7 +7,7 @@ retrieved at k when one of its top k images sees at least `--min-overlap` of its
 is the share of queries for which such an image exists at all (the oracle's ceiling).
 
 `misses.md` lists each query d-inloc's retrieval (the fullest masked score the map has) misses at
-`--misses-at` (10): the rank of its first right image, the best overlap any image has, the share
+`--misses-at` (10): the rank of its first right image (1 = top), the best overlap any image has, the share
 of dynamic pixels, and where its top image stands from the truth (metres, degrees between the
 optical axes): a wrong place, or the right place looking elsewhere.
 
@@ -189,6 +189,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-learned", action="store_true", help="only the global descriptor (a map without a head)")
     p.add_argument("--out", type=Path, required=True)
     a = p.parse_args(argv)
+    if a.misses_at < 1:
+        p.error(f"--misses-at must be >= 1, got {a.misses_at}")
     map_ = load_map(a.map)
     loc = Localizer(map_, LocalizeConfig(variant="d-inloc", retrieval="global" if a.no_learned else "learned"))
     head = None if a.no_learned else load_retrieval_head(map_)

@@ -212,6 +212,12 @@ def test_retrieval_recall_script(tiny_map, tiny_dataset, tmp_path):
     assert {row[0]: row[1] for row in rows} == missed
 
 
+def test_retrieval_recall_rejects_a_miss_list_at_zero(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        _script("retrieval_recall").main([str(tmp_path), str(tmp_path), "--misses-at", "0", "--out", str(tmp_path)])
+    assert "--misses-at must be >= 1, got 0" in capsys.readouterr().err
+
+
 def test_hloc_recipe_script(tiny_map, tiny_dataset, tmp_path):
     """The hloc recipe localizes most of tiny's static queries and `dinloc evaluate` reads its results."""
     from dinloc_jax.evaluation.evaluate import evaluate
