@@ -125,13 +125,13 @@ def _miss_details(split, names: list[str], details: list[tuple[float, int]], db_
                   db_t: np.ndarray) -> list[dict]:
     """Per query: best overlap, dynamic share, and the top image (index, metres and degrees from
     the truth). `db_R` (N, 3, 3), `db_t` (N, 3): the map's world-to-camera poses."""
+    q_centres, db_centres = split.centers, -np.einsum("nji,nj->ni", db_R, db_t)
     rows = []
     for name, (best, top) in zip(names, details):
         i = split.index(name)
-        centre_q, centre_db = -split.R[i].T @ split.t[i], -db_R[top].T @ db_t[top]
         cos = float(np.clip(split.R[i][2] @ db_R[top][2], -1.0, 1.0))       # optical axes (row 2 of R)
         rows.append({"best_overlap": best, "occupancy": split.occupancy.get(name), "top": top,
-                     "top_m": float(np.linalg.norm(centre_q - centre_db)),
+                     "top_m": float(np.linalg.norm(q_centres[i] - db_centres[top])),
                      "top_deg": float(np.degrees(np.arccos(cos)))})
     return rows
 
