@@ -79,8 +79,8 @@ def test_miss_causes_and_picked_best_on_known_records(seed):
     assert out["picked_best"]["rate"] == 50.0 and out["picked_best"]["queries"] == 2
     assert out["0.25m_10deg"]["misses"]["selection"] == 1
     assert out["0.25m_10deg"]["ceiling"]["recall"] == 100.0
-    assert out["0.25m_10deg"]["kinds"] == {"selection": {"few matches": 1, "elsewhere": 0, "near miss": 0,
-                                                         "no pose": 0}}     # no matches recorded: few
+    assert out["0.25m_10deg"]["kinds"] == {"selection": {"few matches": 1, "shifted": 0, "elsewhere": 0,
+                                                         "near miss": 0, "no pose": 0}}     # no matches recorded: few
     # a reported pose within where no candidate is (a re-fitted pose, `--refit`): counted in the
     # ceiling (never below the rate) and no miss; reported outside, the ceiling drops with it
     far = {"c": QueryRecord("c", candidates=[cand(0.5), cand(2.0)], selected=0)}
@@ -92,8 +92,9 @@ def test_miss_causes_and_picked_best_on_known_records(seed):
 
 def test_miss_kinds_on_known_records(seed):
     """Each kind from a record built for it: few matches (by the largest count, whatever the pose),
-    elsewhere (past 2 m or past 45 deg), near miss (inside both), no pose (a failure with matches);
-    the table counts only the missed queries, under their causes."""
+    shifted (the rotation within the missed threshold's angle, at any distance, when that angle is
+    given), elsewhere (past 2 m or past 45 deg), near miss (inside both), no pose (a failure with
+    matches); the table counts only the missed queries, under their causes."""
     from dinloc_jax.evaluation.miss_kinds import FEW_MATCHES, MISS_KINDS, format_kinds, kinds_by_cause, miss_kind
     from dinloc_jax.localization.records import QueryRecord
 
@@ -107,11 +108,21 @@ def test_miss_kinds_on_known_records(seed):
     assert miss_kind(ok, inf, inf, 2.0, 45.0) == "no pose"
     assert miss_kind(ok, 2.5, 1.0, 2.0, 45.0) == "elsewhere" == miss_kind(ok, 0.1, 170.0, 2.0, 45.0)
     assert miss_kind(ok, 1.9, 44.0, 2.0, 45.0) == "near miss"
+    d, a = float(rng.uniform(0.3, 12.0)), float(rng.uniform(0.0, 10.0))      # right heading, wrong position
+    assert miss_kind(ok, d, a, 2.0, 45.0, 10.0) == "shifted"
+    assert miss_kind(ok, d, a, 2.0, 45.0) in ("elsewhere", "near miss")      # no threshold angle: no shifted kind
+    assert miss_kind(ok, 0.1, 10.5, 2.0, 45.0, 10.0) == "near miss"           # past the angle: not shifted
+    assert miss_kind(ok, 2.5, 44.0, 2.0, 45.0, 10.0) == "elsewhere"
+    assert miss_kind(few, d, a, 2.0, 45.0, 10.0) == "few matches"
+    assert miss_kind(ok, inf, inf, 2.0, 45.0, 10.0) == "no pose"
     names = ["few", "ok", "hit"]
     records = {"few": few, "ok": ok, "hit": QueryRecord("hit", matches=many)}
     table = kinds_by_cause(records, names, np.array([0.5, 3.0, 0.0]), np.array([1.0, 2.0, 0.0]),
                            ["pose", "retrieval", None], 2.0, 45.0)
-    assert table == {"pose": dict(zip(MISS_KINDS, (1, 0, 0, 0))), "retrieval": dict(zip(MISS_KINDS, (0, 1, 0, 0)))}
+    assert table == {"pose": dict(zip(MISS_KINDS, (1, 0, 0, 0, 0))),
+                     "retrieval": dict(zip(MISS_KINDS, (0, 0, 1, 0, 0)))}
+    assert kinds_by_cause(records, names, np.array([0.5, 3.0, 0.0]), np.array([1.0, 2.0, 0.0]),
+                          ["pose", "retrieval", None], 2.0, 45.0, 10.0)["retrieval"]["shifted"] == 1
     text = format_kinds({"m": table}, ("failed", "retrieval", "pose"), "0.25 m, 10 deg")
-    assert "| m | retrieval | 0 | 1 | 0 | 0 |" in text and "| m | pose | 1 | 0 | 0 | 0 |" in text
+    assert "| m | retrieval | 0 | 0 | 1 | 0 | 0 |" in text and "| m | pose | 1 | 0 | 0 | 0 | 0 |" in text
     assert "failed" not in text.split("\n", 2)[2]

@@ -16,7 +16,7 @@ candidate within the threshold) or `selection` (a verified candidate within the 
 chosen). The selection ceiling: `picked_best`, how often the chosen candidate is the best of the
 l verified ones by true error (rot_deg + 10 pos_m, the learned scorer's target), over the queries
 with candidates. Beside the causes, what each miss looks like (`miss_kinds`: few matches,
-elsewhere, near miss, no pose).
+shifted, elsewhere, near miss, no pose).
 """
 
 from __future__ import annotations
@@ -146,7 +146,7 @@ def miss_analysis(records: dict, names: list[str], pos: np.ndarray, rot: np.ndar
         out[threshold_key(d, a)] = {
             "ceiling": {"recall": float(100 * good.mean()) if q else 0.0, "ci95": list(bootstrap_ci(good, seed=seed))},
             "misses": {c: cause.count(c) for c in MISS_CAUSES},
-            "kinds": kinds_by_cause(records, names, pos, rot, cause, NEAR_M, NEAR_DEG)}
+            "kinds": kinds_by_cause(records, names, pos, rot, cause, NEAR_M, NEAR_DEG, a)}
     picked_arr = np.array(picked, bool)
     out["picked_best"] = {"rate": float(100 * picked_arr.mean()) if len(picked_arr) else 0.0,
                           "ci95": list(bootstrap_ci(picked_arr, seed=seed)) if len(picked_arr) else [0.0, 0.0],
